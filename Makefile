@@ -1,0 +1,46 @@
+PY ?= python3.11
+VENV := .venv
+BIN := $(VENV)/bin
+HOST ?= 127.0.0.1
+PORT ?= 8000
+
+.PHONY: install install-serve run test lint bench reproduce openapi clean
+
+$(BIN)/python:
+	$(PY) -m venv $(VENV)
+	$(BIN)/pip install --quiet --upgrade pip
+
+# Everything: service, training and development tools.
+$(VENV)/.installed-all: pyproject.toml | $(BIN)/python
+	$(BIN)/pip install --quiet -e ".[train,dev]"
+	touch $@
+
+# What serving needs (no torch, no OpenDSS).
+$(VENV)/.installed-serve: pyproject.toml | $(BIN)/python
+	$(BIN)/pip install --quiet -e .
+	touch $@
+
+install: $(VENV)/.installed-all
+
+install-serve: $(VENV)/.installed-serve
+
+run: install-serve
+	$(BIN)/dsse serve --models models --host $(HOST) --port $(PORT)
+
+test: install
+	$(BIN)/python -m pytest -q
+
+lint: install
+	$(BIN)/ruff check .
+
+bench: install
+	$(BIN)/dsse bench
+
+reproduce: install
+	$(BIN)/dsse reproduce
+
+openapi: install
+	$(BIN)/dsse openapi --out openapi.yaml
+
+clean:
+	rm -rf $(VENV) data .pytest_cache

@@ -1,0 +1,149 @@
+"""The ``dsse`` command line: one program for the data pipeline, estimation and serving.
+
+Training commands import torch and OpenDSS lazily, so ``dsse serve`` and ``dsse estimate``
+run where only the service's dependencies are installed.
+"""
+
+from __future__ import annotations
+
+import functools
+import json
+import sys
+from collections.abc import Callable
+from pathlib import Path
+from typing import Annotated, Any, TypeVar
+
+import typer
+
+from grid.errors import DsseError
+
+app = typer.Typer(
+    name="dsse",
+    help="Three-phase distribution system state estimation: P2N2 and WLS.",
+    no_args_is_help=True,
+    add_completion=False,
+    pretty_exceptions_enable=False,
+)
+
+F = TypeVar("F", bound=Callable[..., Any])
+
+
+def fail(message: str, code: int = 1) -> None:
+    """Print one red line to stderr and exit."""
+    typer.secho(f"error: {message}", fg=typer.colors.RED, err=True)
+    raise typer.Exit(code)
+
+
+def friendly(fn: F) -> F:
+    """Turn the project's errors into one red line and exit code 1."""
+
+    @functools.wraps(fn)
+    def wrapper(*args: Any, **kwargs: Any) -> Any:
+        try:
+            return fn(*args, **kwargs)
+        except DsseError as exc:
+            fail(str(exc))
+        except FileNotFoundError as exc:
+            fail(f"file not found: {exc.filename}")
+        return None
+
+    return wrapper  # type: ignore[return-value]
+
+
+def emit(obj: Any) -> None:
+    """Print a JSON document to stdout."""
+    sys.stdout.write(json.dumps(obj, indent=1) + "\n")
+
+
+@app.command("import-feeder")
+@friendly
+def import_feeder_cmd(
+    dss_file: Annotated[Path, typer.Argument(help="Entry OpenDSS file of a radial feeder.")],
+    pmu: Annotated[list[str], typer.Option("--pmu", help="Bus with a PMU (repeat).")],
+    out: Annotated[Path, typer.Option("--out", help="Folder to write feeder.json into.")],
+    name: Annotated[str | None, typer.Option(help="Feeder name (default: circuit name).")] = None,
+) -> None:
+    """Compile an OpenDSS feeder and write DIR/feeder.json for the estimators."""
+    from grid.feeder import Feeder
+    from training.opendss import import_feeder, write_feeder
+
+    doc = import_feeder(dss_file, pmu, name=name)
+    path = write_feeder(doc, out)
+    f = Feeder(doc)
+    typer.echo(f"wrote {path}: {f.n_nodes} nodes, {len(f.bus_names)} buses, {len(f.loads)} loads, "
+               f"{len(f.zero_injection_buses)} zero-injection buses, PMUs at "
+               f"{', '.join(p.bus for p in f.pmus)}")
+
+
+@app.command()
+@friendly
+def simulate(
+    model_dir: Annotated[Path, typer.Argument(help="Folder holding feeder.json.")],
+    snapshots: Annotated[int | None, typer.Option(help="Steps from the year's start.")] = None,
+    seed: Annotated[int, typer.Option(help="Seed of the load profiles.")] = 0,
+    sigma: Annotated[float, typer.Option(help="Load variability (0.25 = 25%).")] = 0.25,
+    workers: Annotated[int | None, typer.Option(help="Local worker processes.")] = None,
+    scheduler: Annotated[str | None, typer.Option(help="Dask scheduler address.")] = None,
+) -> None:
+    """Simulate a year of 15-minute power flows and write the truth under DIR/truth."""
+    from training.profiles import ProfileConfig
+    from training.simulate import simulate as run
+
+    truth = run(model_dir, snapshots=snapshots, config=ProfileConfig(seed=seed, sigma=sigma),
+                workers=workers, scheduler=scheduler)
+    typer.echo(f"simulated {truth.steps} steps in {truth.metadata['elapsed_s']:.1f} s "
+               f"-> {model_dir / 'truth'}")
+
+
+@app.command()
+@friendly
+def snapshot(
+    model_dir: Annotated[Path, typer.Argument(help="Folder holding feeder.json.")],
+    scenario: Annotated[str, typer.Option(help="Scenario: 1, 2, 3, a name or a YAML file.")],
+    index: Annotated[int, typer.Option(help="15-minute step of the year (0..35039).")],
+    seed: Annotated[int, typer.Option(help="Noise seed.")] = 0,
+    noiseless: Annotated[bool, typer.Option(help="Draw no noise.")] = False,
+    with_truth: Annotated[bool, typer.Option(help="Add the true voltages.")] = False,
+    profile_seed: Annotated[int, typer.Option(help="Seed of the load profiles.")] = 0,
+) -> None:
+    """Print one measurement snapshot as JSON (the body the service accepts)."""
+    from training.snapshots import make_snapshot
+
+    emit(make_snapshot(model_dir, scenario, index, seed=seed, noiseless=noiseless,
+                       with_truth=with_truth, profile_seed=profile_seed))
+
+
+@app.command()
+@friendly
+def bench(
+    only: Annotated[list[str] | None, typer.Option(help="Run only these figures (repeat).")] = None,
+    model_dir: Annotated[Path, typer.Option(help="Model folder.")] = Path("models/ieee123"),
+) -> None:
+    """Measure the performance figures and print them as one JSON object."""
+    from dsse.bench import run_benches
+
+    emit(run_benches(model_dir, only or []))
+
+
+def _register_optional() -> None:
+    """Attach the commands of the other areas (estimation, training, serving)."""
+    import importlib
+
+    for mod in ("dsse.cmd_estimate", "dsse.cmd_train", "dsse.cmd_serve"):
+        try:
+            importlib.import_module(mod)
+        except ModuleNotFoundError as exc:
+            if exc.name != mod:
+                raise
+
+
+_register_optional()
+
+
+def main() -> None:  # pragma: no cover
+    """Entry point."""
+    app()
+
+
+if __name__ == "__main__":  # pragma: no cover
+    main()
