@@ -50,7 +50,7 @@ def bench_simulate(model_dir: Path) -> dict[str, Any]:
     from training.profiles import make_profiles
     from training.simulate import bare_loop, simulate
 
-    steps = 4000
+    steps = 10_000
     feeder = Feeder.load(model_dir)
     profiles = make_profiles(feeder)
     tmp = Path(tempfile.mkdtemp(prefix="dsse-bench-"))

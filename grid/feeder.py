@@ -78,7 +78,9 @@ class Load:
         kw: nominal active power (kW, consumption positive).
         kvar: nominal reactive power (kvar).
         kv: rated voltage (kV) as OpenDSS gives it.
-        model: OpenDSS load model number.
+        model: OpenDSS load model number (1 constant PQ, 2 constant Z, 5 constant |I|).
+        vminpu: below this voltage a constant-PQ load behaves as constant Z.
+        vmaxpu: above this voltage a constant-PQ load behaves as constant Z.
     """
 
     name: str
@@ -89,6 +91,15 @@ class Load:
     kvar: float
     kv: float
     model: int
+    vminpu: float = 0.95
+    vmaxpu: float = 1.05
+
+    @property
+    def v_base_v(self) -> float:
+        """Voltage across each of the load's elements at which it draws its nominal power."""
+        if len(self.nodes) >= 3 and self.conn == "wye":
+            return self.kv * 1000.0 / np.sqrt(3.0)
+        return self.kv * 1000.0
 
     @property
     def terminals(self) -> list[tuple[int, int | None]]:
@@ -172,6 +183,8 @@ class Feeder:
                 kvar=float(ld["kvar"]),
                 kv=float(ld["kv"]),
                 model=int(ld.get("model", 1)),
+                vminpu=float(ld.get("vminpu", 0.95)),
+                vmaxpu=float(ld.get("vmaxpu", 1.05)),
             )
             for ld in data["loads"]
         ]

@@ -339,6 +339,8 @@ def _read_loads(index: dict[str, int], orig: Any) -> list[dict[str, Any]]:
                 "kvar": float(dss.Loads.kvar()),
                 "kv": float(dss.Loads.kV()),
                 "model": int(dss.Loads.Model()),
+                "vminpu": float(dss.Loads.Vminpu()),
+                "vmaxpu": float(dss.Loads.Vmaxpu()),
             })
         i = dss.Loads.Next()
     return loads

@@ -96,15 +96,17 @@ def _ar1_lognormal(rng: np.random.Generator, steps: int, n: int, sigma: float,
     """Multipliers with mean 1, standard deviation ``sigma`` and correlation time ``tau``."""
     if sigma <= 0:
         return np.ones((steps, n))
-    phi = float(np.exp(-(STEP_MINUTES / 60.0) / tau_hours))
-    s = np.sqrt(np.log1p(sigma**2))
-    eps = rng.standard_normal((steps, n))
-    x = np.empty_like(eps)
-    x[0] = eps[0]
-    scale = np.sqrt(1.0 - phi**2)
     from scipy.signal import lfilter
 
-    x[1:] = lfilter([scale], [1.0, -phi], eps[1:], axis=0, zi=(phi * x[0] * np.ones((1, n))))[0]
+    phi = float(np.exp(-(STEP_MINUTES / 60.0) / tau_hours))
+    s = np.sqrt(np.log1p(sigma**2))
+    eps = rng.standard_normal((n, steps))
+    # stationary AR(1): x0 ~ N(0, 1), x_t = phi x_{t-1} + sqrt(1 - phi^2) eps_t
+    zi = (phi * eps[:, :1]) if steps else np.zeros((n, 1))
+    x = np.empty_like(eps)
+    x[:, 0] = eps[:, 0]
+    x[:, 1:] = lfilter([np.sqrt(1.0 - phi**2)], [1.0, -phi], eps[:, 1:], axis=-1, zi=zi)[0]
+    x = x.T
     return np.exp(s * x - 0.5 * s**2)
 
 

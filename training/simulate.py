@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import json
 import os
+import sys
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
@@ -32,6 +33,7 @@ from training.profiles import ProfileConfig, Profiles, make_profiles
 
 TRUTH_DIR = "truth"
 TOLERANCE = 1e-10  # OpenDSS convergence tolerance: Y V = I holds to about this
+VLOW_PU = 0.50  # OpenDSS's default Vlowpu: below it every load is constant impedance
 
 
 @dataclass
@@ -82,6 +84,86 @@ def pmu_current_labels(feeder: Feeder) -> list[dict[str, str]]:
     return out
 
 
+class LoadPowerModel:
+    """Every load's actual P and Q from the node voltages, as OpenDSS's load models give.
+
+    Model 1 is constant PQ between ``vminpu`` and ``vmaxpu``, constant impedance above,
+    and below ``vminpu`` a current magnitude interpolated linearly towards the constant
+    impedance current at ``VLOW_PU``; model 2 is constant impedance; model 5 constant
+    current magnitude (interpolated the same way below ``vminpu``). Each
+    element of a load (a phase to ground for wye, a phase pair for delta) draws an equal
+    share of the set point.
+    """
+
+    def __init__(self, feeder: Feeder) -> None:
+        a: list[int] = []
+        b: list[int] = []
+        owner: list[int] = []
+        share: list[float] = []
+        vbase: list[float] = []
+        for k, ld in enumerate(feeder.loads):
+            if ld.model not in (1, 2, 5):
+                raise DsseError(f"load {ld.name}: OpenDSS load model {ld.model} is not supported")
+            terms = ld.terminals
+            for n1, n2 in terms:
+                a.append(n1)
+                b.append(-1 if n2 is None else n2)
+                owner.append(k)
+                share.append(1.0 / len(terms))
+                vbase.append(ld.v_base_v)
+        self.a = np.asarray(a)
+        self.b = np.asarray(b)
+        self.owner = np.asarray(owner)
+        self.share = np.asarray(share)
+        self.vbase = np.asarray(vbase)
+        self.model = np.asarray([feeder.loads[k].model for k in owner])
+        self.vmin = np.asarray([feeder.loads[k].vminpu for k in owner])
+        self.vmax = np.asarray([feeder.loads[k].vmaxpu for k in owner])
+        self.n_loads = len(feeder.loads)
+
+    def powers(self, v_v: np.ndarray, p_kw: np.ndarray, q_kvar: np.ndarray
+               ) -> tuple[np.ndarray, np.ndarray]:
+        """(steps, loads) P in kW and Q in kvar from (steps, nodes) voltages in volts."""
+        va = v_v[:, self.a]
+        vb = np.where(self.b >= 0, v_v[:, np.maximum(self.b, 0)], 0.0)
+        r = np.abs(va - vb) / self.vbase
+        rmin, rlow = self.vmin, VLOW_PU
+        m1, m5 = self.model == 1, self.model == 5
+        # between vlowpu and vminpu OpenDSS interpolates the current magnitude linearly
+        # from the constant-Z current at vlowpu to the model's own at vminpu
+        interp_pq = r * (rlow + (1.0 / rmin - rlow) * (r - rlow) / (rmin - rlow))
+        interp_i = r * (rlow + (1.0 - rlow) * (r - rlow) / (rmin - rlow))
+        factor = np.ones_like(r)
+        factor = np.where(m1 & (r <= rmin), interp_pq, factor)
+        factor = np.where(m1 & (r > self.vmax), (r / self.vmax) ** 2, factor)
+        factor = np.where(m5, np.where(r <= rmin, interp_i, r), factor)
+        factor = np.where((self.model == 2) | (r <= rlow), r**2, factor)
+        s0 = (p_kw + 1j * q_kvar)[:, self.owner] * self.share
+        s = s0 * factor
+        out = np.zeros((v_v.shape[0], self.n_loads), dtype=complex)
+        np.add.at(out.T, self.owner, s.T)
+        return out.real, out.imag
+
+
+def pmu_current_model(feeder: Feeder) -> np.ndarray:
+    """Rows of the branch primitives that give the PMU currents: ``I = V @ rows.T``.
+
+    Returns:
+        (k, nodes) complex matrix, one row per :func:`pmu_current_labels` entry.
+    """
+    rows = []
+    for pmu in feeder.pmus:
+        for name in pmu.branches:
+            br = feeder.branch(name)
+            term = range(len(br.nodes1)) if br.bus1 == pmu.bus else range(
+                len(br.nodes1), len(br.nodes))
+            for r in term:
+                row = np.zeros(feeder.n_nodes, dtype=complex)
+                np.add.at(row, list(br.nodes), br.yprim_s[r])
+                rows.append(row)
+    return np.asarray(rows).reshape(len(rows), feeder.n_nodes)
+
+
 _WORKER_PF: dict[str, Any] = {}
 
 
@@ -110,17 +192,21 @@ def run_chunk(feeder_doc: dict[str, Any], p_kw: np.ndarray, q_kvar: np.ndarray,
     steps = p_kw.shape[0]
     v = np.empty((steps, feeder.n_nodes), dtype=complex)
     n_i = len(pmu_current_labels(feeder))
-    cur = np.empty((steps, n_i), dtype=complex)
-    lp = np.empty_like(p_kw)
-    lq = np.empty_like(q_kvar)
     base = feeder.v_base_v
     for k in range(steps):
         pf.set_loads(p_kw[k], q_kvar[k])
         pf.solve()
-        v[k] = pf.voltages_v() / base
-        if with_extras:
-            cur[k] = pf.branch_currents_a()
-            lp[k], lq[k] = pf.load_powers()
+        v[k] = pf.voltages_v()
+    # currents and load powers follow exactly from the voltages (tests check them
+    # against OpenDSS's own element readings)
+    if with_extras:
+        cur = v @ pmu_current_model(feeder).T
+        lp, lq = LoadPowerModel(feeder).powers(v, p_kw, q_kvar)
+    else:
+        cur = np.zeros((steps, n_i), dtype=complex)
+        lp = np.zeros_like(p_kw)
+        lq = np.zeros_like(q_kvar)
+    v /= base
     return {"voltages_pu": v, "pmu_currents_a": cur, "load_p_kw": lp, "load_q_kvar": lq}
 
 
@@ -206,7 +292,10 @@ def simulate(
             import multiprocessing as mp
             from concurrent.futures import ProcessPoolExecutor, as_completed as done
 
-            ctx = mp.get_context("spawn")
+            # fork is cheap (workers inherit the imports); spawn where threads of torch
+            # or a Dask client live in this process, which fork does not carry safely
+            threaded = "torch" in sys.modules or "distributed" in sys.modules
+            ctx = mp.get_context("spawn" if threaded or sys.platform != "linux" else "fork")
             with ProcessPoolExecutor(max_workers=nw, mp_context=ctx) as pool:
                 futs2 = {pool.submit(run_chunk, doc, profiles.p_kw[s], profiles.q_kvar[s]): i
                          for i, s in enumerate(parts)}
