@@ -245,7 +245,7 @@ def import_feeder(
                 "name": orig(el),
                 "bus": buses[0],
                 "nodes": [c for c in conds[:ncond] if c is not None],
-                "kvar": float(dss.Capacitors.kvar()) if cls == "capacitor" else 0.0,
+                "kvar": _capacitor_kvar(el) if cls == "capacitor" else 0.0,
             })
             continue
         if nterm != 2:
@@ -313,6 +313,12 @@ def import_feeder(
     }
     Feeder(doc)  # validates the document
     return doc
+
+
+def _capacitor_kvar(element: str) -> float:
+    dss = _dss()
+    dss.Capacitors.Name(element.split(".", 1)[1])
+    return float(dss.Capacitors.kvar())
 
 
 def _read_loads(index: dict[str, int], orig: Any) -> list[dict[str, Any]]:

@@ -1,0 +1,1006 @@
+"""Three-phase weighted-least-squares state estimation in rectangular voltages.
+
+Pipeline: feeder -> :class:`_Network` (structure every measurement set shares) ->
+:class:`WlsEstimator` (one measurement set: state reduction, row layout, Jacobian maps)
+-> Gauss-Newton on one snapshot's values -> :class:`~grid.estimate.Estimate`.
+
+**State.** The full state is ``w = [V, I]``: every node voltage in p.u. of its own base
+and every load *element* current (one element per wye phase, one per delta phase pair),
+p.u. of its node's current base (``S_BASE_VA`` = 1 MVA). The reported state is ``V`` in
+rectangular form; ``I`` is what makes loads exact: an element's power is ``U conj(I)``
+with ``U = V_i`` (wye) or ``V_i - V_j`` (delta), so a delta load's P/Q, which is no
+function of one node's injection, is modelled without approximation, and several loads
+on one node simply add their currents to its injection.
+
+**Exact constraints are eliminated, not weighted.** Kirchhoff's law fixes every node
+injection but the source's: a load bus injects the sum of its elements' currents
+(``i = inc @ I``), a node no element touches injects nothing, a zero-injection bus
+(the snapshot's ``zero_injection`` measurements) injects nothing. So the reduced state
+
+    u = [V_source, I, j_free]      (j_free: injections of zero-injection buses whose
+                                    zero-injection measurement the snapshot lacks)
+
+determines ``V = Z_s V_source + Z (inc I + j_free)`` exactly, ``Z`` being the
+(pseudo-)inverse of the admittance matrix without the source nodes. An electrically
+floating part (a delta-delta secondary's zero sequence) lies in ``Z``'s null space and
+is held at zero, as OpenDSS's anti-float admittance to ground holds it. Weighting zero
+injections with their ``sigma_i_pu`` instead squares admittances of hundreds of p.u.
+against a sigma of 3e-6 and leaves IEEE 123's gain singular to working precision; as
+constraints they hold exactly (their ``sigma_i_pu`` is read but not used) and the gain
+stays small and well conditioned. Gauss-Newton runs on ``u``.
+
+**Measurement rows** (whitened: ``r = (z - h) / sigma``)::
+
+    voltage_phasor      V_k as two rows, along the measured phasor (sigma_vm) and across
+                        it (|V| sigma_va): the rectangular measurement with its exact
+                        first-order correlated 2x2 covariance, rotated to diagonal form
+    current_phasor      Yprim V (A) at the PMU-bus terminal, into the branch, rotated
+    power               P + jQ = 1000 kW * sum of the load's element powers U conj(I)
+    voltage_magnitude   |V_k|
+    phase split         (structural; sigma ``structural_sigma_pu``) a load of several
+                        elements shares its power as OpenDSS does: each element gets the
+                        same nominal share scaled by ``|U|**k``, ``k`` the load model's
+                        exponent for P and for Q (:data:`LOAD_EXPONENTS`)
+
+**Gauss-Newton** starts from the no-load profile (or a given voltage profile, e.g.
+P2N2's) with each measured load's current set to its measured power at those voltages
+and refined by two current-voltage sweeps; it stops when no node voltage moved more
+than ``tolerance_pu`` (1e-8 p.u.). Once the update is below 1e-4 p.u. and contracting,
+the last factorized gain is kept (chord steps: the gradient is still exact, so the
+solution is the same).
+
+**Observability** is decided at the start point, before iterating, from the first
+factorization of the reduced gain: a pivot that is negligible against its own diagonal
+(Jacobi-scaled, below ``pivot_tolerance``) flags the weak directions of the gain; the
+nodes whose voltage those directions leave undetermined (standard deviation above 0.1
+p.u.; an exact null direction gives them an astronomic one) are named in
+:class:`~grid.errors.NotObservableError`. A gain that is merely ill conditioned goes on.
+
+**Statistics.** ``Cov(u) = G⁻¹`` and ``Cov(V) = T_V G⁻¹ T_V^H``, wanted on its 2x2
+diagonal blocks only; the residual covariance ``Omega = R - H G⁻¹ H^T`` on its diagonal
+only. Both are squared row norms of ``A L^-T`` (``G = L L^T``). Rows that keep almost
+none of their variance in the residual (critical measurements) have no normalized
+residual. When the chi-square test fails, the measurement with the largest normalized
+residual (above ``lnr_threshold``) is removed and the snapshot estimated again from
+the last solution, up to ``max_bad_data`` times.
+
+**Factorization.** The reduced gain is dense (IEEE 123 in scenario 1: 196 x 196, every
+entry non-zero), so LAPACK's Cholesky is the default; ``factorization="sparse"`` uses
+SuperLU in an ordering computed once per measurement set. Both decide observability
+from the same scaled pivots.
+
+Performance note: the dense kernels are small; multi-threaded BLAS on a busy machine
+makes them far slower than one thread. Run estimators with BLAS limited to one thread
+(``threadpoolctl`` or ``OPENBLAS_NUM_THREADS=1``); ``dsse estimate`` and ``dsse bench``
+do.
+"""
+
+from __future__ import annotations
+
+import math
+import threading
+import time
+import weakref
+from collections import OrderedDict
+from collections.abc import Sequence
+from dataclasses import dataclass
+from functools import lru_cache
+from itertools import chain, pairwise
+from typing import Any, Protocol
+
+import numpy as np
+import scipy.linalg as sla
+import scipy.sparse as sp
+import scipy.sparse.linalg as spla
+from scipy.stats import chi2
+
+from grid.errors import ConvergenceError, InvalidMeasurement, NotObservableError
+from grid.estimate import Estimate, WlsDiagnostics
+from grid.feeder import S_BASE_VA, Feeder
+from grid.measurements import CHANNELS, SIGMA_KEYS
+
+KW_PER_PU = S_BASE_VA / 1e3  # 1 p.u. of power is 1000 kW
+LOAD_EXPONENTS: dict[int, tuple[int, int]] = {
+    1: (0, 0), 2: (2, 2), 3: (0, 2), 4: (1, 2), 5: (1, 1), 6: (0, 0), 7: (0, 2)}
+"""(P, Q) exponents of the voltage dependence of each OpenDSS load model inside its
+voltage band (model 4 with OpenDSS's default CVR factors). Model 8 (ZIP) needs
+coefficients feeder.json does not keep: its elements get no phase-split rows."""
+FACTORIZATIONS = ("auto", "dense", "sparse")
+_PHASE_DEG = {"a": 0.0, "b": -120.0, "c": 120.0}
+_CACHE_SIZE = 64
+_RANK_TOL = 1e-9
+_DENSE_MAX = 4000  # "auto": reduced states up to this size are factorized densely
+# Once the update is this small the gain is kept (chord steps). The gradient is still
+# recomputed every iteration, so the fixed point is the same; near the solution Gauss-
+# Newton's steps shrink about quadratically, so the kept gain (used for the covariances
+# too) is that of a point within the next, much smaller, step of the solution.
+_CHORD_STEP_PU = 1e-4
+_START_SWEEPS = 2  # current-voltage sweeps of the start (a rough power flow)
+_UNOBSERVABLE_SIGMA_PU = 0.1  # a node whose sigma would exceed this cannot be estimated
+
+
+@dataclass(frozen=True)
+class WlsOptions:
+    """Settings of the WLS estimator.
+
+    Attributes:
+        max_iterations: Gauss-Newton iteration limit.
+        tolerance_pu: convergence when the largest node-voltage update is below this (p.u.).
+        chi2_confidence: confidence of the chi-square test of the objective.
+        bad_data: when the test fails, remove the measurement with the largest
+            normalized residual and estimate again, up to ``max_bad_data`` times.
+        max_bad_data: at most this many measurements are removed.
+        lnr_threshold: a measurement is removed only if its normalized residual exceeds this.
+        structural_sigma_pu: sigma of the phase-split rows (p.u. power).
+        pivot_tolerance: a Jacobi-scaled pivot below this makes the start point's gain
+            suspect: its weak directions are examined, and the snapshot is unobservable
+            where they leave a node's voltage undetermined (sigma above 0.1 p.u.).
+        omega_min: rows that keep less than this share of their variance in the residual
+            (critical measurements, the exact phase-split rows) have no normalized
+            residual: a gross error there barely shows in the residual.
+        covariance: compute standard deviations and normalized residuals (without them
+            there is no bad-data removal either).
+        factorization: ``dense`` (LAPACK Cholesky), ``sparse`` (SuperLU) or ``auto``.
+    """
+
+    max_iterations: int = 30
+    tolerance_pu: float = 1e-8
+    chi2_confidence: float = 0.99
+    bad_data: bool = True
+    max_bad_data: int = 5
+    lnr_threshold: float = 3.0
+    structural_sigma_pu: float = 1e-6
+    pivot_tolerance: float = 1e-8
+    omega_min: float = 1e-4
+    covariance: bool = True
+    factorization: str = "auto"
+
+    def __post_init__(self) -> None:
+        if self.factorization not in FACTORIZATIONS:
+            raise ValueError(f"factorization must be one of {', '.join(FACTORIZATIONS)}")
+        if self.max_iterations < 1 or self.tolerance_pu <= 0:
+            raise ValueError("max_iterations must be >= 1 and tolerance_pu > 0")
+
+
+class MeasurementLike(Protocol):
+    """What the estimator reads of a measurement's place (Measurement, PlannedMeasurement)."""
+
+    id: str
+    kind: str
+    bus: str
+    phase: str | None
+    element: str | None
+
+
+# --- the feeder's structure ---------------------------------------------------------------
+
+
+class _Network:
+    """What every measurement set on one feeder shares.
+
+    Attributes:
+        n: number of nodes.
+        ne: number of load elements.
+        el_from, el_to: the element's node and its other node (-1: ground).
+        load_elements: the element indices of each load.
+        inc: node-element incidence, node injections ``i = inc @ I`` (n x ne).
+        d_el: element voltages ``U = d_el @ V`` (ne x n).
+        src, other: source nodes and all the others.
+        z_oo: pseudo-inverse of the admittance matrix without the source nodes (dense).
+        z_os: the no-load response of the other nodes to the source voltages (dense).
+        floating_nodes: nodes with an electrically floating component.
+        v_flat: the no-load voltage profile, the flat start.
+    """
+
+    def __init__(self, feeder: Feeder) -> None:
+        self.feeder = feeder
+        n = feeder.n_nodes
+        self.n = n
+        y = feeder.ybus_pu.tocsr()
+        y.sum_duplicates()
+        self.y = y
+        el_from: list[int] = []
+        el_to: list[int] = []
+        self.load_elements: list[list[int]] = []
+        for ld in feeder.loads:
+            elems = []
+            for a, b in ld.terminals:
+                elems.append(len(el_from))
+                el_from.append(a)
+                el_to.append(-1 if b is None else b)
+            self.load_elements.append(elems)
+        ne = len(el_from)
+        self.ne = ne
+        self.el_from = np.asarray(el_from, dtype=int)
+        self.el_to = np.asarray(el_to, dtype=int)
+        inc_r = el_from + [b for b in el_to if b >= 0]
+        inc_c = list(range(ne)) + [e for e, b in enumerate(el_to) if b >= 0]
+        inc_v = [-1.0] * ne + [1.0] * (len(inc_r) - ne)
+        self.inc = sp.csr_matrix((inc_v, (inc_r, inc_c)), shape=(n, ne))
+        self.d_el = sp.csr_matrix((-np.asarray(inc_v), (inc_c, inc_r)), shape=(ne, n))
+        self.src = np.asarray(feeder.source_nodes, dtype=int)
+        is_src = np.zeros(n, dtype=bool)
+        is_src[self.src] = True
+        self.other = np.flatnonzero(~is_src)
+        self.z_oo, self.z_os, self.floating_nodes = self._impedance()
+        vs = np.array([np.exp(1j * math.radians(_PHASE_DEG[feeder.node_phase[i]]))
+                       for i in self.src])
+        flat = np.zeros(n, dtype=complex)
+        flat[self.src] = vs
+        flat[self.other] = self.z_os @ vs
+        self.v_flat = flat
+
+    def _impedance(self) -> tuple[np.ndarray, np.ndarray, list[int]]:
+        """Pseudo-inverse of the admittance matrix without the source, by a dense SVD.
+
+        Done once per feeder (cubic in the node count). A null space is an electrically
+        floating part; the pseudo-inverse gives it no voltage.
+        """
+        yd = self.y.toarray()
+        o, s_ = self.other, self.src
+        u, sv, vh = np.linalg.svd(yd[np.ix_(o, o)])
+        keep = sv > _RANK_TOL * sv[0]
+        z_oo = (vh[keep].conj().T / sv[keep]) @ u[:, keep].conj().T
+        z_os = -z_oo @ yd[np.ix_(o, s_)]
+        floating = sorted({int(o[j]) for vec in vh[~keep]
+                           for j in np.flatnonzero(np.abs(vec) > 1e-9)})
+        return z_oo, z_os, floating
+
+
+_NETWORKS: weakref.WeakKeyDictionary[Feeder, _Network] = weakref.WeakKeyDictionary()
+_LOCK = threading.RLock()  # the caches are shared by the service's worker threads
+
+
+def _network(feeder: Feeder) -> _Network:
+    with _LOCK:
+        net = _NETWORKS.get(feeder)
+        if net is None:
+            net = _Network(feeder)
+            _NETWORKS[feeder] = net
+        return net
+
+
+def _real_rows(a: np.ndarray) -> np.ndarray:
+    """Real-form rows of complex-linear rows ``a``.
+
+    Row ``2k`` is the real part of ``a_k u``, row ``2k + 1`` its imaginary part, against
+    the real state ``x``, which interleaves ``Re u_j, Im u_j`` (so that ``x`` viewed as
+    complex is ``u``): the coefficients of ``(Re u_j, Im u_j)`` are ``(Re a, -Im a)``
+    and ``(Im a, Re a)``, the float views of ``conj(a)`` and ``1j conj(a)``.
+    """
+    out = np.empty((2 * a.shape[0], 2 * a.shape[1]))
+    ca = np.conj(a)
+    out[0::2] = ca.view(np.float64)
+    out[1::2] = (1j * ca).view(np.float64)
+    return out
+
+
+# --- factorizations of the reduced gain ----------------------------------------------------
+
+
+class _DenseCholesky:
+    """LAPACK Cholesky of the dense gain."""
+
+    def __init__(self, g: np.ndarray) -> None:
+        self.d = np.diagonal(g).copy()
+        c, info = sla.lapack.dpotrf(g, lower=1, clean=1)
+        if info != 0:
+            raise np.linalg.LinAlgError(f"gain not positive definite (pivot {info})")
+        self.c = c
+        self._linv32: np.ndarray | None = None
+
+    def scaled_pivots(self) -> np.ndarray:
+        """Each pivot over its own diagonal entry: 1 alone, ~0 where dependent."""
+        return np.diagonal(self.c) ** 2 / self.d
+
+    def solve(self, b: np.ndarray) -> np.ndarray:
+        """``G^-1 b``."""
+        return sla.lapack.dpotrs(self.c, b, lower=1)[0]
+
+    def covariance_rows(self, a: np.ndarray) -> np.ndarray:
+        """``A L^-T``, whose squared row norms are ``diag(A G^-1 A^T)``.
+
+        ``L^-1`` is computed in double precision, the product in single precision (``a``
+        is float32): ample for standard deviations and residual variances above
+        ``omega_min``, and twice as fast.
+        """
+        if self._linv32 is None:
+            linv, info = sla.lapack.dtrtri(self.c, lower=1)
+            if info != 0:
+                raise np.linalg.LinAlgError("singular Cholesky factor")
+            self._linv32 = linv.astype(np.float32)
+        return sla.blas.strmm(1.0, self._linv32, a, side=1, lower=1, trans_a=1)
+
+
+class _SparseLU:
+    """SuperLU of the gain in a fixed symmetric fill-reducing order, without pivoting."""
+
+    def __init__(self, g: np.ndarray, perm: np.ndarray) -> None:
+        gp = sp.csc_matrix(g[np.ix_(perm, perm)])
+        self.d = np.diagonal(g)[perm]
+        self.perm = perm
+        self.lu = spla.splu(gp, permc_spec="NATURAL", diag_pivot_thresh=0.0,
+                            options={"SymmetricMode": True})
+        self._s: np.ndarray | None = None
+
+    def scaled_pivots(self) -> np.ndarray:
+        """Each pivot over its own diagonal entry: 1 alone, ~0 where dependent."""
+        return self.lu.U.diagonal() / self.d
+
+    def solve(self, b: np.ndarray) -> np.ndarray:
+        """``G^-1 b``."""
+        out = np.empty_like(b)
+        out[self.perm] = self.lu.solve(np.ascontiguousarray(b[self.perm]))
+        return out
+
+    def covariance_rows(self, a: np.ndarray) -> np.ndarray:
+        """``A S`` with ``S S^T = G^-1``: its squared row norms are ``diag(A G^-1 A^T)``."""
+        if self._s is None:
+            cov = self.solve(np.eye(len(self.perm)))
+            self._s = np.linalg.cholesky((cov + cov.T) / 2)
+        return a @ self._s.astype(a.dtype)
+
+
+Factor = _DenseCholesky | _SparseLU
+
+
+# --- one measurement set ------------------------------------------------------------------
+
+
+@dataclass
+class _Snapshot:
+    """One snapshot's numbers in the estimator's row layout."""
+
+    beta: np.ndarray  # rotation of each phasor row onto its measured phasor
+    s_along: np.ndarray  # 1/sigma along the phasor
+    s_across: np.ndarray  # 1/sigma across it
+    z_along: np.ndarray  # whitened measured magnitude
+    pq_target: np.ndarray  # (power measurements, 2) in p.u.
+    pq_scale: np.ndarray  # (power measurements, 2) 1/sigma in 1/p.u.
+    vm_target: np.ndarray
+    vm_scale: np.ndarray
+
+
+@dataclass
+class _Solution:
+    u: np.ndarray  # reduced real state [Re u, Im u]
+    iterations: int
+    objective: float
+    dof: int
+    factor: Factor
+    h: np.ndarray
+    r: np.ndarray
+
+
+class WlsEstimator:
+    """WLS for one feeder and one measurement set; reusable across snapshots.
+
+    Everything structural (state reduction, row layout, the maps the Jacobian is built
+    from, the gain's ordering) is computed once here; :meth:`estimate` only computes
+    numbers, and :meth:`estimate_batch` runs many snapshots of the same set.
+
+    Args:
+        feeder: the feeder.
+        layout: the measurements (their values are not read): anything with ``id``,
+            ``kind``, ``bus``, ``phase`` and ``element``, such as parsed
+            :class:`~grid.measurements.Measurement` objects or a plan's measurements.
+        options: estimator settings.
+
+    Raises:
+        InvalidMeasurement: measurements the estimator cannot place on the feeder.
+    """
+
+    def __init__(self, feeder: Feeder, layout: Sequence[MeasurementLike],
+                 options: WlsOptions | None = None) -> None:
+        self.feeder = feeder
+        self.options = options or WlsOptions()
+        self.net = _network(feeder)
+        self.key = layout_key(layout)
+        self.ids = [m.id for m in layout]
+        self.n_meas = len(layout)
+        n_values = [len(CHANNELS.get(m.kind, ())) for m in layout]
+        n_sigmas = [len(SIGMA_KEYS.get(m.kind, ())) for m in layout]
+        self._value_slots = np.asarray([2 * k + i for k, c in enumerate(n_values)
+                                        for i in range(c)], dtype=np.intp)
+        self._sigma_slots = np.asarray([2 * k + i for k, c in enumerate(n_sigmas)
+                                        for i in range(c)], dtype=np.intp)
+        self._perm: np.ndarray | None = None
+        self._build(layout)
+
+    # --- structure ---------------------------------------------------------------------
+
+    def _build(self, layout: Sequence[MeasurementLike]) -> None:
+        f = self.feeder
+        net = self.net
+        problems: list[str] = []
+        lin: list[dict[int, complex]] = []
+        lin_meas: list[int] = []
+        zi_buses: set[str] = set()
+        power_meas: list[int] = []
+        power_load: list[int] = []
+        vm_meas: list[int] = []
+        vm_node: list[int] = []
+        for k, m in enumerate(layout):
+            if m.kind in ("voltage_phasor", "voltage_magnitude"):
+                node = f.node_index.get(f"{m.bus}.{m.phase}")
+                if node is None:
+                    problems.append(f"measurement {m.id!r}: no node {m.bus}.{m.phase}")
+                elif m.kind == "voltage_phasor":
+                    lin.append({node: 1.0 + 0j})
+                    lin_meas.append(k)
+                else:
+                    vm_meas.append(k)
+                    vm_node.append(node)
+            elif m.kind == "current_phasor":
+                row = self._current_row(m, problems)
+                if row is not None:
+                    lin.append(row)
+                    lin_meas.append(k)
+            elif m.kind == "zero_injection":
+                if str(m.bus) not in f.bus_nodes:
+                    problems.append(f"measurement {m.id!r}: unknown bus {m.bus!r}")
+                elif str(m.bus) == f.source_bus or any(ld.bus == m.bus for ld in f.loads):
+                    problems.append(f"measurement {m.id!r}: bus {m.bus} has a load or the "
+                                    "source, it cannot be a zero-injection bus")
+                else:
+                    zi_buses.add(str(m.bus))
+            elif m.kind == "power":
+                ld = f.load_by_name.get(str(m.element).lower())
+                if ld is None:
+                    problems.append(f"measurement {m.id!r}: unknown load {m.element!r}")
+                else:
+                    power_meas.append(k)
+                    power_load.append(f.loads.index(ld))
+            else:
+                problems.append(f"measurement {m.id!r}: WLS cannot use type {m.kind!r}")
+        if problems:
+            raise InvalidMeasurement(problems)
+
+        # reduced state u = [V_source, I, j_free]
+        n, ne, ns = net.n, net.ne, len(net.src)
+        load_buses = {ld.bus for ld in f.loads}
+        self.free_nodes = np.asarray(
+            [nd for b in f.bus_names if b not in zi_buses and b not in load_buses
+             and b != f.source_bus for nd in f.bus_nodes[b]], dtype=int)
+        nf = len(self.free_nodes)
+        nu = ns + ne + nf
+        self.ns, self.nu, self.n_state = ns, nu, 2 * nu
+        pos = np.full(n, -1)
+        pos[net.other] = np.arange(len(net.other))
+        tv = np.zeros((n, nu), dtype=complex)
+        tv[net.src, np.arange(ns)] = 1.0
+        tv[net.other, :ns] = net.z_os
+        tv[net.other, ns:ns + ne] = net.z_oo @ net.inc.toarray()[net.other]
+        if nf:
+            tv[net.other, ns + ne:] = net.z_oo[:, pos[self.free_nodes]]
+        self.tv = tv
+        # rows 2k, 2k+1: Re and Im of node k's voltage (single precision: for sigmas only)
+        self.tv_real32 = _real_rows(tv).astype(np.float32)
+        self.dtv = net.d_el @ tv  # element voltages
+        self.el_cols = ns + np.arange(ne)  # where the element currents sit in u
+
+        # phasor rows, complex-linear in u
+        self.lin_meas = np.asarray(lin_meas, dtype=int)
+        lin_v = np.zeros((len(lin), n), dtype=complex)
+        for i, row in enumerate(lin):
+            for j, v in row.items():
+                lin_v[i, j] = v
+        self.lin_u = lin_v @ tv
+        self.n_lin_rows = 2 * len(lin)
+
+        # power rows: elements of each measured load, contiguous, summed by reduceat
+        self.power_meas = np.asarray(power_meas, dtype=int)
+        groups = [net.load_elements[ld] for ld in power_load]
+        self.pw_el = np.asarray([e for g in groups for e in g], dtype=int)
+        self.pw_start = np.cumsum([0] + [len(g) for g in groups])[:-1].astype(int)
+        self.pw_extra = np.asarray([e for g in groups for e in g[1:]], dtype=int)
+        self.pw_extra_row = np.asarray([k for k, g in enumerate(groups) for _ in g[1:]],
+                                       dtype=int)
+        self.pw_row_of_el = np.repeat(np.arange(len(groups)), [len(g) for g in groups])
+        self.pw_count = np.asarray([len(g) for g in groups], dtype=float)
+        # row gathers of the hot path, once
+        self.dtv_pw = self.dtv[self.pw_el]
+        self.dtv_first = self.dtv[self.pw_el[self.pw_start]] if len(groups) else self.dtv[:0]
+        self.dtv_extra = self.dtv[self.pw_extra]
+        self.d_el_pw = net.d_el[self.pw_el].tocsr()
+        self.vm_meas = np.asarray(vm_meas, dtype=int)
+        self.vm_node = np.asarray(vm_node, dtype=int)
+        self.tv_vm = tv[self.vm_node]
+        split_a: list[int] = []
+        split_b: list[int] = []
+        split_k: list[tuple[int, int]] = []
+        for k, ld in enumerate(f.loads):
+            elems = net.load_elements[k]
+            if len(elems) > 1 and ld.model in LOAD_EXPONENTS:
+                for a, b in pairwise(elems):
+                    split_a.append(a)
+                    split_b.append(b)
+                    split_k.append(LOAD_EXPONENTS[ld.model])
+        self.split_a = np.asarray(split_a, dtype=int)
+        self.split_b = np.asarray(split_b, dtype=int)
+        self.split_k = np.asarray(split_k, dtype=float).reshape(-1, 2)
+        self.split_els = np.concatenate([self.split_a, self.split_b])
+        self.split_idx = np.arange(len(self.split_els))
+        self.split_col = self.el_cols[self.split_els]
+        self.dtv_split = self.dtv[self.split_els]
+        n_nl = 2 * len(power_meas) + len(vm_node) + 2 * len(split_a)
+        self.n_rows = self.n_lin_rows + n_nl
+        self.row_meas = np.concatenate([
+            np.repeat(self.lin_meas, 2), np.repeat(self.power_meas, 2), self.vm_meas,
+            np.full(2 * len(split_a), -1)]).astype(int)
+
+    def _current_row(self, m: MeasurementLike, problems: list[str]) -> dict[int, complex] | None:
+        f = self.feeder
+        try:
+            br = f.branch(str(m.element))
+        except KeyError:
+            problems.append(f"measurement {m.id!r}: unknown element {m.element!r}")
+            return None
+        if m.bus == br.bus1:
+            term, offset = br.nodes1, 0
+        elif m.bus == br.bus2:
+            term, offset = br.nodes2, len(br.nodes1)
+        else:
+            problems.append(f"measurement {m.id!r}: element {br.name} does not touch bus {m.bus}")
+            return None
+        pos = [i for i, nd in enumerate(term) if f.node_phase[nd] == m.phase]
+        if not pos:
+            problems.append(f"measurement {m.id!r}: element {br.name} has no phase {m.phase}")
+            return None
+        r = offset + pos[0]
+        vb = f.v_base_v
+        return {nd: complex(br.yprim_s[r, c] * vb[nd]) for c, nd in enumerate(br.nodes)
+                if br.yprim_s[r, c] != 0}
+
+    # --- numbers of one snapshot ---------------------------------------------------------
+
+    def _snapshot(self, measurements: Sequence[Any]) -> _Snapshot:
+        """Whitening and targets of every row from the measured values and sigmas."""
+        if [m.id for m in measurements] != self.ids:
+            raise ValueError("the measurements differ from this estimator's layout; build a "
+                             "WlsEstimator for them (or call estimate_wls)")
+        vals = np.zeros(2 * self.n_meas)
+        sigs = np.ones(2 * self.n_meas)
+        try:
+            vals[self._value_slots] = np.fromiter(
+                chain.from_iterable(m.values for m in measurements), float,
+                len(self._value_slots))
+            sigs[self._sigma_slots] = np.fromiter(
+                chain.from_iterable(m.sigmas for m in measurements), float,
+                len(self._sigma_slots))
+        except ValueError as exc:
+            raise InvalidMeasurement([f"measurement values or sigmas do not match their "
+                                      f"types: {exc}"]) from exc
+        vals = vals.reshape(-1, 2)
+        sigs = sigs.reshape(-1, 2)
+        bad = ~(np.isfinite(vals).all(axis=1) & np.isfinite(sigs).all(axis=1)
+                & (sigs > 0).all(axis=1))
+        if bad.any():
+            raise InvalidMeasurement([f"measurement {self.ids[k]!r}: values must be finite and "
+                                      "sigmas positive" for k in np.flatnonzero(bad)])
+        lm = self.lin_meas
+        mag = vals[lm, 0]
+        ang = np.radians(vals[lm, 1])
+        sm = sigs[lm, 0]
+        sa = np.radians(sigs[lm, 1])
+        pw = self.power_meas
+        return _Snapshot(
+            beta=np.exp(-1j * ang), s_along=1.0 / sm,
+            s_across=1.0 / np.maximum(mag * sa, 1e-3 * sm), z_along=mag / sm,
+            pq_target=vals[pw] / KW_PER_PU, pq_scale=KW_PER_PU / sigs[pw],
+            vm_target=vals[self.vm_meas, 0], vm_scale=1.0 / sigs[self.vm_meas, 0])
+
+    def _linear(self, snap: _Snapshot, weight: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Whitened Jacobian of the phasor rows and their whitened measured values."""
+        h = _real_rows(snap.beta[:, None] * self.lin_u)
+        h[0::2] *= (snap.s_along * weight[0::2])[:, None]
+        h[1::2] *= (snap.s_across * weight[1::2])[:, None]
+        z = np.zeros(self.n_lin_rows)
+        z[0::2] = snap.z_along * weight[0::2]
+        return h, z
+
+    def _nonlinear(self, u: np.ndarray, snap: _Snapshot, weight: np.ndarray
+                   ) -> tuple[np.ndarray, np.ndarray]:
+        """Whitened Jacobian and residual of the power, magnitude and split rows at ``u``."""
+        nu = self.nu
+        cur = u[self.el_cols]
+        vol = self.dtv @ u
+        s_el = vol * np.conj(cur)
+        # dS/du of every element is conj(I) dU + U conj(dI): a dense part from the element
+        # voltage, conj(I) * dtv, and U at the element's own current
+        npw = len(self.power_meas)
+        nv = len(self.vm_node)
+        ns_ = len(self.split_a)
+        h = np.empty((2 * npw + nv + 2 * ns_, 2 * nu))
+        res = np.empty(len(h))
+        if npw:
+            sel = self.pw_el
+            first = sel[self.pw_start]
+            sc = snap.pq_scale * weight[:2 * npw].reshape(npw, 2)
+            s_m = s_el[first]
+            c_i = np.conj(cur[first])
+            dt = self.dtv_first
+            a_p = (sc[:, 0] * c_i)[:, None] * dt
+            a_q = (sc[:, 1] * c_i)[:, None] * dt
+            if len(self.pw_extra):
+                ex, er = self.pw_extra, self.pw_extra_row
+                c_x = np.conj(cur[ex])[:, None] * self.dtv_extra
+                np.add.at(a_p, er, sc[er, 0:1] * c_x)
+                np.add.at(a_q, er, sc[er, 1:2] * c_x)
+                np.add.at(s_m, er, s_el[ex])
+            hp = h[:2 * npw].reshape(npw, 2, 2 * nu)
+            hp[:, 0] = np.conj(a_p).view(np.float64)
+            hp[:, 1] = (1j * np.conj(a_q)).view(np.float64)
+            r_, c_ = self.pw_row_of_el, 2 * self.el_cols[sel]
+            ur, ui = vol[sel].real, vol[sel].imag
+            hp[r_, 0, c_] += ur * sc[r_, 0]
+            hp[r_, 0, c_ + 1] += ui * sc[r_, 0]
+            hp[r_, 1, c_] += ui * sc[r_, 1]
+            hp[r_, 1, c_ + 1] -= ur * sc[r_, 1]
+            rp = res[:2 * npw].reshape(npw, 2)
+            rp[:, 0] = snap.pq_target[:, 0] - s_m.real
+            rp[:, 1] = snap.pq_target[:, 1] - s_m.imag
+            rp *= sc
+        if nv:
+            vn = self.tv_vm @ u
+            va = np.maximum(np.abs(vn), 1e-12)
+            sc_v = snap.vm_scale * weight[2 * npw:2 * npw + nv]
+            g = (np.conj(vn) / va * sc_v)[:, None] * self.tv_vm
+            h[2 * npw:2 * npw + nv] = np.conj(g).view(np.float64)
+            res[2 * npw:2 * npw + nv] = (snap.vm_target - va) * sc_v
+        if ns_:
+            h[2 * npw + nv:], res[2 * npw + nv:] = self._split_rows(
+                cur, vol, s_el, weight[2 * npw + nv:])
+        return h, res
+
+    def _split_rows(self, cur: np.ndarray, vol: np.ndarray, s_el: np.ndarray,
+                    weight: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Rows ``F = S_a g(|U_b|) - S_b g(|U_a|)`` (P and Q) of the phase splits."""
+        nu = self.nu
+        k2 = len(self.split_a)
+        els = self.split_els
+        dt = self.dtv_split
+        u_e = vol[els]
+        # dS/dx (complex) and d|U|/dx of the split elements, x interleaving Re u, Im u
+        ca = np.conj(cur[els])[:, None] * dt
+        ds = np.empty((len(els), 2 * nu), dtype=complex)
+        ds[:, 0::2] = ca
+        ds[:, 1::2] = 1j * ca
+        ds[self.split_idx, 2 * self.split_col] += u_e
+        ds[self.split_idx, 2 * self.split_col + 1] -= 1j * u_e
+        absu = np.maximum(np.abs(u_e), 1e-12)
+        dabs = np.conj((np.conj(u_e) / absu)[:, None] * dt).view(np.float64)
+        k = self.split_k  # (pairs, 2): exponents of P and Q
+        ua, ub = absu[:k2, None], absu[k2:, None]
+        ga, gb = ua ** k, ub ** k
+        dga, dgb = k * ua ** (k - 1), k * ub ** (k - 1)
+        sa = np.stack([s_el[els[:k2]].real, s_el[els[:k2]].imag], axis=1)
+        sb = np.stack([s_el[els[k2:]].real, s_el[els[k2:]].imag], axis=1)
+        sw = weight.reshape(k2, 2) / self.options.structural_sigma_pu
+        lin = gb[:, :, None] * ds[None, :k2].transpose(1, 0, 2)[:, [0, 0]] \
+            - ga[:, :, None] * ds[None, k2:].transpose(1, 0, 2)[:, [0, 0]]
+        hs = np.empty((k2, 2, 2 * nu))
+        hs[:, 0] = lin[:, 0].real
+        hs[:, 1] = lin[:, 1].imag
+        hs += ((sa * dgb)[:, :, None] * dabs[k2:, None, :]
+               - (sb * dga)[:, :, None] * dabs[:k2, None, :])
+        hs *= sw[:, :, None]
+        fs = sa * gb - sb * ga
+        return hs.reshape(2 * k2, 2 * nu), -(fs * sw).ravel()
+
+    # --- Gauss-Newton ----------------------------------------------------------------------
+
+    def _start(self, snap: _Snapshot, start: np.ndarray | None) -> np.ndarray:
+        """The start of Gauss-Newton in reduced coordinates.
+
+        The source voltages and element voltages come from ``start`` (the no-load profile
+        if None); each measured load's element currents are its measured power at those
+        voltages (shared equally among its elements), unmeasured ones and the free
+        injections start at zero; a few sweeps then put the currents at the voltages they
+        make (a rough power flow). Currents from the injections of an approximate
+        profile would be far worse: its voltage differences meet admittances of hundreds
+        of p.u.
+        """
+        net = self.net
+        if start is None:
+            v = net.v_flat
+        else:
+            v = np.asarray(start)
+            if v.shape != (net.n,) or not np.isfinite(v).all():
+                raise ValueError(f"start must hold {net.n} finite complex node voltages (p.u.)")
+            v = v.astype(complex)
+        u = np.zeros(self.nu, dtype=complex)
+        u[:self.ns] = v[net.src]
+        if len(self.pw_el):
+            s_meas = (snap.pq_target[:, 0] + 1j * snap.pq_target[:, 1])[self.pw_row_of_el]
+            share = s_meas / self.pw_count[self.pw_row_of_el]
+            cols = self.el_cols[self.pw_el]
+            u_el = self.d_el_pw @ v
+            for _ in range(_START_SWEEPS):
+                ok = np.abs(u_el) > 1e-6
+                u[cols[ok]] = np.conj(share[ok] / u_el[ok])
+                u_el = self.dtv_pw @ u  # the voltages those currents make
+        return u.view(np.float64).copy()
+
+    @property
+    def dense(self) -> bool:
+        """Whether the reduced gain is factorized densely (LAPACK) or sparsely (SuperLU)."""
+        mode = self.options.factorization
+        return self.n_state <= _DENSE_MAX if mode == "auto" else mode == "dense"
+
+    def _solve(self, snap: _Snapshot, x0: np.ndarray, weight: np.ndarray) -> _Solution:
+        """Gauss-Newton from ``x0``; the first factorization decides observability."""
+        opts = self.options
+        nl0 = self.n_lin_rows
+        h_lin, z_lin = self._linear(snap, weight[:nl0])
+        g_lin = h_lin.T @ h_lin
+        x = x0.copy()
+        step = prev_step = math.inf
+        n_fac = 0
+        fac: Factor | None = None
+        for it in range(1, opts.max_iterations + 1):
+            h_nl, r_nl = self._nonlinear(x.view(complex), snap, weight[nl0:])
+            r_lin = z_lin - h_lin @ x
+            # keep the gain (chord step) only once two gains were factorized, the update is
+            # small and the last kept gain did contract the update well
+            if n_fac < 2 or step > _CHORD_STEP_PU or step > 0.05 * prev_step:
+                gain = g_lin + h_nl.T @ h_nl
+                fac = self._factor(gain, check=it == 1)
+                n_fac += 1
+            dx = fac.solve(h_lin.T @ r_lin + h_nl.T @ r_nl)
+            if not np.isfinite(dx).all():
+                raise ConvergenceError(f"WLS diverged at iteration {it}")
+            x += dx
+            prev_step, step = step, float(np.abs(self.tv @ dx.view(complex)).max())
+            if step < opts.tolerance_pu:
+                break
+            if step > 10.0:
+                raise ConvergenceError(
+                    f"WLS diverged at iteration {it}: a node voltage moved {step:.3g} p.u.")
+        else:
+            raise ConvergenceError(
+                f"WLS did not converge in {opts.max_iterations} iterations (last update "
+                f"{step:.3g} p.u. > tolerance {opts.tolerance_pu:g} p.u.)")
+        # the last update is below tolerance: the last iterate's Jacobian holds at the
+        # solution, and its residual carried over linearly, to second order in the update
+        h = np.vstack([h_lin, h_nl])
+        r = np.concatenate([r_lin, r_nl]) - h @ dx
+        dof = int((weight > 0).sum()) - self.n_state
+        return _Solution(u=x, iterations=it, objective=float(r @ r), dof=dof, factor=fac,
+                         h=h, r=r)
+
+    def _factor(self, gain: np.ndarray, check: bool) -> Factor:
+        """Factorize the gain; at the start point, also decide observability.
+
+        A scaled pivot below ``pivot_tolerance`` (or a failed factorization) sends the
+        gain to :meth:`_unobservable_nodes`, which raises where nodes cannot be
+        estimated; a gain that is merely ill conditioned goes on.
+        """
+        fac: Factor | None = None
+        try:
+            if self.dense:
+                fac = _DenseCholesky(gain)
+            else:
+                if self._perm is None:
+                    self._perm = spla.splu(sp.csc_matrix(gain), permc_spec="MMD_AT_PLUS_A",
+                                           diag_pivot_thresh=0.0,
+                                           options={"SymmetricMode": True}).perm_c
+                fac = _SparseLU(gain, self._perm)
+        except (np.linalg.LinAlgError, RuntimeError):
+            fac = None
+        if fac is None or (check and not fac.scaled_pivots().min() >= self.options.pivot_tolerance):
+            nodes = self._unobservable_nodes(gain, fac is None)
+            if nodes or fac is None:
+                raise NotObservableError(nodes)
+        return fac
+
+    def _unobservable_nodes(self, gain: np.ndarray, singular: bool) -> list[str]:
+        """The nodes the measurements do not determine.
+
+        The directions of the (Jacobi-scaled) gain with negligible eigenvalues are what
+        the measurements hardly fix; along each, a node's voltage has the variance
+        ``|T_V x|^2 / eigenvalue``. Nodes whose standard deviation from those directions
+        exceeds ``_UNOBSERVABLE_SIGMA_PU`` cannot be estimated: an exact null direction
+        gives them an astronomic one, while round-off leaves the others far below.
+        """
+        d = np.diagonal(gain)
+        s = 1.0 / np.sqrt(np.where(d > 0, d, 1.0))
+        vals, vecs = np.linalg.eigh(gain * s[:, None] * s[None, :])
+        top = max(vals.max(), 1.0)
+        weak = vals < self.options.pivot_tolerance * top
+        if not weak.any():
+            weak[0] = True
+        x = vecs[:, weak] * s[:, None]
+        moves = np.abs(self.tv @ (x[0::2] + 1j * x[1::2])) ** 2
+        var = moves @ (1.0 / np.maximum(vals[weak], 1e-16 * top))
+        bad = np.flatnonzero(var > _UNOBSERVABLE_SIGMA_PU ** 2)
+        if singular and not len(bad):
+            bad = np.argsort(-var)[:1]
+        return [self.feeder.nodes[i] for i in bad]
+
+    # --- statistics ------------------------------------------------------------------------
+
+    def _statistics(self, sol: _Solution, weight: np.ndarray) -> dict[str, Any]:
+        v = self.tv @ sol.u.view(complex)
+        thr = _chi2_threshold(sol.dof, self.options.chi2_confidence)
+        out: dict[str, Any] = {"v": v, "svm": None, "sva": None, "lnr": None, "lnr_meas": -1,
+                               "threshold": thr, "chi2_passed": bool(sol.objective <= thr)}
+        if not self.options.covariance:
+            return out
+        yh = sol.factor.covariance_rows(sol.h.astype(np.float32))
+        yv = sol.factor.covariance_rows(self.tv_real32)
+        yr, yi = yv[0::2], yv[1::2]
+        crr = np.einsum("ij,ij->i", yr, yr, dtype=np.float64)
+        cii = np.einsum("ij,ij->i", yi, yi, dtype=np.float64)
+        cri = np.einsum("ij,ij->i", yr, yi, dtype=np.float64)
+        vabs = np.maximum(np.abs(v), 1e-12)
+        c, s = v.real / vabs, v.imag / vabs
+        out["svm"] = np.sqrt(np.maximum(c * c * crr + 2 * c * s * cri + s * s * cii, 0.0))
+        out["sva"] = np.degrees(np.sqrt(np.maximum(s * s * crr - 2 * c * s * cri + c * c * cii,
+                                                   0.0)) / vabs)
+        omega = 1.0 - np.einsum("ij,ij->i", yh, yh, dtype=np.float64)
+        ok = (omega > self.options.omega_min) & (weight > 0) & (self.row_meas >= 0)
+        if ok.any():
+            rn = np.where(ok, np.abs(sol.r) / np.sqrt(np.where(ok, omega, 1.0)), -1.0)
+            i = int(np.argmax(rn))
+            out["lnr"] = float(rn[i])
+            out["lnr_meas"] = int(self.row_meas[i])
+        return out
+
+    # --- public --------------------------------------------------------------------------
+
+    def estimate(self, measurements: Sequence[Any], start: np.ndarray | None = None
+                 ) -> Estimate:
+        """Estimate one snapshot of this measurement set.
+
+        Args:
+            measurements: parsed measurements, in the layout's order.
+            start: complex node voltages (p.u.) to start from; the no-load profile if None.
+
+        Raises:
+            NotObservableError: the measurements do not determine every node.
+            ConvergenceError: Gauss-Newton did not converge.
+            InvalidMeasurement: non-finite values or non-positive sigmas.
+            ValueError: the measurements are not this estimator's layout, or a bad start.
+        """
+        t0 = time.perf_counter()
+        opts = self.options
+        snap = self._snapshot(measurements)
+        weight = np.ones(self.n_rows)
+        sol = self._solve(snap, self._start(snap, start), weight)
+        stats = self._statistics(sol, weight)
+        removed: list[str] = []
+        while (opts.bad_data and opts.covariance and not stats["chi2_passed"]
+               and len(removed) < opts.max_bad_data and stats["lnr"] is not None
+               and stats["lnr"] > opts.lnr_threshold):
+            k = stats["lnr_meas"]
+            trial = weight.copy()
+            trial[self.row_meas == k] = 0.0
+            try:
+                sol2 = self._solve(snap, sol.u, trial)
+            except (NotObservableError, ConvergenceError):
+                break  # without it the snapshot cannot be estimated: keep it
+            removed.append(self.ids[k])
+            weight, sol = trial, sol2
+            stats = self._statistics(sol, weight)
+        lnr = stats["lnr"]
+        diag = WlsDiagnostics(
+            iterations=sol.iterations, objective=sol.objective,
+            chi2_threshold=stats["threshold"], chi2_passed=stats["chi2_passed"],
+            degrees_of_freedom=sol.dof, largest_normalized_residual=lnr,
+            largest_residual_id=self.ids[stats["lnr_meas"]] if lnr is not None else None,
+            converged=True, bad_data_removed=removed)
+        return Estimate(feeder=self.feeder, v_pu=stats["v"], method="wls",
+                        sigma_vm_pu=stats["svm"], sigma_va_deg=stats["sva"], observable=True,
+                        reason="WLS", wls=diag, elapsed_ms=(time.perf_counter() - t0) * 1e3)
+
+    def estimate_batch(self, batch: Sequence[Sequence[Any]],
+                       starts: Sequence[np.ndarray | None] | None = None
+                       ) -> list[Estimate | NotObservableError | ConvergenceError]:
+        """Estimate many snapshots of this measurement set.
+
+        Args:
+            batch: the snapshots, each in the layout's order.
+            starts: a start per snapshot (or None for the no-load profile).
+
+        Returns:
+            Each snapshot's estimate, or the error that stopped it, in order.
+
+        Raises:
+            InvalidMeasurement, ValueError: as :meth:`estimate`, for the first bad snapshot.
+        """
+        starts = list(starts) if starts is not None else [None] * len(batch)
+        if len(starts) != len(batch):
+            raise ValueError("starts and batch differ in length")
+        out: list[Estimate | NotObservableError | ConvergenceError] = []
+        for ms, st in zip(batch, starts, strict=True):
+            try:
+                out.append(self.estimate(ms, st))
+            except (NotObservableError, ConvergenceError) as exc:
+                out.append(exc)
+        return out
+
+
+@lru_cache(maxsize=4096)
+def _chi2_threshold(dof: int, confidence: float) -> float:
+    if dof <= 0:
+        return math.inf
+    return float(chi2.ppf(confidence, dof))
+
+
+def layout_key(measurements: Sequence[Any]) -> tuple[tuple[Any, ...], ...]:
+    """What makes two snapshots share a measurement layout: ids, kinds and places."""
+    return tuple((m.id, m.kind, m.bus, m.phase, m.element) for m in measurements)
+
+
+_ESTIMATORS: weakref.WeakKeyDictionary[Feeder, OrderedDict[Any, WlsEstimator]] = \
+    weakref.WeakKeyDictionary()
+
+
+def estimator_for(feeder: Feeder, measurements: Sequence[Any],
+                  options: WlsOptions | None = None) -> WlsEstimator:
+    """The cached :class:`WlsEstimator` of this feeder, measurement layout and options.
+
+    Raises:
+        InvalidMeasurement: measurements the estimator cannot place on the feeder.
+    """
+    opts = options or WlsOptions()
+    key = (layout_key(measurements), opts)
+    with _LOCK:
+        cache = _ESTIMATORS.get(feeder)
+        if cache is None:
+            cache = OrderedDict()
+            _ESTIMATORS[feeder] = cache
+        est = cache.get(key)
+        if est is not None:
+            cache.move_to_end(key)
+            return est
+    est = WlsEstimator(feeder, measurements, opts)
+    with _LOCK:
+        cache[key] = est
+        if len(cache) > _CACHE_SIZE:
+            cache.popitem(last=False)
+    return est
+
+
+def estimate_wls(feeder: Feeder, measurements: Sequence[Any], start: np.ndarray | None = None,
+                 **options: Any) -> Estimate:
+    """Estimate every node's voltage phasor of one snapshot by WLS.
+
+    Args:
+        feeder: the feeder.
+        measurements: the snapshot, parsed (:func:`grid.measurements.parse_snapshot`).
+        start: complex node voltages (p.u., feeder node order) to start from, e.g. P2N2's
+            estimate; the feeder's no-load profile when None.
+        **options: fields of :class:`WlsOptions`.
+
+    Raises:
+        NotObservableError: the snapshot does not determine every node (names them).
+        ConvergenceError: Gauss-Newton did not converge.
+        InvalidMeasurement: a measurement WLS cannot use.
+    """
+    return estimator_for(feeder, measurements, WlsOptions(**options)).estimate(measurements,
+                                                                               start)
+
+
+def estimate_wls_batch(feeder: Feeder, batch: Sequence[Sequence[Any]],
+                       starts: Sequence[np.ndarray | None] | None = None, **options: Any
+                       ) -> list[Estimate | NotObservableError | ConvergenceError]:
+    """Estimate many snapshots; those sharing a measurement layout share one estimator.
+
+    Returns:
+        Each snapshot's estimate, or the NotObservableError / ConvergenceError that
+        stopped it, in order.
+
+    Raises:
+        InvalidMeasurement: a snapshot holds a measurement WLS cannot use.
+    """
+    opts = WlsOptions(**options)
+    starts = list(starts) if starts is not None else [None] * len(batch)
+    out: list[Estimate | NotObservableError | ConvergenceError] = []
+    for ms, st in zip(batch, starts, strict=True):
+        try:
+            out.append(estimator_for(feeder, ms, opts).estimate(ms, st))
+        except (NotObservableError, ConvergenceError) as exc:
+            out.append(exc)
+    return out
