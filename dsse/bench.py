@@ -18,14 +18,17 @@ from typing import Any
 
 BenchFn = Callable[[Path], dict[str, Any]]
 BENCHES: dict[str, BenchFn] = {}
+OPT_IN: set[str] = set()  # groups that run only when named in --only (long ones)
 _MODULES = ("dsse.bench_wls", "dsse.bench_p2n2", "dsse.bench_http")
 
 
-def bench(name: str) -> Callable[[BenchFn], BenchFn]:
-    """Register a figure group."""
+def bench(name: str, opt_in: bool = False) -> Callable[[BenchFn], BenchFn]:
+    """Register a figure group (``opt_in``: only run when ``--only`` names it)."""
 
     def deco(fn: BenchFn) -> BenchFn:
         BENCHES[name] = fn
+        if opt_in:
+            OPT_IN.add(name)
         return fn
 
     return deco
@@ -85,6 +88,8 @@ def run_benches(model_dir: Path, only: list[str]) -> dict[str, Any]:
     out: dict[str, Any] = {}
     for name, fn in BENCHES.items():
         if only and name not in only and not any(o.startswith(name) for o in only):
+            continue
+        if name in OPT_IN and name not in only:
             continue
         figures = fn(Path(model_dir))
         if only:

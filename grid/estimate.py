@@ -103,20 +103,15 @@ class Estimate:
 
     def to_json(self) -> dict[str, Any]:
         """The estimate JSON (see the module docstring)."""
-        vm, va = self.vm_pu, self.va_deg
-        sv = self.sigma_vm_pu
-        sa = self.sigma_va_deg
-        volts = []
-        for i, (b, p) in enumerate(zip(self.feeder.node_bus, self.feeder.node_phase,
-                                       strict=True)):
-            volts.append({
-                "bus": b,
-                "phase": p,
-                "vm_pu": _f(vm[i]),
-                "va_deg": _f(va[i]),
-                "sigma_vm_pu": _f(sv[i]) if sv is not None else None,
-                "sigma_va_deg": _f(sa[i]) if sa is not None else None,
-            })
+        # column-wise: the service answers with this on its hot path
+        none: list[float | None] = [None] * self.feeder.n_nodes
+        sv = _fs(self.sigma_vm_pu) if self.sigma_vm_pu is not None else none
+        sa = _fs(self.sigma_va_deg) if self.sigma_va_deg is not None else none
+        volts = [
+            {"bus": b, "phase": p, "vm_pu": m, "va_deg": a, "sigma_vm_pu": s1, "sigma_va_deg": s2}
+            for b, p, m, a, s1, s2 in zip(self.feeder.node_bus, self.feeder.node_phase,
+                                          _fs(self.vm_pu), _fs(self.va_deg), sv, sa, strict=True)
+        ]
         return {
             "feeder": self.feeder.name,
             "method_used": self.method,
@@ -138,3 +133,11 @@ def _f(x: float | None) -> float | None:
     if not np.isfinite(x):
         return None
     return float(f"{x:.10g}")
+
+
+def _fs(values: np.ndarray) -> list[float | None]:
+    """:func:`_f` of every element."""
+    a = np.asarray(values, dtype=float)
+    if np.isfinite(a).all():
+        return [float(f"{x:.10g}") for x in a.tolist()]
+    return [_f(x) for x in a.tolist()]

@@ -1,0 +1,358 @@
+"""``dsse bench --only http`` and ``--only soak``: the service over real HTTP on loopback.
+
+A real server (``dsse serve``: uvicorn, one worker, in a subprocess on a free loopback
+port, logging as in production) and a real load generator: ``wrk`` where it is installed
+(a C client that is not the bottleneck on a small machine), else an async httpx client.
+Both bounded in time and count. Every figure is measured in the same run as its baseline:
+``http_echo_rps`` is a bare route of the same app that reads and decodes the same body and
+answers as many bytes as an estimate, so ``http_p2n2_vs_echo`` is what estimation costs
+over HTTP and JSON alone.
+
+Figures (group ``http``)::
+
+    http_p2n2_rps, http_p2n2_p50_ms, http_p2n2_p99_ms   P2N2, 8 concurrent connections
+    http_echo_rps, http_p2n2_vs_echo                    the bare route, and the ratio
+                                                        (medians of alternating rounds)
+    http_wls_p50_ms, http_auto_p50_ms                   one connection, sequential
+    http_batch_1000_ms                                  1,000 P2N2 snapshots in one request
+
+Group ``soak`` (opt-in): 100,000 P2N2 requests; errors, and the server's RSS at the start
+(after warm-up) and the end.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import json
+import os
+import re
+import shutil
+import socket
+import statistics
+import subprocess
+import sys
+import tempfile
+import time
+from collections.abc import Iterator
+from contextlib import contextmanager
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import httpx
+
+from dsse.bench import bench
+
+CONNECTIONS = 8
+ROUNDS = 3  # P2N2 and echo alternate, so both see the same share of a noisy machine
+ROUND_S = 5.0
+WARMUP_S = 2.0
+SOAK_REQUESTS = 100_000
+BATCH = 1000
+FEEDER = "ieee123"
+
+_WRK_SCRIPT = """
+wrk.method = "POST"
+wrk.headers["Content-Type"] = "application/json"
+local f = assert(io.open(os.getenv("DSSE_BENCH_BODY"), "rb"))
+wrk.body = f:read("*a")
+f:close()
+"""
+
+
+@dataclass
+class Load:
+    """What one load run measured."""
+
+    requests: int
+    errors: int
+    rps: float
+    p50_ms: float
+    p99_ms: float
+    generator: str
+
+
+# --- the server ------------------------------------------------------------------------------
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+def _models_for(model_dir: Path, tmp: Path) -> tuple[Path, str]:
+    """A models folder serving only this feeder, and which model it holds."""
+    root = tmp / "models"
+    dst = root / model_dir.name
+    dst.mkdir(parents=True)
+    shutil.copy(model_dir / "feeder.json", dst / "feeder.json")
+    if (model_dir / "p2n2.onnx").is_file() and (model_dir / "manifest.json").is_file():
+        for name in ("p2n2.onnx", "manifest.json"):
+            shutil.copy(model_dir / name, dst / name)
+        return root, "trained"
+    from service.standin import write_standin_model
+
+    write_standin_model(dst)
+    return root, "stand-in (no trained model in the folder)"
+
+
+@contextmanager
+def serve(models: Path, log: Path) -> Iterator[tuple[str, int]]:
+    """``dsse serve`` in a subprocess; yields (base URL, server pid)."""
+    port = _free_port()
+    env = {k: v for k, v in os.environ.items() if not k.startswith("DSSE_")}
+    env.update(DSSE_ECHO_ENDPOINT="true", DSSE_MAX_BATCH=str(BATCH))
+    cmd = [sys.executable, "-c", "from dsse.cli import main; main()", "serve",
+           "--models", str(models), "--host", "127.0.0.1", "--port", str(port), "--workers", "1"]
+    with log.open("wb") as out:
+        proc = subprocess.Popen(cmd, env=env, stdout=out, stderr=subprocess.STDOUT)
+    base = f"http://127.0.0.1:{port}"
+    try:
+        deadline = time.monotonic() + 120
+        while True:
+            if proc.poll() is not None:
+                raise RuntimeError(f"the server exited with {proc.returncode}; see {log}")
+            try:
+                if httpx.get(base + "/readyz", timeout=1).status_code == 200:
+                    break
+            except httpx.HTTPError:
+                pass
+            if time.monotonic() > deadline:
+                raise RuntimeError(f"the server did not get ready; see {log}")
+            time.sleep(0.2)
+        yield base, proc.pid
+    finally:
+        proc.terminate()
+        try:
+            proc.wait(10)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait()
+
+
+def rss_mib(pid: int) -> float:
+    """Resident set size of a process (Linux /proc)."""
+    for line in Path(f"/proc/{pid}/status").read_text().splitlines():
+        if line.startswith("VmRSS:"):
+            return int(line.split()[1]) / 1024
+    raise RuntimeError(f"no VmRSS for process {pid}")
+
+
+# --- load generators -----------------------------------------------------------------------
+
+
+def _wrk_ms(text: str) -> float:
+    m = re.match(r"([\d.]+)(us|ms|s)$", text)
+    if not m:
+        raise ValueError(f"wrk latency {text!r}")
+    return float(m[1]) * {"us": 1e-3, "ms": 1.0, "s": 1e3}[m[2]]
+
+
+def load_wrk(url: str, body: Path, duration_s: float) -> Load:
+    """Drive ``url`` with wrk (one thread, CONNECTIONS connections) for a duration."""
+    script = body.with_suffix(".lua")
+    script.write_text(_WRK_SCRIPT)
+    env = {**os.environ, "DSSE_BENCH_BODY": str(body)}
+    cmd = ["wrk", "-t1", f"-c{CONNECTIONS}", f"-d{max(1, round(duration_s))}s", "--latency",
+           "-s", str(script), url]
+    out = subprocess.run(cmd, env=env, capture_output=True, text=True, check=True).stdout
+    lat = dict(re.findall(r"^\s+(50|99)\.000%\s+(\S+)", out, re.M) or
+               re.findall(r"^\s+(50|99)%\s+(\S+)", out, re.M))
+    n = int(re.search(r"(\d+) requests in", out)[1])  # type: ignore[index]
+    bad = re.search(r"Non-2xx or 3xx responses: (\d+)", out)
+    sock = re.search(r"Socket errors: connect (\d+), read (\d+), write (\d+), timeout (\d+)", out)
+    errors = (int(bad[1]) if bad else 0) + (sum(int(x) for x in sock.groups()) if sock else 0)
+    rps = float(re.search(r"Requests/sec:\s+([\d.]+)", out)[1])  # type: ignore[index]
+    return Load(n, errors, rps, _wrk_ms(lat["50"]), _wrk_ms(lat["99"]), "wrk")
+
+
+def load_httpx(url: str, body: bytes, duration_s: float, limit: int = 0) -> Load:
+    """Drive ``url`` with CONNECTIONS async httpx workers, bounded by time and count."""
+
+    async def run() -> tuple[list[float], int, float]:
+        lat: list[float] = []
+        errors = 0
+        sent = 0
+        stop_at = time.perf_counter() + duration_s
+        limits = httpx.Limits(max_connections=CONNECTIONS, max_keepalive_connections=CONNECTIONS)
+        headers = {"content-type": "application/json"}
+        async with httpx.AsyncClient(limits=limits, timeout=30) as client:
+
+            async def worker() -> None:
+                nonlocal errors, sent
+                while time.perf_counter() < stop_at and (not limit or sent < limit):
+                    sent += 1
+                    t0 = time.perf_counter()
+                    try:
+                        r = await client.post(url, content=body, headers=headers)
+                        ok = r.status_code == 200
+                    except httpx.HTTPError:
+                        ok = False
+                    lat.append(time.perf_counter() - t0)
+                    errors += not ok
+
+            t0 = time.perf_counter()
+            await asyncio.gather(*(worker() for _ in range(CONNECTIONS)))
+            return lat, errors, time.perf_counter() - t0
+
+    lat, errors, wall = asyncio.run(run())
+    q = statistics.quantiles(lat, n=100)
+    return Load(len(lat), errors, len(lat) / wall, q[49] * 1e3, q[98] * 1e3, "httpx")
+
+
+def load(url: str, body_path: Path, duration_s: float, limit: int = 0) -> Load:
+    """Drive ``url`` with wrk where installed (bounded in time), else httpx (time, count)."""
+    if shutil.which("wrk"):
+        return load_wrk(url, body_path, duration_s)
+    return load_httpx(url, body_path.read_bytes(), duration_s, limit)
+
+
+def _median_load(runs: list[Load]) -> Load:
+    """Requests and errors summed over rounds; rates and latencies their medians."""
+    return Load(sum(r.requests for r in runs), sum(r.errors for r in runs),
+                statistics.median(r.rps for r in runs), statistics.median(r.p50_ms for r in runs),
+                statistics.median(r.p99_ms for r in runs), runs[0].generator)
+
+
+def sequential_p50_ms(url: str, body: bytes, n: int) -> tuple[float | None, str]:
+    """Median latency of n sequential requests on one connection (None if any fails)."""
+    times = []
+    with httpx.Client(timeout=60, headers={"content-type": "application/json"}) as c:
+        for k in range(n + 3):
+            t0 = time.perf_counter()
+            r = c.post(url, content=body)
+            if r.status_code != 200:
+                return None, f"{r.status_code}: {r.json()['error']['message'][:160]}"
+            if k >= 3:
+                times.append(time.perf_counter() - t0)
+            reason = r.json()["reason"]
+    return statistics.median(times) * 1e3, reason
+
+
+# --- the figures ---------------------------------------------------------------------------
+
+
+def _snapshots(model_dir: Path, count: int) -> list[dict[str, Any]]:
+    """Scenario-1 snapshots of one step (index 4242), each with its own noise."""
+    from grid.measurements import load_scenario, make_plan
+    from training.snapshots import snapshot_from_truth, step_truth
+
+    feeder, truth = step_truth(model_dir, 4242)
+    plan = make_plan(feeder, load_scenario("1"))
+    return [snapshot_from_truth(plan, truth, 0, 4242, seed, False, False)
+            for seed in range(count)]
+
+
+def _compact(doc: Any) -> bytes:
+    return json.dumps(doc, separators=(",", ":")).encode()
+
+
+@bench("http")
+def bench_http(model_dir: Path) -> dict[str, Any]:
+    """The service's figures over HTTP (see the module docstring)."""
+    model_dir = Path(model_dir)
+    tmp = Path(tempfile.mkdtemp(prefix="dsse-bench-http-"))
+    try:
+        models, which = _models_for(model_dir, tmp)
+        snaps = _snapshots(model_dir, BATCH)
+        body = tmp / "snapshot.json"
+        body.write_bytes(_compact(snaps[0]))
+        out: dict[str, Any] = {"http_model": which, "http_connections": CONNECTIONS}
+        with serve(models, tmp / "server.log") as (base, _pid):
+            est = f"{base}/v1/feeders/{FEEDER}/estimate"
+            answer = httpx.post(est + "?method=p2n2", content=body.read_bytes(),
+                                headers={"content-type": "application/json"})
+            answer.raise_for_status()
+            echo_url = f"{base}/echo?bytes={len(answer.content)}"
+            load(est + "?method=p2n2", body, WARMUP_S)
+            load(echo_url, body, WARMUP_S)
+            p2n2_runs, echo_runs = [], []
+            for _ in range(ROUNDS):
+                p2n2_runs.append(load(est + "?method=p2n2", body, ROUND_S))
+                echo_runs.append(load(echo_url, body, ROUND_S))
+            p2n2, echo = _median_load(p2n2_runs), _median_load(echo_runs)
+            wls_ms, wls_reason = sequential_p50_ms(est + "?method=wls", body.read_bytes(), 30)
+            auto_ms, auto_reason = sequential_p50_ms(est + "?method=auto", body.read_bytes(), 30)
+            batch = _compact({"snapshots": snaps, "method": "p2n2"})
+            times, server_ms = [], []
+            with httpx.Client(timeout=120, headers={"content-type": "application/json"}) as c:
+                for k in range(4):
+                    t0 = time.perf_counter()
+                    r = c.post(est + "/batch", content=batch)
+                    dt = time.perf_counter() - t0
+                    r.raise_for_status()
+                    if k:
+                        times.append(dt)
+                        server_ms.append(r.json()["elapsed_ms"])
+        out.update({
+            "http_load_generator": p2n2.generator,
+            "http_p2n2_requests": p2n2.requests,
+            "http_p2n2_errors": p2n2.errors,
+            "http_p2n2_rps": round(p2n2.rps, 1),
+            "http_p2n2_p50_ms": round(p2n2.p50_ms, 3),
+            "http_p2n2_p99_ms": round(p2n2.p99_ms, 3),
+            "http_echo_rps": round(echo.rps, 1),
+            "http_echo_errors": echo.errors,
+            "http_p2n2_vs_echo": round(p2n2.rps / echo.rps, 3),
+            "http_request_bytes": body.stat().st_size,
+            "http_answer_bytes": len(answer.content),
+            "http_wls_p50_ms": None if wls_ms is None else round(wls_ms, 3),
+            "http_wls_reason": wls_reason,
+            "http_auto_p50_ms": None if auto_ms is None else round(auto_ms, 3),
+            "http_auto_reason": auto_reason,
+            "http_batch_1000_ms": round(statistics.median(times) * 1e3, 1),
+            "http_batch_1000_server_ms": round(statistics.median(server_ms), 1),
+            "http_batch_1000_request_mb": round(len(batch) / 2**20, 1),
+        })
+        out["http_goals_met"] = {
+            "p2n2_half_of_echo": out["http_p2n2_vs_echo"] >= 0.5,
+            "p2n2_1000_rps_p99_10ms": p2n2.rps >= 1000 and p2n2.p99_ms <= 10,
+            "wls_p50_10ms": wls_ms is not None and wls_ms <= 10,
+            "batch_1000_100ms": out["http_batch_1000_ms"] <= 100,
+        }
+        return out
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
+
+
+@bench("soak", opt_in=True)
+def bench_soak(model_dir: Path) -> dict[str, Any]:
+    """100,000 P2N2 requests on loopback: errors and the server's memory over the run."""
+    model_dir = Path(model_dir)
+    tmp = Path(tempfile.mkdtemp(prefix="dsse-bench-soak-"))
+    try:
+        models, which = _models_for(model_dir, tmp)
+        body = tmp / "snapshot.json"
+        body.write_bytes(_compact(_snapshots(model_dir, 1)[0]))
+        with serve(models, tmp / "server.log") as (base, pid):
+            url = f"{base}/v1/feeders/{FEEDER}/estimate?method=p2n2"
+            warm = load(url, body, 10, limit=5000)  # warm-up: caches, allocator arenas
+            rss_start = rss_mib(pid)
+            t0 = time.perf_counter()
+            rss_max = rss_start
+            done = errors = 0
+            rate = max(warm.rps, 50.0)
+            while done < SOAK_REQUESTS:  # rounds of at most a minute, RSS read between
+                left = SOAK_REQUESTS - done
+                run = load(url, body, min(60.0, max(2.0, 1.05 * left / rate)), limit=left)
+                done += run.requests
+                errors += run.errors
+                rate = max(run.rps, 50.0)
+                rss_max = max(rss_max, rss_mib(pid))
+            wall = time.perf_counter() - t0
+            rss_end = rss_mib(pid)
+        return {
+            "soak_model": which,
+            "soak_load_generator": run.generator,
+            "soak_requests": done,
+            "soak_errors": errors,
+            "soak_rps": round(done / wall, 1),
+            "soak_rss_start_mib": round(rss_start, 1),
+            "soak_rss_end_mib": round(rss_end, 1),
+            "soak_rss_max_mib": round(rss_max, 1),
+            "soak_rss_growth": round(rss_end / rss_start - 1, 4),
+            "soak_ok": errors == 0 and rss_end <= 1.1 * rss_start,
+        }
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)

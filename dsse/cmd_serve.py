@@ -1,0 +1,68 @@
+"""``dsse serve`` and ``dsse openapi``: run the estimation service, write its schema.
+
+Only the service's dependencies are imported here (no torch, no OpenDSS).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from pathlib import Path
+from typing import Annotated
+
+import typer
+
+from dsse.cli import app, fail, friendly
+
+APP_FACTORY = "service.app:create_app"
+
+
+@app.command()
+@friendly
+def serve(
+    models: Annotated[Path | None, typer.Option(
+        help="Folder of feeder folders (default: DSSE_MODELS_DIR or ./models).")] = None,
+    host: Annotated[str, typer.Option(help="Interface to listen on.")] = "127.0.0.1",
+    port: Annotated[int, typer.Option(help="TCP port.")] = 8000,
+    workers: Annotated[int, typer.Option(min=1, help="Worker processes.")] = 1,
+    log_level: Annotated[str | None, typer.Option(
+        help="critical, error, warning, info or debug (default: DSSE_LOG_LEVEL or info).")] = None,
+) -> None:
+    """Serve the estimation API (every feeder folder under --models) with uvicorn."""
+    import uvicorn
+
+    if models is not None:
+        if not models.is_dir():
+            fail(f"no models folder at {models}")
+        os.environ["DSSE_MODELS_DIR"] = str(models.resolve())
+    if log_level is not None:
+        os.environ["DSSE_LOG_LEVEL"] = log_level
+    from service.settings import load_settings
+
+    try:
+        settings = load_settings()
+    except ValueError as exc:  # pydantic's ValidationError: a DSSE_* variable is malformed
+        fail(f"invalid settings: {exc}")
+        return
+    uvicorn.run(APP_FACTORY, factory=True, host=host, port=port, workers=workers,
+                log_level=settings.log_level, access_log=False, proxy_headers=False)
+
+
+@app.command()
+@friendly
+def openapi(
+    out: Annotated[Path | None, typer.Option(help="File to write (default: print).")] = None,
+) -> None:
+    """Write the API's OpenAPI schema as YAML (the repository keeps it as openapi.yaml)."""
+    import yaml
+
+    from service.app import create_app
+    from service.settings import Settings
+
+    doc = json.loads(json.dumps(create_app(Settings()).openapi()))
+    text = yaml.safe_dump(doc, sort_keys=False, allow_unicode=True, width=100)
+    if out is None:
+        typer.echo(text, nl=False)
+    else:
+        out.write_text(text)
+        typer.echo(f"wrote {out}")

@@ -1,0 +1,1144 @@
+openapi: 3.1.0
+info:
+  title: dsse
+  description: 'Three-phase distribution system state estimation. Post a snapshot of measurements (PMU
+
+    phasors, smart-meter and pseudo load powers, zero injections) for a feeder; the answer is
+
+    the voltage phasor of every bus and phase, estimated by a pruned physics-aware neural
+
+    network (P2N2) and, where the snapshot makes the feeder observable, by weighted least
+
+    squares (WLS) started from it.
+
+
+    Every error is `{"error": {"code", "message", "details": [...]}}` with a 4xx status.
+
+    With `DSSE_API_TOKEN` set, every `/v1` call needs `Authorization: Bearer <token>`.
+
+    '
+  version: 0.1.0
+paths:
+  /v1/feeders/{feeder}/estimate:
+    post:
+      tags:
+      - estimate
+      summary: Estimate every node's voltage from a snapshot
+      description: Estimate one snapshot; the answer is what ``dsse estimate`` prints.
+      operationId: estimate_v1_feeders__feeder__estimate_post
+      security:
+      - HTTPBearer: []
+      parameters:
+      - name: feeder
+        in: path
+        required: true
+        schema:
+          type: string
+          maxLength: 200
+          description: Feeder name, e.g. ieee123.
+          title: Feeder
+        description: Feeder name, e.g. ieee123.
+      - name: method
+        in: query
+        required: false
+        schema:
+          anyOf:
+          - enum:
+            - auto
+            - p2n2
+            - wls
+            type: string
+          - type: 'null'
+          description: 'Estimator: auto (P2N2, then WLS where observable), p2n2 or wls. When the body
+            names one too, they must agree.'
+          title: Method
+        description: 'Estimator: auto (P2N2, then WLS where observable), p2n2 or wls. When the body names
+          one too, they must agree.'
+      responses:
+        '200':
+          description: The estimate.
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/EstimateOut'
+        '400':
+          description: The body is not JSON, or a header is malformed.
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/ErrorOut'
+        '401':
+          description: Missing or wrong bearer token (when the server sets DSSE_API_TOKEN).
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/ErrorOut'
+        '404':
+          description: No such feeder.
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/ErrorOut'
+        '413':
+          description: The body is larger than DSSE_MAX_BODY_BYTES.
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/ErrorOut'
+        '415':
+          description: The body is not declared as application/json.
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/ErrorOut'
+        '422':
+          description: The request or its measurements cannot be used (every problem named), or the snapshot
+            cannot be estimated by the method asked for (e.g. not observable).
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/ErrorOut'
+        '503':
+          description: The feeder (or the service) is not ready.
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/ErrorOut'
+      requestBody:
+        required: true
+        description: A measurement snapshot (what `dsse snapshot` prints).
+        content:
+          application/json:
+            schema:
+              $ref: '#/components/schemas/SnapshotIn'
+  /v1/feeders/{feeder}/estimate/batch:
+    post:
+      tags:
+      - estimate
+      summary: Estimate many snapshots in one call
+      description: 'Estimate many snapshots: P2N2 in one inference, WLS through its batch path.'
+      operationId: estimate_batch_v1_feeders__feeder__estimate_batch_post
+      security:
+      - HTTPBearer: []
+      parameters:
+      - name: feeder
+        in: path
+        required: true
+        schema:
+          type: string
+          maxLength: 200
+          description: Feeder name, e.g. ieee123.
+          title: Feeder
+        description: Feeder name, e.g. ieee123.
+      - name: method
+        in: query
+        required: false
+        schema:
+          anyOf:
+          - enum:
+            - auto
+            - p2n2
+            - wls
+            type: string
+          - type: 'null'
+          description: 'Estimator: auto (P2N2, then WLS where observable), p2n2 or wls. When the body
+            names one too, they must agree.'
+          title: Method
+        description: 'Estimator: auto (P2N2, then WLS where observable), p2n2 or wls. When the body names
+          one too, they must agree.'
+      responses:
+        '200':
+          description: The estimates, in order.
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/BatchOut'
+        '400':
+          description: The body is not JSON, or a header is malformed.
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/ErrorOut'
+        '401':
+          description: Missing or wrong bearer token (when the server sets DSSE_API_TOKEN).
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/ErrorOut'
+        '404':
+          description: No such feeder.
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/ErrorOut'
+        '413':
+          description: The body is larger than DSSE_MAX_BODY_BYTES.
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/ErrorOut'
+        '415':
+          description: The body is not declared as application/json.
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/ErrorOut'
+        '422':
+          description: The request or its measurements cannot be used (every problem named), or the snapshot
+            cannot be estimated by the method asked for (e.g. not observable).
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/ErrorOut'
+        '503':
+          description: The feeder (or the service) is not ready.
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/ErrorOut'
+      requestBody:
+        required: true
+        description: Snapshots of this feeder; each answered as a single call would answer it. All are
+          answered or none (422 naming each failing snapshot).
+        content:
+          application/json:
+            schema:
+              $ref: '#/components/schemas/BatchIn'
+  /v1/feeders:
+    get:
+      tags:
+      - feeders
+      summary: The feeders served
+      description: Every feeder folder found, available or not (with the reason).
+      operationId: list_feeders_v1_feeders_get
+      responses:
+        '200':
+          description: Successful Response
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/FeederList'
+        '401':
+          description: Missing or wrong bearer token (when the server sets DSSE_API_TOKEN).
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/ErrorOut'
+        '503':
+          description: The feeder (or the service) is not ready.
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/ErrorOut'
+      security:
+      - HTTPBearer: []
+  /v1/feeders/{feeder}:
+    get:
+      tags:
+      - feeders
+      summary: A feeder's buses, nodes, PMUs and measurement plan
+      description: 'Describe what a snapshot for this feeder may hold.
+
+
+        Every measurement of the model''s plan, with its kind, bus, phase and default accuracy.'
+      operationId: get_feeder_v1_feeders__feeder__get
+      security:
+      - HTTPBearer: []
+      parameters:
+      - name: feeder
+        in: path
+        required: true
+        schema:
+          type: string
+          maxLength: 200
+          description: Feeder name, e.g. ieee123.
+          title: Feeder
+        description: Feeder name, e.g. ieee123.
+      responses:
+        '200':
+          description: Successful Response
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/FeederDetail'
+        '401':
+          description: Missing or wrong bearer token (when the server sets DSSE_API_TOKEN).
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/ErrorOut'
+        '404':
+          description: No such feeder.
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/ErrorOut'
+        '422':
+          description: The request or its measurements cannot be used (every problem named), or the snapshot
+            cannot be estimated by the method asked for (e.g. not observable).
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/ErrorOut'
+        '503':
+          description: The feeder (or the service) is not ready.
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/ErrorOut'
+  /healthz:
+    get:
+      tags:
+      - operations
+      summary: Liveness
+      description: The process answers.
+      operationId: healthz_healthz_get
+      responses:
+        '200':
+          description: Successful Response
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/Health'
+  /readyz:
+    get:
+      tags:
+      - operations
+      summary: Readiness
+      description: 'Ready when at least one feeder can be estimated.
+
+
+        Unavailable feeders are listed with their reasons either way.'
+      operationId: readyz_readyz_get
+      responses:
+        '200':
+          description: Successful Response
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/Readiness'
+        '503':
+          description: No feeder can be estimated (yet); the reasons say why.
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/Readiness'
+  /metrics:
+    get:
+      tags:
+      - operations
+      summary: Prometheus metrics
+      description: 'Metrics in the Prometheus text format.
+
+
+        Request and estimation latencies, auto choices, fallbacks, unobservable snapshots and
+
+        bad data removed.'
+      operationId: metrics_metrics_get
+      responses:
+        '200':
+          description: Prometheus text format.
+          content:
+            text/plain:
+              schema:
+                type: string
+components:
+  schemas:
+    BatchOut:
+      properties:
+        feeder:
+          type: string
+          title: Feeder
+        estimates:
+          items:
+            $ref: '#/components/schemas/EstimateOut'
+          type: array
+          title: Estimates
+        elapsed_ms:
+          type: number
+          title: Elapsed Ms
+      type: object
+      required:
+      - feeder
+      - estimates
+      - elapsed_ms
+      title: BatchOut
+      description: The estimates of a batch, in the order of its snapshots.
+    ErrorDetail:
+      properties:
+        code:
+          type: string
+          title: Code
+          description: Stable machine-readable code, e.g. invalid_measurement.
+        message:
+          type: string
+          title: Message
+        details:
+          items:
+            type: string
+          type: array
+          title: Details
+          description: 'One line per problem (for not_observable: the nodes).'
+      type: object
+      required:
+      - code
+      - message
+      - details
+      title: ErrorDetail
+      description: What went wrong.
+    ErrorOut:
+      properties:
+        error:
+          $ref: '#/components/schemas/ErrorDetail'
+      type: object
+      required:
+      - error
+      title: ErrorOut
+      description: Every 4xx and 5xx answer.
+    EstimateOut:
+      properties:
+        feeder:
+          type: string
+          title: Feeder
+        method_used:
+          type: string
+          enum:
+          - p2n2
+          - wls
+          title: Method Used
+        observable:
+          anyOf:
+          - type: boolean
+          - type: 'null'
+          title: Observable
+          description: Whether the snapshot made the feeder observable; null where not checked (p2n2 asked
+            for).
+        reason:
+          type: string
+          title: Reason
+          description: Why this method answered.
+        voltages:
+          items:
+            $ref: '#/components/schemas/VoltageOut'
+          type: array
+          title: Voltages
+        wls:
+          anyOf:
+          - $ref: '#/components/schemas/WlsOut'
+          - type: 'null'
+        model:
+          anyOf:
+          - $ref: '#/components/schemas/ModelOut'
+          - type: 'null'
+        imputed:
+          items:
+            type: string
+          type: array
+          title: Imputed
+          description: Model inputs missing from the snapshot, filled with their training defaults.
+        ignored:
+          items:
+            type: string
+          type: array
+          title: Ignored
+          description: Measurements the model does not use.
+        elapsed_ms:
+          type: number
+          title: Elapsed Ms
+      type: object
+      required:
+      - feeder
+      - method_used
+      - observable
+      - reason
+      - voltages
+      - wls
+      - model
+      - imputed
+      - ignored
+      - elapsed_ms
+      title: EstimateOut
+      description: Every node's voltage phasor and how it was obtained (same as ``dsse estimate``).
+    FeederDetail:
+      properties:
+        name:
+          type: string
+          title: Name
+        available:
+          type: boolean
+          title: Available
+        methods:
+          items:
+            type: string
+            enum:
+            - auto
+            - p2n2
+            - wls
+          type: array
+          title: Methods
+        reason:
+          anyOf:
+          - type: string
+          - type: 'null'
+          title: Reason
+          description: Why it is unavailable or lacks a method.
+        buses:
+          items:
+            type: string
+          type: array
+          title: Buses
+        nodes:
+          items:
+            type: string
+          type: array
+          title: Nodes
+        source_bus:
+          type: string
+          title: Source Bus
+        pmus:
+          items:
+            $ref: '#/components/schemas/PmuOut'
+          type: array
+          title: Pmus
+        model:
+          anyOf:
+          - $ref: '#/components/schemas/ModelOut'
+          - type: 'null'
+        scenario:
+          anyOf:
+          - type: string
+          - type: 'null'
+          title: Scenario
+          description: Scenario of the plan (the model's).
+        measurement_plan:
+          items:
+            $ref: '#/components/schemas/PlannedMeasurementOut'
+          type: array
+          title: Measurement Plan
+      type: object
+      required:
+      - name
+      - available
+      - methods
+      - reason
+      - buses
+      - nodes
+      - source_bus
+      - pmus
+      - model
+      - scenario
+      - measurement_plan
+      title: FeederDetail
+      description: A feeder's buses, nodes, PMUs and measurement plan.
+    FeederList:
+      properties:
+        feeders:
+          items:
+            $ref: '#/components/schemas/FeederStatus'
+          type: array
+          title: Feeders
+      type: object
+      required:
+      - feeders
+      title: FeederList
+      description: The feeders served.
+    FeederStatus:
+      properties:
+        name:
+          type: string
+          title: Name
+        available:
+          type: boolean
+          title: Available
+        methods:
+          items:
+            type: string
+            enum:
+            - auto
+            - p2n2
+            - wls
+          type: array
+          title: Methods
+        reason:
+          anyOf:
+          - type: string
+          - type: 'null'
+          title: Reason
+          description: Why it is unavailable or lacks a method.
+      type: object
+      required:
+      - name
+      - available
+      - methods
+      - reason
+      title: FeederStatus
+      description: A feeder and what it can be asked.
+    Health:
+      properties:
+        status:
+          type: string
+          const: ok
+          title: Status
+      type: object
+      required:
+      - status
+      title: Health
+      description: Liveness.
+    ModelOut:
+      properties:
+        arch:
+          type: string
+          title: Arch
+        version:
+          anyOf:
+          - type: string
+          - type: integer
+          - type: 'null'
+          title: Version
+        sha256:
+          type: string
+          title: Sha256
+        scenario:
+          type: string
+          title: Scenario
+      type: object
+      required:
+      - arch
+      - version
+      - sha256
+      - scenario
+      title: ModelOut
+      description: The neural model's identity.
+    PlannedMeasurementOut:
+      properties:
+        id:
+          type: string
+          title: Id
+        type:
+          type: string
+          title: Type
+        bus:
+          type: string
+          title: Bus
+        phase:
+          anyOf:
+          - type: string
+            enum:
+            - a
+            - b
+            - c
+          - type: 'null'
+          title: Phase
+        load:
+          anyOf:
+          - type: string
+          - type: 'null'
+          title: Load
+        element:
+          anyOf:
+          - type: string
+          - type: 'null'
+          title: Element
+        source:
+          anyOf:
+          - type: string
+          - type: 'null'
+          title: Source
+        channels:
+          items:
+            type: string
+          type: array
+          title: Channels
+        rel_sigma:
+          type: number
+          title: Rel Sigma
+        angle_sigma_deg:
+          anyOf:
+          - type: number
+          - type: 'null'
+          title: Angle Sigma Deg
+      additionalProperties: true
+      type: object
+      required:
+      - id
+      - type
+      - bus
+      - channels
+      - rel_sigma
+      title: PlannedMeasurementOut
+      description: A measurement of the model's plan, with its default accuracy.
+    PmuOut:
+      properties:
+        bus:
+          type: string
+          title: Bus
+        branches:
+          items:
+            type: string
+          type: array
+          title: Branches
+      type: object
+      required:
+      - bus
+      - branches
+      title: PmuOut
+      description: 'A PMU: its bus and the branches whose currents it measures.'
+    Readiness:
+      properties:
+        status:
+          type: string
+          enum:
+          - ready
+          - not ready
+          title: Status
+        feeders:
+          items:
+            $ref: '#/components/schemas/FeederStatus'
+          type: array
+          title: Feeders
+        reasons:
+          items:
+            type: string
+          type: array
+          title: Reasons
+      type: object
+      required:
+      - status
+      - feeders
+      - reasons
+      title: Readiness
+      description: 'Readiness: at least one feeder can be estimated.'
+    VoltageOut:
+      properties:
+        bus:
+          type: string
+          title: Bus
+        phase:
+          type: string
+          enum:
+          - a
+          - b
+          - c
+          title: Phase
+        vm_pu:
+          anyOf:
+          - type: number
+          - type: 'null'
+          title: Vm Pu
+        va_deg:
+          anyOf:
+          - type: number
+          - type: 'null'
+          title: Va Deg
+        sigma_vm_pu:
+          anyOf:
+          - type: number
+          - type: 'null'
+          title: Sigma Vm Pu
+        sigma_va_deg:
+          anyOf:
+          - type: number
+          - type: 'null'
+          title: Sigma Va Deg
+      type: object
+      required:
+      - bus
+      - phase
+      - vm_pu
+      - va_deg
+      - sigma_vm_pu
+      - sigma_va_deg
+      title: VoltageOut
+      description: One node's estimated voltage.
+    WlsOut:
+      properties:
+        iterations:
+          type: integer
+          title: Iterations
+        objective:
+          anyOf:
+          - type: number
+          - type: 'null'
+          title: Objective
+        degrees_of_freedom:
+          type: integer
+          title: Degrees Of Freedom
+        chi2_threshold:
+          anyOf:
+          - type: number
+          - type: 'null'
+          title: Chi2 Threshold
+        chi2_passed:
+          type: boolean
+          title: Chi2 Passed
+        largest_normalized_residual:
+          anyOf:
+          - type: number
+          - type: 'null'
+          title: Largest Normalized Residual
+        largest_residual_id:
+          anyOf:
+          - type: string
+          - type: 'null'
+          title: Largest Residual Id
+        bad_data_removed:
+          items:
+            type: string
+          type: array
+          title: Bad Data Removed
+        converged:
+          type: boolean
+          title: Converged
+      type: object
+      required:
+      - iterations
+      - objective
+      - degrees_of_freedom
+      - chi2_threshold
+      - chi2_passed
+      - largest_normalized_residual
+      - largest_residual_id
+      - bad_data_removed
+      - converged
+      title: WlsOut
+      description: What a WLS run reports besides the state.
+    BatchIn:
+      additionalProperties: false
+      description: Many snapshots of one feeder, estimated together and answered in order.
+      properties:
+        snapshots:
+          description: At most DSSE_MAX_BATCH (1,000 by default).
+          items:
+            $ref: '#/components/schemas/SnapshotIn'
+          minItems: 1
+          title: Snapshots
+          type: array
+        method:
+          anyOf:
+          - enum:
+            - auto
+            - p2n2
+            - wls
+            type: string
+          - type: 'null'
+          default: null
+          title: Method
+      required:
+      - snapshots
+      title: BatchIn
+      type: object
+    CurrentPhasorIn:
+      additionalProperties: true
+      description: A PMU branch-current phasor, measured at ``bus`` on branch ``element``.
+      properties:
+        id:
+          description: Unique in the snapshot.
+          minLength: 1
+          title: Id
+          type: string
+        type:
+          const: current_phasor
+          title: Type
+          type: string
+        bus:
+          title: Bus
+          type: string
+        phase:
+          enum:
+          - a
+          - b
+          - c
+          title: Phase
+          type: string
+        element:
+          description: Branch, e.g. Line.L115 (class optional).
+          title: Element
+          type: string
+        i_a:
+          minimum: 0
+          title: I A
+          type: number
+        ia_deg:
+          title: Ia Deg
+          type: number
+        sigma_i_a:
+          anyOf:
+          - exclusiveMinimum: 0
+            type: number
+          - type: 'null'
+          default: null
+          description: Standard deviation; defaults from the model's scenario when left out.
+          title: Sigma I A
+        sigma_ia_deg:
+          anyOf:
+          - exclusiveMinimum: 0
+            type: number
+          - type: 'null'
+          default: null
+          description: Standard deviation; defaults from the model's scenario when left out.
+          title: Sigma Ia Deg
+      required:
+      - id
+      - type
+      - bus
+      - phase
+      - element
+      - i_a
+      - ia_deg
+      title: CurrentPhasorIn
+      type: object
+    PowerIn:
+      additionalProperties: true
+      description: A load's active and reactive power (consumption positive).
+      properties:
+        id:
+          description: Unique in the snapshot.
+          minLength: 1
+          title: Id
+          type: string
+        type:
+          const: power
+          title: Type
+          type: string
+        load:
+          title: Load
+          type: string
+        p_kw:
+          title: P Kw
+          type: number
+        q_kvar:
+          title: Q Kvar
+          type: number
+        source:
+          default: pseudo
+          enum:
+          - smart_meter
+          - pseudo
+          title: Source
+          type: string
+        sigma_p_kw:
+          anyOf:
+          - exclusiveMinimum: 0
+            type: number
+          - type: 'null'
+          default: null
+          description: Standard deviation; defaults from the model's scenario when left out.
+          title: Sigma P Kw
+        sigma_q_kvar:
+          anyOf:
+          - exclusiveMinimum: 0
+            type: number
+          - type: 'null'
+          default: null
+          description: Standard deviation; defaults from the model's scenario when left out.
+          title: Sigma Q Kvar
+      required:
+      - id
+      - type
+      - load
+      - p_kw
+      - q_kvar
+      title: PowerIn
+      type: object
+    SnapshotIn:
+      additionalProperties: false
+      description: A measurement snapshot, as ``dsse snapshot`` prints it.
+      properties:
+        measurements:
+          description: At most DSSE_MAX_MEASUREMENTS (10,000 by default).
+          items:
+            discriminator:
+              mapping:
+                current_phasor: '#/components/schemas/CurrentPhasorIn'
+                power: '#/components/schemas/PowerIn'
+                voltage_magnitude: '#/components/schemas/VoltageMagnitudeIn'
+                voltage_phasor: '#/components/schemas/VoltagePhasorIn'
+                zero_injection: '#/components/schemas/ZeroInjectionIn'
+              propertyName: type
+            oneOf:
+            - $ref: '#/components/schemas/VoltagePhasorIn'
+            - $ref: '#/components/schemas/CurrentPhasorIn'
+            - $ref: '#/components/schemas/PowerIn'
+            - $ref: '#/components/schemas/ZeroInjectionIn'
+            - $ref: '#/components/schemas/VoltageMagnitudeIn'
+          minItems: 1
+          title: Measurements
+          type: array
+        method:
+          anyOf:
+          - enum:
+            - auto
+            - p2n2
+            - wls
+            type: string
+          - type: 'null'
+          default: null
+          description: 'Estimator; the query parameter of the same name may say it instead (both: they
+            must agree). Default auto.'
+          title: Method
+        feeder:
+          anyOf:
+          - type: string
+          - type: 'null'
+          default: null
+          description: When given, must be the path's feeder.
+          title: Feeder
+        scenario:
+          anyOf:
+          - type: string
+          - type: 'null'
+          default: null
+          description: Informational.
+          title: Scenario
+        index:
+          anyOf:
+          - type: integer
+          - type: 'null'
+          default: null
+          description: Informational.
+          title: Index
+        truth:
+          anyOf:
+          - additionalProperties: true
+            type: object
+          - type: 'null'
+          default: null
+          description: Ignored (dsse snapshot --with-truth adds it).
+          title: Truth
+      required:
+      - measurements
+      title: SnapshotIn
+      type: object
+    VoltageMagnitudeIn:
+      additionalProperties: true
+      description: A voltmeter at a bus phase.
+      properties:
+        id:
+          description: Unique in the snapshot.
+          minLength: 1
+          title: Id
+          type: string
+        type:
+          const: voltage_magnitude
+          title: Type
+          type: string
+        bus:
+          title: Bus
+          type: string
+        phase:
+          enum:
+          - a
+          - b
+          - c
+          title: Phase
+          type: string
+        vm_pu:
+          minimum: 0
+          title: Vm Pu
+          type: number
+        sigma_vm_pu:
+          anyOf:
+          - exclusiveMinimum: 0
+            type: number
+          - type: 'null'
+          default: null
+          description: Standard deviation; defaults from the model's scenario when left out.
+          title: Sigma Vm Pu
+      required:
+      - id
+      - type
+      - bus
+      - phase
+      - vm_pu
+      title: VoltageMagnitudeIn
+      type: object
+    VoltagePhasorIn:
+      additionalProperties: true
+      description: A PMU voltage phasor at a bus phase.
+      properties:
+        id:
+          description: Unique in the snapshot.
+          minLength: 1
+          title: Id
+          type: string
+        type:
+          const: voltage_phasor
+          title: Type
+          type: string
+        bus:
+          title: Bus
+          type: string
+        phase:
+          enum:
+          - a
+          - b
+          - c
+          title: Phase
+          type: string
+        vm_pu:
+          minimum: 0
+          title: Vm Pu
+          type: number
+        va_deg:
+          title: Va Deg
+          type: number
+        sigma_vm_pu:
+          anyOf:
+          - exclusiveMinimum: 0
+            type: number
+          - type: 'null'
+          default: null
+          description: Standard deviation; defaults from the model's scenario when left out.
+          title: Sigma Vm Pu
+        sigma_va_deg:
+          anyOf:
+          - exclusiveMinimum: 0
+            type: number
+          - type: 'null'
+          default: null
+          description: Standard deviation; defaults from the model's scenario when left out.
+          title: Sigma Va Deg
+      required:
+      - id
+      - type
+      - bus
+      - phase
+      - vm_pu
+      - va_deg
+      title: VoltagePhasorIn
+      type: object
+    ZeroInjectionIn:
+      additionalProperties: true
+      description: 'A bus with no load or generator: every node injects zero current.'
+      properties:
+        id:
+          description: Unique in the snapshot.
+          minLength: 1
+          title: Id
+          type: string
+        type:
+          const: zero_injection
+          title: Type
+          type: string
+        bus:
+          title: Bus
+          type: string
+        sigma_i_pu:
+          anyOf:
+          - exclusiveMinimum: 0
+            type: number
+          - type: 'null'
+          default: null
+          description: Standard deviation; defaults from the model's scenario when left out.
+          title: Sigma I Pu
+      required:
+      - id
+      - type
+      - bus
+      title: ZeroInjectionIn
+      type: object
+  securitySchemes:
+    HTTPBearer:
+      type: http
+      description: 'Required when the server sets DSSE_API_TOKEN: ''Authorization: Bearer <token>''.'
+      scheme: bearer

@@ -1,0 +1,113 @@
+"""The estimation service: ``create_app()`` builds the FastAPI app.
+
+Settings come from ``DSSE_*`` variables (:mod:`service.settings`) when the app is
+created; the feeders and their ONNX sessions are loaded in the lifespan, once per
+worker. Run it with ``dsse serve`` (uvicorn with this factory).
+"""
+
+from __future__ import annotations
+
+import gc
+import logging
+import sys
+from collections.abc import AsyncIterator, Collection
+from contextlib import asynccontextmanager
+from importlib.metadata import PackageNotFoundError, version
+from typing import Any
+
+from fastapi import FastAPI
+from fastapi.openapi.utils import get_openapi
+from pydantic.json_schema import models_json_schema
+from starlette.concurrency import run_in_threadpool
+from threadpoolctl import threadpool_limits
+
+from service.errors import install_handlers
+from service.metrics import Metrics
+from service.middleware import RequestContextMiddleware
+from service.registry import Registry
+from service.routers import estimate, feeders, ops
+from service.schemas import BatchIn, SnapshotIn
+from service.settings import Settings, load_settings
+
+DESCRIPTION = """\
+Three-phase distribution system state estimation. Post a snapshot of measurements (PMU
+phasors, smart-meter and pseudo load powers, zero injections) for a feeder; the answer is
+the voltage phasor of every bus and phase, estimated by a pruned physics-aware neural
+network (P2N2) and, where the snapshot makes the feeder observable, by weighted least
+squares (WLS) started from it.
+
+Every error is `{"error": {"code", "message", "details": [...]}}` with a 4xx status.
+With `DSSE_API_TOKEN` set, every `/v1` call needs `Authorization: Bearer <token>`.
+"""
+
+
+def _version() -> str:
+    try:
+        return version("dsse")
+    except PackageNotFoundError:  # pragma: no cover - running from a bare checkout
+        return "0"
+
+
+def configure_logging(level: str) -> None:
+    """Send the service's logs (``dsse.*``) to stderr at ``level``."""
+    logger = logging.getLogger("dsse")
+    logger.setLevel(level.upper())
+    if not logger.handlers:
+        h = logging.StreamHandler(sys.stderr)
+        h.setFormatter(logging.Formatter("%(asctime)s %(levelname)s %(name)s %(message)s"))
+        logger.addHandler(h)
+
+
+def create_app(settings: Settings | None = None) -> FastAPI:
+    """The app, with its own settings, metrics and (in its lifespan) feeder registry.
+
+    Args:
+        settings: settings to use; read from the environment when None.
+    """
+    settings = settings or load_settings()
+    configure_logging(settings.log_level)
+
+    @asynccontextmanager
+    async def lifespan(app: FastAPI) -> AsyncIterator[None]:
+        # Concurrency comes from requests: a multi-threaded BLAS under WLS only contends.
+        threadpool_limits(limits=1, user_api="blas")
+        app.state.registry = await run_in_threadpool(
+            Registry.load, settings.models_dir, settings.max_measurements, settings.onnx_threads)
+        # The feeders and models live as long as the process: keep the collector from
+        # walking them on every full collection (shorter pauses on the hot path).
+        gc.collect()
+        gc.freeze()
+        yield
+        app.state.registry = None
+
+    app = FastAPI(title="dsse", version=_version(), description=DESCRIPTION, lifespan=lifespan)
+    app.state.settings = settings
+    app.state.metrics = Metrics()
+    app.state.registry = None
+    install_handlers(app)
+    app.include_router(estimate.router)
+    app.include_router(feeders.router)
+    app.include_router(ops.router)
+    if settings.echo_endpoint:
+        app.include_router(ops.echo_router)
+
+    def served() -> Collection[str]:
+        reg = app.state.registry
+        return reg.entries if reg is not None else ()
+
+    app.add_middleware(RequestContextMiddleware, metrics=app.state.metrics, known_feeders=served)
+    app.openapi = lambda: _openapi(app)  # type: ignore[method-assign]
+    return app
+
+
+def _openapi(app: FastAPI) -> dict[str, Any]:
+    """FastAPI's schema plus the request bodies the routes read themselves."""
+    if app.openapi_schema:
+        return app.openapi_schema
+    schema = get_openapi(title=app.title, version=app.version, description=app.description,
+                         routes=app.routes)
+    _, defs = models_json_schema([(SnapshotIn, "validation"), (BatchIn, "validation")],
+                                 ref_template="#/components/schemas/{model}")
+    schema.setdefault("components", {}).setdefault("schemas", {}).update(defs["$defs"])
+    app.openapi_schema = schema
+    return schema

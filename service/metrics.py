@@ -1,0 +1,73 @@
+"""Prometheus metrics of one app (its own registry, so apps and tests never share counts)."""
+
+from __future__ import annotations
+
+from prometheus_client import CollectorRegistry, Counter, Histogram, generate_latest
+
+from grid.estimate import Estimate
+from service.policy import fallback_kind
+
+_LATENCY_BUCKETS_S = (0.0005, 0.001, 0.002, 0.005, 0.01, 0.025, 0.05, 0.1, 0.25, 0.5, 1.0,
+                      2.5, 5.0, 10.0)
+
+
+class Metrics:
+    """The service's metrics.
+
+    Attributes:
+        registry: the collector registry ``/metrics`` exposes.
+        request_seconds: HTTP request latency by route, feeder, method and status code.
+        estimate_seconds: estimation latency by feeder, method used and outcome.
+        auto_choices: which method answered ``auto`` requests.
+        fallbacks: ``auto`` answers given by P2N2 because WLS could not, by reason.
+        unobservable: snapshots that did not make the feeder observable.
+        bad_data: measurements WLS removed as bad data.
+        rejected: requests refused, by error code.
+    """
+
+    def __init__(self) -> None:
+        r = self.registry = CollectorRegistry(auto_describe=True)
+        self.request_seconds = Histogram(
+            "dsse_http_request_duration_seconds", "HTTP request latency.",
+            ["route", "feeder", "method", "status"], buckets=_LATENCY_BUCKETS_S, registry=r)
+        self.estimate_seconds = Histogram(
+            "dsse_estimate_duration_seconds", "Estimation latency per snapshot.",
+            ["feeder", "method", "status"], buckets=_LATENCY_BUCKETS_S, registry=r)
+        self.auto_choices = Counter(
+            "dsse_auto_choices_total", "Method that answered an auto request.",
+            ["feeder", "method"], registry=r)
+        self.fallbacks = Counter(
+            "dsse_auto_fallbacks_total", "Auto answers from P2N2 because WLS could not answer.",
+            ["feeder", "reason"], registry=r)
+        self.unobservable = Counter(
+            "dsse_unobservable_snapshots_total", "Snapshots that leave the feeder unobservable.",
+            ["feeder"], registry=r)
+        self.bad_data = Counter(
+            "dsse_bad_data_removed_total", "Measurements removed by WLS bad-data detection.",
+            ["feeder"], registry=r)
+        self.rejected = Counter(
+            "dsse_rejected_requests_total", "Requests refused with a 4xx, by error code.",
+            ["code"], registry=r)
+
+    def record_estimate(self, feeder: str, requested: str, est: Estimate) -> None:
+        """Count one answered snapshot."""
+        self.estimate_seconds.labels(feeder, est.method, "ok").observe(est.elapsed_ms / 1e3)
+        if requested == "auto":
+            self.auto_choices.labels(feeder, est.method).inc()
+            kind = fallback_kind(est)
+            if kind is not None:
+                self.fallbacks.labels(feeder, kind).inc()
+        if est.observable is False:
+            self.unobservable.labels(feeder).inc()
+        if est.wls is not None and est.wls.bad_data_removed:
+            self.bad_data.labels(feeder).inc(len(est.wls.bad_data_removed))
+
+    def record_failure(self, feeder: str, requested: str, code: str, elapsed_s: float) -> None:
+        """Count one snapshot that could not be estimated."""
+        self.estimate_seconds.labels(feeder, requested, code).observe(elapsed_s)
+        if code == "not_observable":
+            self.unobservable.labels(feeder).inc()
+
+    def exposition(self) -> bytes:
+        """The Prometheus text format."""
+        return generate_latest(self.registry)

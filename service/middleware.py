@@ -1,0 +1,78 @@
+"""Request context: a request id on every request and response, access logs, latency.
+
+A plain ASGI middleware (no per-request task or body copy): it reads or makes the
+``X-Request-ID``, puts it in ``request.state.request_id``, adds it to the response, and
+when the response is done logs one line (never headers, so never the token) and
+records the latency.
+"""
+
+from __future__ import annotations
+
+import logging
+import re
+import time
+import uuid
+from typing import Any
+
+from starlette.types import ASGIApp, Message, Receive, Scope, Send
+
+from service.metrics import Metrics
+
+access_log = logging.getLogger("dsse.access")
+REQUEST_ID_HEADER = b"x-request-id"
+_VALID_ID = re.compile(rb"^[A-Za-z0-9._:-]{1,128}$")
+
+
+class RequestContextMiddleware:
+    """Request id, access log and request latency for every HTTP request."""
+
+    def __init__(self, app: ASGIApp, metrics: Metrics, known_feeders: Any) -> None:
+        self.app = app
+        self.metrics = metrics
+        self.known_feeders = known_feeders  # a callable giving the served feeder names
+
+    async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
+        """Handle one ASGI call."""
+        if scope["type"] != "http":
+            await self.app(scope, receive, send)
+            return
+        rid = b""
+        for k, v in scope["headers"]:
+            if k == REQUEST_ID_HEADER:
+                rid = v
+                break
+        if not _VALID_ID.match(rid):
+            rid = uuid.uuid4().hex.encode()
+        state = scope.setdefault("state", {})
+        state["request_id"] = rid.decode()
+        t0 = time.perf_counter()
+        status = 500
+
+        async def send_with_id(message: Message) -> None:
+            nonlocal status
+            if message["type"] == "http.response.start":
+                status = message["status"]
+                message = {**message, "headers": [*message.get("headers", ()),
+                                                  (REQUEST_ID_HEADER, rid)]}
+            await send(message)
+
+        try:
+            await self.app(scope, receive, send_with_id)
+        finally:
+            self._record(scope, state, status, time.perf_counter() - t0)
+
+    def _record(self, scope: Scope, state: dict[str, Any], status: int, elapsed_s: float) -> None:
+        route = scope.get("route")
+        path_tpl = getattr(route, "path", None) or "unmatched"
+        feeder = (scope.get("path_params") or {}).get("feeder", "")
+        if feeder and feeder not in self.known_feeders():
+            feeder = "unknown"  # never a label per made-up name
+        method = state.get("estimate_method", "")
+        self.metrics.request_seconds.labels(path_tpl, feeder, method, str(status)).observe(
+            elapsed_s)
+        code = state.get("error_code")
+        if code and 400 <= status < 500:
+            self.metrics.rejected.labels(code).inc()
+        if access_log.isEnabledFor(logging.INFO):
+            access_log.info("%s %s %s %d %.2fms", state["request_id"], scope["method"],
+                            scope["path"], status, elapsed_s * 1e3)

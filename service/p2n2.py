@@ -1,0 +1,431 @@
+"""The P2N2 estimator as the service runs it: an ONNX session and its manifest.
+
+``manifest.json`` (written by the training's export) says what the network eats and
+gives: the input layout (measurement ids, features, defaults for missing ones), the
+node order of the outputs, the scenario it was trained on, and the hashes of the
+feeder and of the ONNX file. Loading checks all of it against the feeder, so a model
+trained on another feeder, or a file changed since export, is refused with the reason.
+
+The network's input ``x`` is float32 ``(batch, input_size)`` exactly as
+:meth:`grid.features.InputLayout.encode` builds it (normalisation is in the graph); its
+outputs ``vm_pu`` and ``va_deg`` are ``(batch, nodes)`` in feeder node order.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import time
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import onnxruntime as ort
+
+from grid.errors import DsseError, InvalidMeasurement, InvalidScenario, ModelError
+from grid.estimate import Estimate
+from grid.features import FEATURES, InputLayout, channels_to_features
+from grid.feeder import Feeder
+from grid.measurements import Measurement, MeasurementPlan, Scenario, make_plan
+
+FORMAT = "dsse-p2n2/1"
+MANIFEST = "manifest.json"
+ONNX_FILE = "p2n2.onnx"
+_F32_MAX = float(np.finfo(np.float32).max)
+
+
+def file_sha256(path: Path) -> str:
+    """SHA-256 of a file's bytes."""
+    h = hashlib.sha256()
+    with path.open("rb") as fh:
+        for block in iter(lambda: fh.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()
+
+
+class P2N2Model:
+    """A trained P2N2 network for one feeder, ready to estimate.
+
+    Args:
+        model_dir: folder holding ``manifest.json`` and the ONNX file it names.
+        feeder: the feeder the model must have been trained on.
+        manifest_path: another manifest file (default ``model_dir/manifest.json``).
+        onnx_path: another ONNX file (default: the manifest's ``onnx.file`` in ``model_dir``).
+        intra_op_num_threads: onnxruntime threads for one inference.
+
+    Attributes:
+        manifest: the manifest document.
+        layout: the input layout.
+        plan: the measurement plan of the model's scenario on the feeder.
+        info: the model's identity as estimates report it (arch, version, sha256, scenario).
+
+    Raises:
+        ModelError: a file is missing or unreadable, or the manifest disagrees with the
+            feeder or the ONNX graph (every problem is named).
+    """
+
+    def __init__(self, model_dir: str | Path, feeder: Feeder, *,
+                 manifest_path: str | Path | None = None, onnx_path: str | Path | None = None,
+                 intra_op_num_threads: int = 1) -> None:
+        self.feeder = feeder
+        model_dir = Path(model_dir)
+        mpath = Path(manifest_path) if manifest_path else model_dir / MANIFEST
+        self.manifest = _read_manifest(mpath)
+        onnx_doc = self.manifest.get("onnx") if isinstance(self.manifest.get("onnx"), dict) else {}
+        self.onnx_path = Path(onnx_path) if onnx_path else model_dir / str(
+            onnx_doc.get("file", ONNX_FILE))
+        self.input_name: str = str(onnx_doc.get("input", "x"))
+        outs = onnx_doc.get("outputs", ["vm_pu", "va_deg"])
+        self.output_names: list[str] = [str(o) for o in outs] if isinstance(outs, list) else []
+        self.plan, self.layout = self._check_manifest(mpath)
+        if not self.onnx_path.is_file():
+            raise ModelError(f"{mpath}: no ONNX file at {self.onnx_path}")
+        self.sha256 = file_sha256(self.onnx_path)
+        if onnx_doc.get("sha256") != self.sha256:
+            raise ModelError(f"{self.onnx_path}: SHA-256 {self.sha256} differs from the "
+                             f"manifest's {onnx_doc.get('sha256')!r}; the file changed after "
+                             "export")
+        self.session = self._open_session(intra_op_num_threads)
+        self.info: dict[str, Any] = {
+            "arch": self.manifest.get("arch", "p2n2"),
+            "version": self.manifest.get("version"),
+            "sha256": self.sha256,
+            "scenario": self.plan.scenario.name,
+        }
+        self._prepare_encoding()
+        self._smoke_test()
+
+    # --- loading -------------------------------------------------------------------------
+
+    def _check_manifest(self, mpath: Path) -> tuple[MeasurementPlan, InputLayout]:
+        m, f = self.manifest, self.feeder
+        problems: list[str] = []
+        if m.get("format") != FORMAT:
+            problems.append(f"format is {m.get('format')!r}, expected {FORMAT!r}")
+        if m.get("feeder") != f.name:
+            problems.append(f"model is for feeder {m.get('feeder')!r}, not {f.name!r}")
+        if m.get("feeder_sha256") != f.sha256:
+            problems.append("feeder_sha256 differs from this feeder.json's hash "
+                            f"({str(m.get('feeder_sha256'))[:12]}… vs {f.sha256[:12]}…): "
+                            "the model was trained on another version of the feeder")
+        outputs = m.get("outputs")
+        nodes = outputs.get("nodes") if isinstance(outputs, dict) else None
+        if nodes != f.nodes:
+            problems.append("outputs.nodes is not the feeder's node order")
+        if self.output_names[:2] != ["vm_pu", "va_deg"] or len(self.output_names) != 2:
+            problems.append(f"onnx.outputs must be ['vm_pu', 'va_deg'], got {self.output_names!r}")
+        plan: MeasurementPlan | None = None
+        try:
+            sc = m.get("scenario")
+            if not isinstance(sc, dict):
+                raise InvalidScenario("scenario must be a mapping")
+            plan = make_plan(f, Scenario.from_dict(sc, "manifest scenario"))
+        except InvalidScenario as exc:
+            problems.append(f"scenario: {exc}")
+        inputs = m.get("inputs")
+        layout: InputLayout | None = None
+        if not isinstance(inputs, list) or not inputs:
+            problems.append("inputs must be a non-empty list")
+        else:
+            problems += _check_inputs(f, plan, inputs)
+            if not problems:
+                layout = InputLayout.from_manifest(inputs)
+                if m.get("input_size") != layout.size:
+                    problems.append(f"input_size is {m.get('input_size')!r} but the inputs give "
+                                    f"{layout.size} (features + one indicator per input)")
+        if problems or plan is None or layout is None:
+            raise ModelError(f"{mpath}: " + "; ".join(problems))
+        return plan, layout
+
+    def _open_session(self, threads: int) -> ort.InferenceSession:
+        opts = ort.SessionOptions()
+        opts.intra_op_num_threads = threads
+        opts.inter_op_num_threads = 1
+        opts.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
+        opts.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
+        opts.log_severity_level = 3
+        try:
+            sess = ort.InferenceSession(str(self.onnx_path), sess_options=opts,
+                                        providers=["CPUExecutionProvider"])
+        except Exception as exc:  # onnxruntime raises its own untyped errors
+            raise ModelError(f"{self.onnx_path}: onnxruntime cannot load it: {exc}") from exc
+        problems = []
+        ins = sess.get_inputs()
+        if len(ins) != 1 or ins[0].name != self.input_name:
+            problems.append(f"the graph's inputs are {[i.name for i in ins]}, expected "
+                            f"[{self.input_name!r}]")
+        else:
+            shape = ins[0].shape
+            if ins[0].type != "tensor(float)":
+                problems.append(f"input {self.input_name!r} is {ins[0].type}, expected float32")
+            if len(shape) != 2 or (isinstance(shape[1], int) and shape[1] != self.layout.size):
+                problems.append(f"input {self.input_name!r} has shape {shape}, expected "
+                                f"[batch, {self.layout.size}]")
+        outs = {o.name: o for o in sess.get_outputs()}
+        for name in self.output_names:
+            if name not in outs:
+                problems.append(f"the graph has no output {name!r} (it has {sorted(outs)})")
+            elif len(outs[name].shape) != 2 or (isinstance(outs[name].shape[1], int)
+                                                 and outs[name].shape[1] != self.feeder.n_nodes):
+                problems.append(f"output {name!r} has shape {outs[name].shape}, expected "
+                                f"[batch, {self.feeder.n_nodes}]")
+        if problems:
+            raise ModelError(f"{self.onnx_path}: " + "; ".join(problems))
+        return sess
+
+    def _prepare_encoding(self) -> None:
+        lay = self.layout
+        self._index: dict[str, int] = {mid: i for i, mid in enumerate(lay.ids)}
+        widths = [len(FEATURES[k]) for k in lay.kinds]
+        self._offset = np.concatenate([[0], np.cumsum(widths)]).astype(int)
+        self._base = np.concatenate([lay.defaults, np.ones(len(lay.ids))]).astype(float)
+        self._kinds: list[str] = sorted(set(lay.kinds))
+        self._kind_code = np.asarray([self._kinds.index(k) for k in lay.kinds], dtype=int)
+        by_id = {item["id"]: item for item in self.manifest["inputs"]}
+        self._expect: dict[str, tuple[str, str, str | None, str | None]] = {}
+        for mid, kind in zip(lay.ids, lay.kinds, strict=True):
+            item = by_id[mid]
+            element = item.get("load") if kind == "power" else item.get("element")
+            phase = item.get("phase") if kind not in ("power", "zero_injection") else None
+            self._expect[mid] = (kind, item["bus"], phase, element)
+
+    def _smoke_test(self) -> None:
+        try:
+            vm, va = self._run(self._base[None, :].astype(np.float32))
+        except Exception as exc:
+            raise ModelError(f"{self.onnx_path}: a test inference failed: {exc}") from exc
+        if vm.shape != (1, self.feeder.n_nodes) or va.shape != vm.shape:
+            raise ModelError(f"{self.onnx_path}: outputs have shapes {vm.shape} and {va.shape}, "
+                             f"expected (1, {self.feeder.n_nodes})")
+
+    # --- estimating ----------------------------------------------------------------------
+
+    @property
+    def input_ids(self) -> tuple[str, ...]:
+        """Ids of the measurements the network uses, in input order."""
+        return self.layout.ids
+
+    def check(self, measurements: Sequence[Measurement], allow_unknown: bool) -> None:
+        """Refuse measurements that would feed the network something other than it learnt.
+
+        A measurement whose id is an input of the model must be that input (kind, bus,
+        phase, load or element); one the model does not know is refused unless
+        ``allow_unknown`` (then it is reported as ignored).
+
+        Raises:
+            InvalidMeasurement: naming every such measurement.
+        """
+        problems: list[str] = []
+        expect = self._expect
+        for meas in measurements:
+            want = expect.get(meas.id)
+            if want is None:
+                if not allow_unknown and FEATURES[meas.kind]:
+                    problems.append(f"measurement {meas.id!r}: not an input of the P2N2 model "
+                                    f"(trained on {self.plan.scenario.name}); send it with "
+                                    "method auto or wls, or leave it out")
+                continue
+            got = (meas.kind, meas.bus, meas.phase, meas.element)
+            if got != want:
+                problems.append(f"measurement {meas.id!r}: is {_where(got)} but the model's "
+                                f"input {meas.id!r} is {_where(want)}")
+        if problems:
+            raise InvalidMeasurement(problems)
+
+    def encode_batch(self, batch: Sequence[Sequence[Measurement]]) -> tuple[
+            np.ndarray, list[list[str]], list[list[str]], dict[int, list[str]]]:
+        """The network inputs of many snapshots (as ``InputLayout.encode``, stacked).
+
+        Returns:
+            (x of shape (snapshots, input_size) float32, imputed ids per snapshot,
+            ignored ids per snapshot, problems of the snapshots the model cannot take:
+            a value beyond float32, or none of the model's inputs given).
+        """
+        n_feat = self.layout.n_features
+        x = np.tile(self._base, (len(batch), 1))
+        index = self._index
+        bs: list[int] = []
+        ins: list[int] = []
+        vals: list[tuple[float, ...]] = []
+        ignored_all: list[list[str]] = []
+        for b, measurements in enumerate(batch):
+            ignored: list[str] = []
+            for meas in measurements:
+                i = index.get(meas.id)
+                if i is None:
+                    if FEATURES[meas.kind]:
+                        ignored.append(meas.id)
+                    continue
+                bs.append(b)
+                ins.append(i)
+                vals.append(meas.values)
+            ignored_all.append(ignored)
+        if ins:
+            b_idx, i_idx = np.asarray(bs), np.asarray(ins)
+            codes = self._kind_code[i_idx]
+            for code in np.unique(codes):
+                sel = np.flatnonzero(codes == code)
+                kind = self._kinds[code]
+                feats = channels_to_features(kind, np.asarray([vals[j] for j in sel], dtype=float))
+                start = self._offset[i_idx[sel]]
+                for k in range(feats.shape[1]):
+                    x[b_idx[sel], start + k] = feats[:, k]
+            x[b_idx, n_feat + i_idx] = 0.0
+        problems: dict[int, list[str]] = {}
+        big = np.abs(x) > _F32_MAX
+        if big.any():
+            for b, col in zip(*np.nonzero(big), strict=True):
+                mid = self.layout.features[col][0] if col < n_feat else self.layout.ids[col]
+                problems.setdefault(int(b), []).append(
+                    f"measurement {mid!r}: a value is too large for the P2N2 model (beyond "
+                    "float32)")
+        ind = x[:, n_feat:]
+        for b in np.flatnonzero(ind.all(axis=1)):
+            problems.setdefault(int(b), []).append(
+                "none of the P2N2 model's inputs is in the snapshot; it cannot estimate from "
+                "defaults alone")
+        ids = self.layout.ids
+        imputed_all = [[ids[j] for j in np.flatnonzero(row)] for row in ind]
+        if problems:
+            x[list(problems)] = self._base  # refused rows: keep the cast below finite
+        return x.astype(np.float32), imputed_all, ignored_all, problems
+
+    def _run(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        vm, va = self.session.run(self.output_names, {self.input_name: x})
+        return np.asarray(vm), np.asarray(va)
+
+    def estimate_many(self, batch: Sequence[Sequence[Measurement]]) -> list[
+            Estimate | DsseError]:
+        """Each snapshot's estimate, or why the model cannot give one; one inference.
+
+        Errors are :class:`InvalidMeasurement` (see :meth:`encode_batch`) and
+        :class:`ModelError` (the network gave a non-finite voltage).
+        """
+        t0 = time.perf_counter()
+        if not batch:
+            return []
+        x, imputed, ignored, problems = self.encode_batch(batch)
+        out: list[Estimate | DsseError] = [InvalidMeasurement(problems[b]) if b in problems
+                                           else ModelError("") for b in range(len(batch))]
+        ok = [b for b in range(len(batch)) if b not in problems]
+        if not ok:
+            return out
+        vm, va = self._run(x[ok] if problems else x)
+        finite = (np.isfinite(vm) & np.isfinite(va)).all(axis=1)
+        v = vm.astype(float) * np.exp(1j * np.radians(va.astype(float)))
+        each_ms = (time.perf_counter() - t0) * 1e3 / len(batch)
+        for row, b in enumerate(ok):
+            if not finite[row]:
+                out[b] = ModelError("the P2N2 model gave non-finite voltages; the snapshot is "
+                                    "far outside what it was trained on")
+                continue
+            out[b] = Estimate(feeder=self.feeder, v_pu=v[row], method="p2n2",
+                              model=dict(self.info), imputed=imputed[b], ignored=ignored[b],
+                              elapsed_ms=each_ms, reason="P2N2")
+        return out
+
+    def estimate_batch(self, batch: Sequence[Sequence[Measurement]]) -> list[Estimate]:
+        """Estimate many snapshots in one inference, each as :meth:`estimate` would.
+
+        Raises:
+            InvalidMeasurement: naming each snapshot (``snapshots[k]: ...``) the model
+                cannot take.
+            ModelError: the network gave a non-finite voltage.
+        """
+        outs = self.estimate_many(batch)
+        problems: list[str] = []
+        for k, o in enumerate(outs):
+            if isinstance(o, InvalidMeasurement):
+                problems += [f"snapshots[{k}]: {p}" for p in o.problems]
+            elif isinstance(o, DsseError):
+                raise o
+        if problems:
+            raise InvalidMeasurement(problems)
+        return outs  # type: ignore[return-value]
+
+    def estimate(self, measurements: Sequence[Measurement]) -> Estimate:
+        """Estimate one snapshot (method ``p2n2``; observability unchecked).
+
+        Raises:
+            InvalidMeasurement: a value beyond float32, or none of the model's inputs given.
+            ModelError: the network gave a non-finite voltage.
+        """
+        (out,) = self.estimate_many([measurements])
+        if isinstance(out, DsseError):
+            raise out
+        return out
+
+
+def _where(desc: tuple[str, str, str | None, str | None]) -> str:
+    kind, bus, phase, element = desc
+    if kind == "power":
+        return f"a power measurement of load {element}"
+    s = f"a {kind} at bus {bus}"
+    if phase:
+        s += f" phase {phase}"
+    if element:
+        s += f" on {element}"
+    return s
+
+
+def _read_manifest(path: Path) -> dict[str, Any]:
+    if not path.is_file():
+        raise ModelError(f"no model manifest at {path}")
+    try:
+        doc = json.loads(path.read_text())
+    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
+        raise ModelError(f"{path} is not valid JSON: {exc}") from exc
+    if not isinstance(doc, dict):
+        raise ModelError(f"{path} does not hold a JSON object")
+    return doc
+
+
+def _check_inputs(feeder: Feeder, plan: MeasurementPlan | None,
+                  inputs: list[Any]) -> list[str]:
+    """Every manifest input must exist on the feeder and mean what the plan means by it."""
+    problems: list[str] = []
+    by_id = plan.by_id() if plan else {}
+    seen: set[str] = set()
+    for k, item in enumerate(inputs):
+        if not isinstance(item, dict) or not isinstance(item.get("id"), str):
+            problems.append(f"inputs[{k}] is not an object with an 'id'")
+            continue
+        mid, kind, bus = item["id"], item.get("type"), item.get("bus")
+        where = f"input {mid!r}"
+        if mid in seen:
+            problems.append(f"{where}: duplicate id")
+        seen.add(mid)
+        if kind not in FEATURES or not FEATURES[kind]:
+            problems.append(f"{where}: type {kind!r} gives no network input")
+            continue
+        feats, defaults = item.get("features"), item.get("defaults")
+        if feats != list(FEATURES[kind]):
+            problems.append(f"{where}: features {feats!r}, expected {list(FEATURES[kind])}")
+        if not isinstance(defaults, list) or len(defaults) != len(FEATURES[kind]) or not all(
+                isinstance(d, int | float) and np.isfinite(d) for d in defaults):
+            problems.append(f"{where}: defaults must be {len(FEATURES[kind])} finite numbers")
+        if bus not in feeder.bus_nodes:
+            problems.append(f"{where}: bus {bus!r} is not a bus of feeder {feeder.name}")
+        phase = item.get("phase")
+        if kind in ("voltage_phasor", "current_phasor", "voltage_magnitude") and \
+                f"{bus}.{phase}" not in feeder.node_index:
+            problems.append(f"{where}: node {bus}.{phase} is not a node of feeder {feeder.name}")
+        if kind == "power" and str(item.get("load")).lower() not in feeder.load_by_name:
+            problems.append(f"{where}: load {item.get('load')!r} is not a load of {feeder.name}")
+        if kind == "current_phasor":
+            try:
+                feeder.branch(str(item.get("element")))
+            except KeyError:
+                problems.append(f"{where}: element {item.get('element')!r} is not a branch of "
+                                f"{feeder.name}")
+        pm = by_id.get(mid)
+        if plan is not None and pm is None:
+            problems.append(f"{where}: not a measurement of scenario {plan.scenario.name!r} on "
+                            f"{feeder.name}")
+        elif pm is not None:
+            element = item.get("load") if kind == "power" else item.get("element")
+            if (pm.kind, pm.bus, pm.phase, pm.element) != (kind, bus, phase, element):
+                problems.append(f"{where}: the scenario's {mid!r} is a {pm.kind} at "
+                                f"{pm.bus} {pm.phase or ''} {pm.element or ''}".rstrip())
+    return problems

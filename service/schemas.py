@@ -1,0 +1,251 @@
+"""The API's documents as pydantic models.
+
+The estimate endpoints do not validate bodies with these models (the hot path decodes
+JSON and checks snapshots with the core's parser, :mod:`service.snapshot`); the models
+describe the bodies in the OpenAPI schema, so they must say what the parser accepts.
+Measurements may carry keys beyond those listed (the parser ignores them); snapshots
+and batches may not.
+"""
+
+from __future__ import annotations
+
+from typing import Annotated, Any, Literal
+
+from pydantic import BaseModel, ConfigDict, Field
+
+Phase = Literal["a", "b", "c"]
+MethodName = Literal["auto", "p2n2", "wls"]
+Sigma = Annotated[float | None, Field(gt=0, description="Standard deviation; defaults from the "
+                                      "model's scenario when left out.")]
+
+
+class _Measurement(BaseModel):
+    model_config = ConfigDict(extra="allow")
+
+    id: Annotated[str, Field(min_length=1, description="Unique in the snapshot.")]
+
+
+class VoltagePhasorIn(_Measurement):
+    """A PMU voltage phasor at a bus phase."""
+
+    type: Literal["voltage_phasor"]
+    bus: str
+    phase: Phase
+    vm_pu: Annotated[float, Field(ge=0)]
+    va_deg: float
+    sigma_vm_pu: Sigma = None
+    sigma_va_deg: Sigma = None
+
+
+class CurrentPhasorIn(_Measurement):
+    """A PMU branch-current phasor, measured at ``bus`` on branch ``element``."""
+
+    type: Literal["current_phasor"]
+    bus: str
+    phase: Phase
+    element: Annotated[str, Field(description="Branch, e.g. Line.L115 (class optional).")]
+    i_a: Annotated[float, Field(ge=0)]
+    ia_deg: float
+    sigma_i_a: Sigma = None
+    sigma_ia_deg: Sigma = None
+
+
+class PowerIn(_Measurement):
+    """A load's active and reactive power (consumption positive)."""
+
+    type: Literal["power"]
+    load: str
+    p_kw: float
+    q_kvar: float
+    source: Literal["smart_meter", "pseudo"] = "pseudo"
+    sigma_p_kw: Sigma = None
+    sigma_q_kvar: Sigma = None
+
+
+class ZeroInjectionIn(_Measurement):
+    """A bus with no load or generator: every node injects zero current."""
+
+    type: Literal["zero_injection"]
+    bus: str
+    sigma_i_pu: Sigma = None
+
+
+class VoltageMagnitudeIn(_Measurement):
+    """A voltmeter at a bus phase."""
+
+    type: Literal["voltage_magnitude"]
+    bus: str
+    phase: Phase
+    vm_pu: Annotated[float, Field(ge=0)]
+    sigma_vm_pu: Sigma = None
+
+
+MeasurementIn = Annotated[
+    VoltagePhasorIn | CurrentPhasorIn | PowerIn | ZeroInjectionIn | VoltageMagnitudeIn,
+    Field(discriminator="type")]
+
+
+class SnapshotIn(BaseModel):
+    """A measurement snapshot, as ``dsse snapshot`` prints it."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    measurements: Annotated[list[MeasurementIn], Field(
+        min_length=1, description="At most DSSE_MAX_MEASUREMENTS (10,000 by default).")]
+    method: MethodName | None = Field(
+        default=None, description="Estimator; the query parameter of the same name may say it "
+        "instead (both: they must agree). Default auto.")
+    feeder: str | None = Field(default=None, description="When given, must be the path's feeder.")
+    scenario: str | None = Field(default=None, description="Informational.")
+    index: int | None = Field(default=None, description="Informational.")
+    truth: dict[str, Any] | None = Field(default=None, description="Ignored (dsse snapshot "
+                                         "--with-truth adds it).")
+
+
+class BatchIn(BaseModel):
+    """Many snapshots of one feeder, estimated together and answered in order."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    snapshots: Annotated[list[SnapshotIn], Field(
+        min_length=1, description="At most DSSE_MAX_BATCH (1,000 by default).")]
+    method: MethodName | None = None
+
+
+class VoltageOut(BaseModel):
+    """One node's estimated voltage."""
+
+    bus: str
+    phase: Phase
+    vm_pu: float | None
+    va_deg: float | None
+    sigma_vm_pu: float | None
+    sigma_va_deg: float | None
+
+
+class WlsOut(BaseModel):
+    """What a WLS run reports besides the state."""
+
+    iterations: int
+    objective: float | None
+    degrees_of_freedom: int
+    chi2_threshold: float | None
+    chi2_passed: bool
+    largest_normalized_residual: float | None
+    largest_residual_id: str | None
+    bad_data_removed: list[str]
+    converged: bool
+
+
+class ModelOut(BaseModel):
+    """The neural model's identity."""
+
+    arch: str
+    version: str | int | None
+    sha256: str
+    scenario: str
+
+
+class EstimateOut(BaseModel):
+    """Every node's voltage phasor and how it was obtained (same as ``dsse estimate``)."""
+
+    feeder: str
+    method_used: Literal["p2n2", "wls"]
+    observable: bool | None = Field(description="Whether the snapshot made the feeder "
+                                    "observable; null where not checked (p2n2 asked for).")
+    reason: str = Field(description="Why this method answered.")
+    voltages: list[VoltageOut]
+    wls: WlsOut | None
+    model: ModelOut | None
+    imputed: list[str] = Field(description="Model inputs missing from the snapshot, filled "
+                               "with their training defaults.")
+    ignored: list[str] = Field(description="Measurements the model does not use.")
+    elapsed_ms: float
+
+
+class BatchOut(BaseModel):
+    """The estimates of a batch, in the order of its snapshots."""
+
+    feeder: str
+    estimates: list[EstimateOut]
+    elapsed_ms: float
+
+
+class ErrorDetail(BaseModel):
+    """What went wrong."""
+
+    code: str = Field(description="Stable machine-readable code, e.g. invalid_measurement.")
+    message: str
+    details: list[str] = Field(description="One line per problem (for not_observable: the "
+                               "nodes).")
+
+
+class ErrorOut(BaseModel):
+    """Every 4xx and 5xx answer."""
+
+    error: ErrorDetail
+
+
+class FeederStatus(BaseModel):
+    """A feeder and what it can be asked."""
+
+    name: str
+    available: bool
+    methods: list[MethodName]
+    reason: str | None = Field(description="Why it is unavailable or lacks a method.")
+
+
+class FeederList(BaseModel):
+    """The feeders served."""
+
+    feeders: list[FeederStatus]
+
+
+class PmuOut(BaseModel):
+    """A PMU: its bus and the branches whose currents it measures."""
+
+    bus: str
+    branches: list[str]
+
+
+class PlannedMeasurementOut(BaseModel):
+    """A measurement of the model's plan, with its default accuracy."""
+
+    model_config = ConfigDict(extra="allow")
+
+    id: str
+    type: str
+    bus: str
+    phase: Phase | None = None
+    load: str | None = None
+    element: str | None = None
+    source: str | None = None
+    channels: list[str]
+    rel_sigma: float
+    angle_sigma_deg: float | None = None
+
+
+class FeederDetail(FeederStatus):
+    """A feeder's buses, nodes, PMUs and measurement plan."""
+
+    buses: list[str]
+    nodes: list[str]
+    source_bus: str
+    pmus: list[PmuOut]
+    model: ModelOut | None
+    scenario: str | None = Field(description="Scenario of the plan (the model's).")
+    measurement_plan: list[PlannedMeasurementOut]
+
+
+class Health(BaseModel):
+    """Liveness."""
+
+    status: Literal["ok"]
+
+
+class Readiness(BaseModel):
+    """Readiness: at least one feeder can be estimated."""
+
+    status: Literal["ready", "not ready"]
+    feeders: list[FeederStatus]
+    reasons: list[str]

@@ -1,0 +1,47 @@
+"""Service settings, read from ``DSSE_*`` environment variables.
+
+Built by :func:`load_settings` when an app is created, never at import, so tests and
+``dsse serve`` can each build their own.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Literal
+
+from pydantic import Field, SecretStr
+from pydantic_settings import BaseSettings, SettingsConfigDict
+
+LogLevel = Literal["critical", "error", "warning", "info", "debug"]
+
+
+class Settings(BaseSettings):
+    """What an operator can set.
+
+    Attributes:
+        models_dir: folder holding one ``<feeder>/`` folder per feeder served.
+        api_token: bearer token every ``/v1`` call must carry; no auth when unset.
+        max_body_bytes: largest request body accepted (413 beyond).
+        max_measurements: most measurements in one snapshot (422 beyond).
+        max_batch: most snapshots in one batch request (422 beyond).
+        onnx_threads: onnxruntime intra-op threads per model session.
+        log_level: level of the service's logs.
+        echo_endpoint: also serve ``POST /echo`` (parses the body, answers bytes); for
+            benchmarks only.
+    """
+
+    model_config = SettingsConfigDict(env_prefix="DSSE_", extra="ignore")
+
+    models_dir: Path = Path("models")
+    api_token: SecretStr | None = None
+    max_body_bytes: int = Field(default=32 * 1024 * 1024, gt=0)
+    max_measurements: int = Field(default=10_000, gt=0)
+    max_batch: int = Field(default=1000, gt=0)
+    onnx_threads: int = Field(default=1, ge=1)
+    log_level: LogLevel = "info"
+    echo_endpoint: bool = False
+
+
+def load_settings(**overrides: object) -> Settings:
+    """Settings from the environment, with keyword overrides taking precedence."""
+    return Settings(**overrides)  # type: ignore[arg-type]

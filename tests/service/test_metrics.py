@@ -1,0 +1,41 @@
+"""/metrics: Prometheus text from the app's own registry."""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+from fastapi.testclient import TestClient
+
+
+def test_metrics_of_estimates_and_rejections(make_client: Callable[..., TestClient],
+                                             standin_models: Path,
+                                             snapshot: Callable[..., dict[str, Any]]) -> None:
+    c = make_client(models_dir=standin_models)
+    url = "/v1/feeders/ieee123/estimate"
+    assert c.post(url, params={"method": "p2n2"}, json=snapshot()).status_code == 200
+    assert c.post(url, json={"measurements": []}).status_code == 422
+    assert c.post("/v1/feeders/made-up/estimate", json={}).status_code == 404
+    r = c.get("/metrics")
+    assert r.status_code == 200 and r.headers["content-type"].startswith("text/plain")
+    text = r.text
+    assert ('dsse_http_request_duration_seconds_count{feeder="ieee123",method="p2n2",'
+            'route="/v1/feeders/{feeder}/estimate",status="200"} 1.0') in text
+    assert 'dsse_estimate_duration_seconds_count{feeder="ieee123",method="p2n2",status="ok"} 1.0' \
+        in text
+    assert 'dsse_rejected_requests_total{code="invalid_measurement"} 1.0' in text
+    assert 'dsse_rejected_requests_total{code="feeder_not_found"} 1.0' in text
+    assert 'feeder="unknown"' in text and "made-up" not in text  # no label per made-up name
+
+
+def test_each_app_counts_alone(make_client: Callable[..., TestClient],
+                               standin_models: Path) -> None:
+    a = make_client(models_dir=standin_models)
+    b = make_client(models_dir=standin_models)
+    for _ in range(3):
+        a.get("/healthz")
+    line = 'dsse_http_request_duration_seconds_count{feeder="",method="",route="/healthz",' \
+           'status="200"}'
+    assert f"{line} 3.0" in a.get("/metrics").text
+    assert line not in b.get("/metrics").text

@@ -1,0 +1,111 @@
+"""The ONNX-served P2N2 model: its inputs are InputLayout.encode's, batches equal singles."""
+
+from __future__ import annotations
+
+import json
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+from fastapi.testclient import TestClient
+
+from grid.errors import InvalidMeasurement, ModelError
+from grid.feeder import Feeder
+from grid.measurements import parse_snapshot
+from service.p2n2 import P2N2Model
+
+URL = "/v1/feeders/ieee123/estimate"
+
+
+@pytest.fixture(scope="module")
+def model(standin_models: Path, ieee123: Feeder) -> P2N2Model:
+    return P2N2Model(standin_models / "ieee123", ieee123)
+
+
+def snapshots(snapshot: Callable[..., dict[str, Any]]) -> list[dict[str, Any]]:
+    return [snapshot("1", 4242), snapshot("1", 100, seed=3), snapshot("2", 20000),
+            snapshot("3", 30000)]
+
+
+def test_inputs_are_input_layout_encode(model: P2N2Model, ieee123: Feeder,
+                                        snapshot: Callable[..., dict[str, Any]]) -> None:
+    batch = []
+    for body in snapshots(snapshot):
+        ms = parse_snapshot(ieee123, body, model.plan)
+        batch.append(ms)
+        x, imputed, ignored = model.layout.encode(ms)
+        x1, imp1, ign1, problems = model.encode_batch([ms])
+        assert not problems
+        np.testing.assert_array_equal(x1[0], x)
+        assert (imp1[0], ign1[0]) == (imputed, ignored)
+    xb, *_ = model.encode_batch(batch)
+    assert xb.dtype == np.float32 and xb.shape == (4, model.layout.size)
+    np.testing.assert_array_equal(xb, np.stack([model.layout.encode(ms)[0] for ms in batch]))
+
+
+def test_batch_equals_single(model: P2N2Model, ieee123: Feeder,
+                             snapshot: Callable[..., dict[str, Any]]) -> None:
+    batch = [parse_snapshot(ieee123, b, model.plan) for b in snapshots(snapshot)]
+    many = model.estimate_batch(batch)
+    for ms, est in zip(batch, many, strict=True):
+        one = model.estimate(ms)
+        np.testing.assert_array_equal(one.v_pu, est.v_pu)
+        a, b = one.to_json(), est.to_json()
+        a.pop("elapsed_ms")
+        b.pop("elapsed_ms")
+        assert a == b
+    assert many[3].imputed and all(i.startswith("load-") for i in many[3].imputed)
+
+
+def test_batch_names_the_snapshots_it_refuses(model: P2N2Model, ieee123: Feeder,
+                                              snapshot: Callable[..., dict[str, Any]]) -> None:
+    good = parse_snapshot(ieee123, snapshot(), model.plan)
+    zi_only = [m for m in good if m.kind == "zero_injection"]
+    with pytest.raises(InvalidMeasurement) as exc:
+        model.estimate_batch([good, zi_only, good])
+    assert exc.value.problems == ["snapshots[1]: none of the P2N2 model's inputs is in the "
+                                  "snapshot; it cannot estimate from defaults alone"]
+
+
+def test_threads_are_configurable(standin_models: Path, ieee123: Feeder) -> None:
+    m = P2N2Model(standin_models / "ieee123", ieee123, intra_op_num_threads=2)
+    assert m.session.get_session_options().intra_op_num_threads == 2
+
+
+def test_model_for_another_feeder_version_is_refused(standin_models: Path, ieee123: Feeder,
+                                                     tmp_path: Path) -> None:
+    man = json.loads((standin_models / "ieee123" / "manifest.json").read_text())
+    man["feeder_sha256"] = "f" * 64
+    man["inputs"][0]["features"] = ["v_re_pu"]
+    (tmp_path / "manifest.json").write_text(json.dumps(man))
+    with pytest.raises(ModelError) as exc:
+        P2N2Model(tmp_path, ieee123, onnx_path=standin_models / "ieee123" / "p2n2.onnx")
+    assert "feeder_sha256 differs" in str(exc.value) and "features" in str(exc.value)
+
+
+def test_http_batch_equals_single_calls(client: TestClient,
+                                        snapshot: Callable[..., dict[str, Any]]) -> None:
+    bodies = snapshots(snapshot)
+    for method in ("p2n2", "auto"):
+        r = client.post(URL + "/batch", json={"snapshots": bodies, "method": method})
+        assert r.status_code == 200, r.text
+        doc = r.json()
+        assert doc["feeder"] == "ieee123" and len(doc["estimates"]) == len(bodies)
+        for body, est in zip(bodies, doc["estimates"], strict=True):
+            one = client.post(URL, params={"method": method}, json=body)
+            assert one.status_code == 200, one.text
+            single = one.json()
+            single.pop("elapsed_ms")
+            est.pop("elapsed_ms")
+            assert est == single
+
+
+def test_http_batch_method_per_snapshot_must_agree(client: TestClient,
+                                                   snapshot: Callable[..., dict[str, Any]]) -> None:
+    body = snapshot()
+    body["method"] = "wls"
+    r = client.post(URL + "/batch?method=p2n2", json={"snapshots": [body]})
+    assert r.status_code == 422
+    assert "differs from the batch's 'p2n2'" in r.json()["error"]["details"][0]

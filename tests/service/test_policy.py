@@ -1,0 +1,192 @@
+"""The estimator policy: auto picks WLS where it can vouch for its answer, P2N2 otherwise."""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+from fastapi.testclient import TestClient
+
+from grid.errors import ConvergenceError, DsseError, NotObservableError
+from grid.estimate import Estimate, WlsDiagnostics
+from grid.feeder import Feeder
+from service import policy
+from tests.service.conftest import wls_works
+
+URL = "/v1/feeders/ieee123/estimate"
+
+
+@pytest.fixture(scope="module")
+def wls() -> None:
+    why = wls_works()
+    if why:
+        pytest.skip(why)
+
+
+@pytest.fixture(scope="module", params=["standin", "trained"])
+def served(request: pytest.FixtureRequest, make_client: Callable[..., TestClient],
+           wls: None) -> TestClient:
+    """The stand-in model always; the trained one where models/ieee123 has it."""
+    models = request.getfixturevalue("standin_models" if request.param == "standin"
+                                     else "real_models")
+    return make_client(models_dir=models)
+
+
+def test_auto_picks_wls_on_an_observable_snapshot(served: TestClient,
+                                                  snapshot: Callable[..., dict[str, Any]]) -> None:
+    doc = served.post(URL, json=snapshot("1", 4242)).json()
+    assert doc["method_used"] == "wls", doc["reason"]
+    assert doc["observable"] is True
+    assert doc["reason"].startswith("observable: WLS from P2N2's estimate converged")
+    assert doc["wls"]["converged"] and doc["wls"]["chi2_passed"]
+    assert doc["model"]["arch"] == "p2n2"  # P2N2 gave the start
+    assert all(v["sigma_vm_pu"] is not None for v in doc["voltages"])
+
+
+def test_auto_falls_back_to_p2n2_when_unobservable(served: TestClient,
+                                                   snapshot: Callable[..., dict[str, Any]]) -> None:
+    doc = served.post(URL, json=snapshot("3", 4242)).json()
+    assert doc["method_used"] == "p2n2"
+    assert doc["observable"] is False
+    assert doc["reason"].startswith("not observable: ") and "node(s)" in doc["reason"]
+    assert "P2N2 answered" in doc["reason"]
+    assert len(doc["voltages"]) == 247 and doc["wls"] is None
+
+
+def test_wls_forced_on_unobservable_names_the_nodes(
+        served: TestClient, snapshot: Callable[..., dict[str, Any]]) -> None:
+    r = served.post(URL, params={"method": "wls"}, json=snapshot("3", 4242))
+    assert r.status_code == 422
+    err = r.json()["error"]
+    assert err["code"] == "not_observable"
+    assert err["details"] and all("." in node for node in err["details"])
+    assert "not observable" in err["message"]
+
+
+def test_wls_forced_answers_an_observable_snapshot(served: TestClient,
+                                                   snapshot: Callable[..., dict[str, Any]]) -> None:
+    doc = served.post(URL, params={"method": "wls"}, json=snapshot("1", 4242)).json()
+    assert doc["method_used"] == "wls" and doc["reason"].startswith("WLS (requested)")
+
+
+def test_auto_accepts_measurements_the_model_does_not_know(
+        served: TestClient, snapshot: Callable[..., dict[str, Any]]) -> None:
+    body = snapshot("3", 4242)
+    body["measurements"].append({"id": "vm-48-a", "type": "voltage_magnitude", "bus": "48",
+                                 "phase": "a", "vm_pu": 1.0, "sigma_vm_pu": 0.003})
+    r = served.post(URL, json=body)
+    assert r.status_code == 200, r.text
+    assert r.json()["ignored"] == ["vm-48-a"]
+
+
+def test_metrics_count_choices_and_fallbacks(served: TestClient,
+                                             snapshot: Callable[..., dict[str, Any]]) -> None:
+    served.post(URL, json=snapshot("1", 4242))
+    served.post(URL, json=snapshot("3", 4242))
+    text = served.get("/metrics").text
+    assert 'dsse_auto_choices_total{feeder="ieee123",method="wls"}' in text
+    assert 'dsse_auto_fallbacks_total{feeder="ieee123",reason="not_observable"}' in text
+    assert 'dsse_unobservable_snapshots_total{feeder="ieee123"}' in text
+    assert 'dsse_estimate_duration_seconds_count{feeder="ieee123",method="p2n2",status="ok"}' \
+        in text
+    assert 'route="/v1/feeders/{feeder}/estimate"' in text
+
+
+def test_auto_batch_equals_single_calls(served: TestClient,
+                                        snapshot: Callable[..., dict[str, Any]]) -> None:
+    bodies = [snapshot("1", 4242), snapshot("3", 4242), snapshot("1", 9000, seed=2)]
+    r = served.post(URL + "/batch", json={"snapshots": bodies})
+    assert r.status_code == 200, r.text
+    many = r.json()["estimates"]
+    assert [e["method_used"] for e in many] == ["wls", "p2n2", "wls"]
+    for body, est in zip(bodies, many, strict=True):
+        one = served.post(URL, json=body).json()
+        one.pop("elapsed_ms")
+        est.pop("elapsed_ms")
+        assert est == one
+
+
+def test_wls_batch_names_the_unobservable_snapshots(
+        served: TestClient, snapshot: Callable[..., dict[str, Any]]) -> None:
+    bodies = [snapshot("1", 4242), snapshot("3", 4242)]
+    r = served.post(URL + "/batch?method=wls", json={"snapshots": bodies})
+    assert r.status_code == 422
+    err = r.json()["error"]
+    assert err["code"] == "not_observable"
+    assert err["details"] and all(d.startswith("snapshots[1]: ") for d in err["details"])
+
+
+# --- the choice itself, on made-up outcomes -----------------------------------------------
+
+
+def _est(feeder: Feeder, method: str, **kw: Any) -> Estimate:
+    return Estimate(feeder=feeder, v_pu=np.ones(feeder.n_nodes, complex), method=method, **kw)
+
+
+def _diag(converged: bool = True, passed: bool = True) -> WlsDiagnostics:
+    return WlsDiagnostics(iterations=7, objective=120.0 if not passed else 30.0,
+                          chi2_threshold=58.6, chi2_passed=passed, degrees_of_freedom=36,
+                          largest_normalized_residual=9.0, largest_residual_id="load-S1a",
+                          converged=converged, bad_data_removed=["load-S7a"])
+
+
+def test_choice_chi2_failed(ieee123: Feeder) -> None:
+    fast = _est(ieee123, "p2n2", model={"arch": "p2n2"})
+    out = policy._choose(fast, _est(ieee123, "wls", wls=_diag(passed=False)))
+    assert out is fast and out.observable is True
+    assert out.reason.startswith("WLS chi-square test failed (J = 120 > 58.6)")
+    assert out.wls is not None and out.wls.bad_data_removed == ["load-S7a"]
+    assert policy.fallback_kind(out) == "chi2_failed"
+
+
+def test_choice_not_converged(ieee123: Feeder) -> None:
+    out = policy._choose(_est(ieee123, "p2n2"), ConvergenceError("30 iterations"))
+    assert out.method == "p2n2"
+    assert out.reason == "WLS did not converge (30 iterations); P2N2 answered"
+    assert policy.fallback_kind(out) == "not_converged"
+    out = policy._choose(_est(ieee123, "p2n2"), _est(ieee123, "wls", wls=_diag(converged=False)))
+    assert out.method == "p2n2" and "did not converge" in out.reason
+
+
+def test_choice_not_observable(ieee123: Feeder) -> None:
+    out = policy._choose(_est(ieee123, "p2n2"), NotObservableError(["48.a", "48.b"]))
+    assert out.observable is False
+    assert out.reason == ("not observable: 2 node(s) (48.a, 48.b) cannot be estimated by WLS; "
+                          "P2N2 answered")
+    assert policy.fallback_kind(out) == "not_observable"
+
+
+def test_choice_wls_when_p2n2_cannot(ieee123: Feeder) -> None:
+    w = _est(ieee123, "wls", wls=_diag())
+    out = policy._choose(DsseError("none of the inputs"), w)
+    assert out is w and out.reason.startswith("P2N2 cannot answer (none of the inputs)")
+    assert policy.fallback_kind(out) is None
+
+
+def test_non_finite_answers_become_errors(ieee123: Feeder) -> None:
+    e = _est(ieee123, "wls")
+    e.v_pu[3] = np.nan
+    (out,) = policy._timed([e], 0.0)
+    assert isinstance(out, DsseError) and "non-finite" in str(out)
+
+
+def test_unknown_method_is_refused(ieee123: Feeder) -> None:
+    with pytest.raises(ValueError):
+        policy.estimate(ieee123, None, [], "fastest")
+
+
+def test_standin_models_fixture_is_used(standin_models: Path) -> None:
+    assert (standin_models / "ieee123" / "p2n2.onnx").is_file()
+
+
+def test_choice_when_wls_refuses_the_snapshot(ieee123: Feeder) -> None:
+    from grid.errors import InvalidMeasurement
+
+    out = policy._choose(_est(ieee123, "p2n2"), InvalidMeasurement(["vm-1-a: no such meter"]))
+    assert out.method == "p2n2"
+    assert out.reason == ("WLS cannot estimate this snapshot (vm-1-a: no such meter); "
+                          "P2N2 answered")
+    assert policy.fallback_kind(out) == "wls_error"
