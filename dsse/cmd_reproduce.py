@@ -1,0 +1,49 @@
+"""``dsse evaluate`` and ``dsse reproduce``: accuracy figures on held-out snapshots.
+
+torch is imported inside the commands only.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Annotated
+
+import typer
+
+from dsse.cli import app, emit, friendly
+
+
+@app.command()
+@friendly
+def evaluate(
+    model_dir: Annotated[Path, typer.Argument(help="Model folder (feeder.json, p2n2.onnx, "
+                                                   "manifest.json).")],
+    wls_max: Annotated[int, typer.Option(help="Score WLS on at most this many snapshots.")] = 500,
+) -> None:
+    """Score the shipped P2N2 (onnxruntime), WLS and the baselines on held-out snapshots."""
+    from training.evaluate import evaluate_shipped
+
+    emit(evaluate_shipped(model_dir, wls_max=wls_max))
+
+
+@app.command()
+@friendly
+def reproduce(
+    quick: Annotated[bool, typer.Option(help="A short year and few epochs (minutes).")] = False,
+    out: Annotated[Path, typer.Option(help="Report folder.")] = Path("reports"),
+    model_dir: Annotated[Path, typer.Option(help="Model folder to ship P2N2 into.")] =
+        Path("models/ieee123"),
+    feeder: Annotated[Path, typer.Option(help="OpenDSS feeder.")] =
+        Path("feeders/ieee123/master.dss"),
+    seed: Annotated[int, typer.Option(help="Seed of splits, noise and weights.")] = 0,
+    ship: Annotated[bool, typer.Option(help="Export scenario 1's P2N2 to the model folder.")]
+        = True,
+) -> None:
+    """Simulate, train PAWNN and P2N2 for scenarios 1-3, score every method, write reports."""
+    from training.reproduce import reproduce as run
+
+    res = run(out_dir=out, feeder_dss=feeder, model_dir=model_dir, quick=quick, seed=seed,
+              ship=ship)
+    summary = {sc: {m: r[m].get("nu") for m in ("mean", "ridge", "wls", "pawnn", "p2n2")
+                    if m in r} for sc, r in res["scenarios"].items()}
+    emit({"nu": summary, "report": str(out / "README.md"), "seconds": res["meta"]["seconds"]})

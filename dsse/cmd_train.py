@@ -1,0 +1,149 @@
+"""``dsse train`` and ``dsse describe``: the neural estimators' commands.
+
+torch is imported inside the command functions only, so importing this module (which
+``dsse.cli`` does at start-up) costs nothing where torch is not installed.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Annotated, Any
+
+import typer
+
+from dsse.cli import app, emit, fail, friendly
+
+
+def describe_model_dir(model_dir: Path, scenario: str = "1", width: int = 2) -> dict[str, Any]:
+    """Partitions, layers and parameter counts of P2N2, PAWNN and a dense network.
+
+    Counts are of the network of ``width`` neurons per node (P2N2 with its boundary
+    readout) and, separately, of the linear input-to-output path each one carries.
+    """
+    from grid.features import InputLayout
+    from grid.feeder import Feeder
+    from grid.measurements import load_scenario, make_plan
+    from grid.topology import Topology, layout_input_buses
+
+    feeder = Feeder.load(model_dir)
+    sc = load_scenario(scenario)
+    plan = make_plan(feeder, sc)
+    layout = InputLayout.from_plan(plan)
+    topo = Topology.from_feeder(feeder, sc.pmu_buses)
+    im = topo.input_mask(layout_input_buses(feeder, plan, layout))
+    counts: dict[str, Any] = {}
+    for arch in ("p2n2", "pawnn"):
+        net = topo.parameter_count(arch, im, width, anchor=arch == "p2n2")
+        lin = 2 * int(topo.receptive_field(arch, im).sum())
+        counts[arch] = {"network": net, "linear_path": lin, "total": net + lin,
+                        "active_nodes_per_layer": topo.active(arch).sum(axis=1).tolist()}
+    dense = topo.parameter_count("dense", im, width)
+    counts["dense"] = {"network": dense, "linear_path": 2 * im.size,
+                       "total": dense + 2 * im.size}
+    counts["p2n2_over_pawnn"] = {
+        "network": round(counts["p2n2"]["network"] / counts["pawnn"]["network"], 4),
+        "total": round(counts["p2n2"]["total"] / counts["pawnn"]["total"], 4),
+    }
+    info = topo.describe()
+    return {
+        "feeder": feeder.name,
+        "scenario": sc.name,
+        "input_size": layout.size,
+        "width": width,
+        **info,
+        "parameters": counts,
+    }
+
+
+def _print_description(d: dict[str, Any]) -> None:
+    typer.echo(f"feeder {d['feeder']}: {d['buses']} buses, {d['nodes']} nodes, PMUs at "
+               f"{', '.join(d['pmu_buses']) or 'none'}; scenario {d['scenario']}: "
+               f"{d['input_size']} inputs")
+    typer.echo(f"{len(d['partitions'])} partitions (PMU vertex cut):")
+    for k, p in enumerate(d["partitions"], start=1):
+        buses = p["buses"]
+        shown = ", ".join(buses[:12]) + (f", … ({len(buses)} buses)" if len(buses) > 12 else "")
+        typer.echo(f"  {k}. diameter {p['diameter_hops']} hops (depth {p['depth']}), "
+                   f"farthest bus from its PMU {p['pmu_eccentricity_hops']} hops, PMUs "
+                   f"{', '.join(p['pmu_buses'])}: {shown}")
+    typer.echo(f"layers: {d['layers']} (the deepest partition)")
+    pc = d["parameters"]
+    typer.echo(f"parameters at {d['width']} neuron(s) per node (network + linear path):")
+    for arch in ("p2n2", "pawnn", "dense"):
+        c = pc[arch]
+        typer.echo(f"  {arch:6s} {c['network']:>11,d} + {c['linear_path']:>8,d} "
+                   f"= {c['total']:>11,d}")
+    r = pc["p2n2_over_pawnn"]
+    typer.echo(f"  p2n2 / pawnn: {r['network']:.3f} (network), {r['total']:.3f} (total)")
+
+
+@app.command()
+@friendly
+def describe(
+    model_dir: Annotated[Path, typer.Argument(help="Folder holding feeder.json.")],
+    scenario: Annotated[str, typer.Option(help="Scenario: 1, 2, 3, a name or YAML.")] = "1",
+    width: Annotated[int, typer.Option(help="Neurons per node.")] = 2,
+    as_json: Annotated[bool, typer.Option("--json", help="Print JSON.")] = False,
+) -> None:
+    """Print the PMU partitions, the layer count and the parameter counts."""
+    if width < 1:
+        fail("--width must be at least 1")
+    d = describe_model_dir(model_dir, scenario, width)
+    if as_json:
+        emit(d)
+    else:
+        _print_description(d)
+
+
+@app.command()
+@friendly
+def train(
+    model_dir: Annotated[Path, typer.Argument(help="Folder with feeder.json and truth/.")],
+    scenario: Annotated[str, typer.Option(help="Scenario: 1, 2, 3, a name or YAML.")] = "1",
+    arch: Annotated[str, typer.Option(help="p2n2 or pawnn.")] = "p2n2",
+    quick: Annotated[bool, typer.Option(help="A few epochs on a few thousand snapshots.")
+                     ] = False,
+    out: Annotated[Path | None, typer.Option(help="Output folder (default: MODEL_DIR).")
+                   ] = None,
+    split: Annotated[str, typer.Option(help="random, chronological or all.")] = "random",
+    width: Annotated[int | None, typer.Option(help="Neurons per node.")] = None,
+    epochs: Annotated[int | None, typer.Option(help="Maximum epochs.")] = None,
+    seed: Annotated[int, typer.Option(help="Seed of split, noise and weights.")] = 0,
+    threads: Annotated[int, typer.Option(help="torch threads.")] = 2,
+    budget_s: Annotated[float | None, typer.Option(
+        "--budget-s", help="Stop training after this many seconds (default 200).")] = None,
+) -> None:
+    """Train P2N2 or PAWNN on the simulated truth and export ONNX + manifest."""
+    from dataclasses import replace
+
+    from training.dataset import SPLITS, Dataset
+    from training.export import export
+    from training.train import QUICK, default_config
+
+    if arch not in ("p2n2", "pawnn"):
+        fail(f"--arch must be p2n2 or pawnn, got {arch!r}")
+    if split not in SPLITS:
+        fail(f"--split must be one of {', '.join(SPLITS)}, got {split!r}")
+    cfg = default_config(arch)
+    cfg = replace(cfg, split=split, seed=seed, threads=threads)
+    if quick:
+        cfg = replace(cfg, **QUICK)
+    if width is not None:
+        if width < 1:
+            fail("--width must be at least 1")
+        cfg = replace(cfg, model=replace(cfg.model, width=width))
+    if epochs is not None:
+        cfg = replace(cfg, epochs=max(1, epochs))
+    if budget_s is not None:
+        cfg = replace(cfg, max_seconds=budget_s if budget_s > 0 else None)
+    ds = Dataset.load(model_dir, scenario)
+    from training.train import train as run
+
+    res = run(ds, cfg, progress=True, desc=f"train {arch} {ds.plan.scenario.name}")
+    onnx_path, man_path = export(res, out or model_dir)
+    m = res.metrics
+    typer.echo(f"{arch} {ds.plan.scenario.name}: nu {m['nu']:.3g} pu^2, rmse {m['rmse_pu']:.3g} "
+               f"pu, angle mae {m['va_mae_deg']:.3g} deg on {m['snapshots']} {m['split']} "
+               f"snapshots; {res.model.n_params():,d} parameters; best epoch "
+               f"{res.best_epoch} of {len(res.history) - 1} in {res.seconds:.0f} s")
+    typer.echo(f"wrote {onnx_path} and {man_path}")

@@ -1,0 +1,281 @@
+"""PAWNN/P2N2 models, datasets, training, ONNX export and the train/describe commands."""
+
+from __future__ import annotations
+
+import json
+import shutil
+from dataclasses import replace
+
+import numpy as np
+import pytest
+import torch
+
+from grid.features import InputLayout
+from grid.measurements import parse_snapshot
+from grid.topology import Topology, layout_input_buses
+from tests.conftest import MODEL_DIR
+from training.dataset import Dataset, Missing, make_split
+from training.models import MaskedLinear, ModelConfig
+from training.train import (
+    TrainConfig,
+    build_model,
+    error_vs_missing,
+    evaluate_model,
+    held_out_inputs,
+    metrics,
+    predict,
+    train,
+)
+
+STEPS = 480
+
+
+@pytest.fixture(scope="module")
+def small_dir(tmp_path_factory):
+    """The IEEE 123 feeder with the first STEPS steps of the year simulated."""
+    from training.simulate import simulate
+
+    d = tmp_path_factory.mktemp("ieee123")
+    shutil.copy(MODEL_DIR / "feeder.json", d / "feeder.json")
+    simulate(d, snapshots=STEPS, workers=1, progress=False)
+    return d
+
+
+def _tiny(arch: str = "p2n2", **kw) -> TrainConfig:
+    model = ModelConfig(arch=arch, width=1, skip="field")
+    base = TrainConfig(model=model, epochs=4, batch_size=64, lr=2e-3, patience=10,
+                       skip_draws=2, skip_lr_scale=0.0, max_seconds=60,
+                       missing=Missing(share=0.5, max_count=5))
+    return replace(base, **kw)
+
+
+@pytest.fixture(scope="module")
+def trained(small_dir):
+    ds = Dataset.load(small_dir, "1")
+    return train(ds, _tiny())
+
+
+def test_masked_weights_are_zero_and_stay_zero():
+    torch.manual_seed(0)
+    rng = np.random.default_rng(0)
+    mask = rng.random((12, 9)) < 0.3
+    mask[0] = False  # a row with nothing to read
+    lin = MaskedLinear(mask)
+    assert (lin.weight.detach().numpy()[~mask] == 0).all()
+    assert (lin.weight.detach().numpy()[mask] != 0).all()
+    opt = torch.optim.AdamW(lin.parameters(), lr=0.05, weight_decay=0.1)
+    x = torch.randn(64, 9)
+    y = torch.randn(64, 12)
+    for _ in range(50):
+        loss = ((lin(x) - y) ** 2).mean()
+        opt.zero_grad()
+        loss.backward()
+        assert (lin.weight.grad.numpy()[~mask] == 0).all()
+        opt.step()
+    w = lin.weight.detach().numpy()
+    assert (w[~mask] == 0.0).all()
+    assert lin.n_params() == int(mask.sum()) + 12
+    # the layer computes x @ (W * mask).T + b even if a masked weight is set by hand
+    with torch.no_grad():
+        lin.weight[0, 0] = 5.0
+    out = lin(x).detach().numpy()
+    np.testing.assert_allclose(out[:, 0], lin.bias.detach().numpy()[0], atol=1e-6)
+
+
+@pytest.mark.parametrize("arch", ["p2n2", "pawnn"])
+def test_model_structure_follows_the_topology(ieee123, small_dir, arch):
+    ds = Dataset.load(small_dir, "1")
+    topo = Topology.from_feeder(ieee123)
+    im = topo.input_mask(layout_input_buses(ieee123, ds.plan, ds.layout))
+    k = 2
+    model = build_model(ds, ModelConfig(arch=arch, width=k, skip="none", anchor=True), topo=topo)
+    assert model.n_layers == 18
+    assert model.n_active == topo.active(arch).sum(axis=1).tolist()
+    assert model.n_params() == topo.parameter_count(arch, im, k, anchor=arch == "p2n2")
+    # the width kron: each node's k x k block is all on or all off
+    order = model.order.numpy()
+    hm = topo.hidden_masks(arch)
+    for layer, lin in enumerate(model.hidden, start=1):
+        a, b = model.n_active[layer], model.n_active[layer - 1]
+        node = hm[layer - 1][np.ix_(order[:a], order[:b])]
+        np.testing.assert_array_equal(lin.mask.numpy(), np.kron(node, np.ones((k, k))))
+    x = torch.as_tensor(ds.inputs(np.arange(5)))
+    vm, va = model(x)
+    assert vm.shape == (5, 247) and va.shape == (5, 247)
+
+
+def test_p2n2_has_fewer_parameters_than_pawnn(small_dir):
+    ds = Dataset.load(small_dir, "1")
+    p = build_model(ds, ModelConfig(arch="p2n2", width=2, skip="none", anchor=False))
+    pa = build_model(ds, ModelConfig(arch="p2n2", width=2, skip="none", anchor=True))
+    w = build_model(ds, ModelConfig(arch="pawnn", width=2, skip="none"))
+    assert p.n_params() < 0.88 * w.n_params()
+    assert p.n_params() < pa.n_params() < 0.92 * w.n_params()
+    assert p.n_active[-1] == 103 and w.n_active[-1] == 247
+
+
+def test_splits():
+    s = make_split(35_040, "random", seed=3)
+    assert s.test.size == 3504 and s.train.size + s.val.size == 35_040 - 3504
+    assert len(set(s.train) | set(s.val) | set(s.test)) == 35_040
+    c = make_split(35_040, "chronological", seed=3, start="2023-01-01T00:00:00")
+    assert c.test.size == 31 * 96 and c.test.min() == 334 * 96
+    assert max(c.train.max(), c.val.max()) < c.test.min()
+    a = make_split(1000, "all")
+    assert a.test.size == 0 and a.train.size + a.val.size == 1000
+    assert np.array_equal(make_split(500, "random", 1).train, make_split(500, "random", 1).train)
+
+
+def test_dataset_draws_and_missing_meters(small_dir):
+    ds = Dataset.load(small_dir, "3")
+    rows = np.arange(40)
+    ds.fit_normalization(rows)
+    x1 = ds.inputs(rows, seed=1, epoch=0)
+    assert x1.shape == (40, ds.layout.size) and x1.dtype == np.float32
+    np.testing.assert_array_equal(x1, ds.inputs(rows, seed=1, epoch=0))
+    assert not np.array_equal(x1, ds.inputs(rows, seed=1, epoch=1))
+    vm, va = ds.targets(rows)
+    np.testing.assert_allclose(vm, np.abs(ds.truth.voltages_pu[:40]))
+    assert va.min() > -180 and va.max() <= 180
+    xm = ds.inputs(rows, seed=1, epoch=0, missing=Missing(count=4))
+    ind = xm[:, ds.layout.n_features:]
+    kinds = np.array(ds.layout.kinds)
+    assert (ind.sum(axis=1) == 4).all()
+    assert (ind[:, kinds != "power"] == 0).all()
+    cols = ds.power_feature_columns()
+    miss_cols = np.repeat(ind[:, kinds == "power"] > 0, 2, axis=1)
+    np.testing.assert_allclose(xm[:, cols][miss_cols],
+                               np.tile(ds.layout.defaults[cols], (40, 1))[miss_cols])
+    keep = ~np.repeat(ind > 0, [2] * len(kinds), axis=1)
+    nf = ds.layout.n_features
+    np.testing.assert_array_equal(xm[:, :nf][keep], x1[:, :nf][keep])
+
+
+def test_training_beats_the_mean_and_keeps_masks(trained):
+    res = trained
+    ds = res.dataset
+    rows = res.split.test
+    vm_t, _ = ds.targets(rows)
+    mean_nu = metrics(np.tile(ds.vm_pu[res.split.train].mean(axis=0), (rows.size, 1)), vm_t)["nu"]
+    assert res.metrics["nu"] < 0.05 * mean_nu
+    assert res.metrics["va_mae_deg"] < 0.05
+    assert set(res.metrics) >= {"nu", "mae_pu", "rmse_pu", "max_pu", "va_mae_deg"}
+    for lay in res.model.masked_layers():
+        w = lay.weight.detach().numpy()
+        assert (w[lay.mask.numpy() == 0] == 0.0).all()
+    assert len(res.history) >= 2 and res.best_epoch <= len(res.history) - 1
+    # the same seed gives the same model
+    again = train(ds, res.config)
+    assert again.metrics["nu"] == pytest.approx(res.metrics["nu"], rel=1e-6)
+
+
+def test_error_grows_with_missing_meters(trained):
+    rows = trained.split.test
+    curve = error_vs_missing(trained, rows, counts=(0, 10, 40))
+    assert [c["missing"] for c in curve] == [0, 10, 40]
+    assert curve[0]["nu"] == pytest.approx(evaluate_model(trained, rows)["nu"])
+    assert curve[0]["nu"] < curve[2]["nu"]
+
+
+def test_onnx_export_matches_torch_and_manifest_shape(trained, tmp_path):
+    import onnx
+
+    from training.export import export, onnx_session
+
+    onnx_path, man_path = export(trained, tmp_path)
+    assert onnx_path.name == "p2n2.onnx" and man_path.name == "manifest.json"
+    onnx.checker.check_model(onnx.load(str(onnx_path)), full_check=True)
+    man = json.loads(man_path.read_text())
+    ds = trained.dataset
+    assert man["format"] == "dsse-p2n2/1"
+    assert man["feeder"] == "ieee123" and man["feeder_sha256"] == ds.feeder.sha256
+    assert man["arch"] == "p2n2"
+    assert man["scenario"] == ds.plan.scenario.to_dict()
+    assert man["input_size"] == ds.layout.size
+    assert [i["id"] for i in man["inputs"]] == list(ds.layout.ids)
+    assert man["outputs"] == {"nodes": ds.feeder.nodes}
+    assert man["onnx"]["file"] == "p2n2.onnx" and man["onnx"]["input"] == "x"
+    assert man["onnx"]["outputs"] == ["vm_pu", "va_deg"]
+    import hashlib
+
+    assert man["onnx"]["sha256"] == hashlib.sha256(onnx_path.read_bytes()).hexdigest()
+    assert isinstance(man["params"], int) and man["params"] == trained.model.n_params()
+    assert set(man["metrics"]) >= {"nu", "mae_pu", "rmse_pu", "max_pu", "va_mae_deg"}
+    assert len(man["training_data_sha256"]) == 64 and isinstance(man["version"], str)
+
+    # 1,000 snapshots (the small truth drawn with fresh noise, some meters missing)
+    rows = np.resize(np.arange(ds.steps), 1000)
+    x = ds.inputs(rows, seed=9, epoch=0, missing=Missing(share=0.3, max_count=5))
+    sess = onnx_session(onnx_path)
+    vm_o, va_o = sess.run(["vm_pu", "va_deg"], {"x": x})
+    vm_t, va_t = predict(trained.model, x)
+    assert vm_o.shape == (1000, 247)
+    np.testing.assert_allclose(vm_o, vm_t, rtol=0, atol=1e-5)
+    np.testing.assert_allclose(va_o, va_t, rtol=0, atol=1e-5)
+
+
+def test_manifest_layout_serves_a_snapshot_like_training(trained, tmp_path):
+    from training.export import export, onnx_session
+    from training.snapshots import snapshot_from_truth
+
+    onnx_path, man_path = export(trained, tmp_path, onnx_name="m.onnx", manifest_name="m.json")
+    man = json.loads(man_path.read_text())
+    layout = InputLayout.from_manifest(man["inputs"])
+    ds = trained.dataset
+    assert layout.ids == ds.layout.ids
+    np.testing.assert_allclose(layout.defaults, ds.layout.defaults)
+    body = snapshot_from_truth(ds.plan, ds.truth, 7, 7, seed=3, noiseless=False,
+                               with_truth=False)
+    body["measurements"] = [m for m in body["measurements"] if m["id"] != "load-S1a"]
+    meas = parse_snapshot(ds.feeder, body, defaults=ds.plan)
+    x, imputed, ignored = layout.encode(meas)
+    assert imputed == ["load-S1a"] and ignored == []
+    vm_o, _ = onnx_session(onnx_path).run(["vm_pu", "va_deg"], {"x": x[None, :]})
+    err = np.abs(vm_o[0] - ds.vm_pu[7])
+    assert err.max() < 0.01
+
+
+def test_train_and_describe_commands(small_dir, tmp_path):
+    from typer.testing import CliRunner
+
+    from dsse.cli import app
+
+    runner = CliRunner()
+    r = runner.invoke(app, ["describe", str(small_dir), "--json"])
+    assert r.exit_code == 0, r.output
+    d = json.loads(r.output)
+    assert d["layers"] == 18
+    assert [p["diameter_hops"] for p in d["partitions"]] == [16, 18, 5, 2]
+    pc = d["parameters"]
+    assert pc["p2n2"]["network"] < pc["pawnn"]["network"] < pc["dense"]["network"]
+    r = runner.invoke(app, ["describe", str(small_dir)])
+    assert r.exit_code == 0 and "layers: 18" in r.output
+    r = runner.invoke(app, ["train", str(small_dir), "--scenario", "2", "--arch", "pawnn",
+                            "--quick", "--out", str(tmp_path)])
+    assert r.exit_code == 0, r.output
+    man = json.loads((tmp_path / "pawnn.manifest.json").read_text())
+    assert man["arch"] == "pawnn" and man["scenario"]["name"] == "scenario-2"
+    assert (tmp_path / "pawnn.onnx").is_file()
+    r = runner.invoke(app, ["train", str(small_dir), "--arch", "mlp", "--quick"])
+    assert r.exit_code == 1 and "--arch must be p2n2 or pawnn" in r.output
+
+
+def test_test_inputs_are_shared_and_fixed(trained):
+    rows = trained.split.test[:10]
+    a = held_out_inputs(trained.dataset, rows, 0)
+    b = held_out_inputs(trained.dataset, rows, 0)
+    np.testing.assert_array_equal(a, b)
+    m = held_out_inputs(trained.dataset, rows, 0, Missing(count=3))
+    nf = trained.dataset.layout.n_features
+    assert (m[:, nf:].sum(axis=1) == 3).all()
+
+
+def test_baselines_and_other_truth_use_the_same_inputs(trained):
+    from training.train import baseline_metrics, evaluate_on_truth
+
+    rows = trained.split.test
+    same = evaluate_on_truth(trained, trained.dataset.truth, rows)
+    assert same["nu"] == pytest.approx(evaluate_model(trained, rows)["nu"], rel=1e-9)
+    base = baseline_metrics(trained, rows)
+    assert base["ridge"]["nu"] < 0.05 * base["mean"]["nu"]
+    assert base["mean"]["snapshots"] == rows.size

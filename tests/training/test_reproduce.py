@@ -1,0 +1,53 @@
+"""The whole study end to end on a short year (``dsse reproduce --quick``)."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+
+from tests.conftest import FEEDER_DSS, ROOT
+
+
+@pytest.fixture(scope="module")
+def quick_run(tmp_path_factory):
+    from training.reproduce import reproduce
+
+    out = tmp_path_factory.mktemp("reports")
+    reproduce(out_dir=out, feeder_dss=FEEDER_DSS, model_dir=ROOT / "models" / "ieee123",
+              quick=True, ship=False, progress=False)
+    return out
+
+
+def test_results_document(quick_run):
+    res = json.loads((quick_run / "results.json").read_text())
+    assert set(res["scenarios"]) == {"1", "2", "3"}
+    for sc, by in res["scenarios"].items():
+        assert {"mean", "ridge", "wls", "pawnn", "p2n2"} <= set(by)
+        for m in ("mean", "ridge", "pawnn", "p2n2"):
+            r = by[m]
+            assert r["nu"] > 0 and r["mae_pu"] > 0 and r["rmse_pu"] >= r["mae_pu"]
+            assert r["max_pu"] >= r["rmse_pu"]
+            assert "va_mae_deg" in r and "params" in r and "ms_per_snapshot" in r
+        # even a few epochs on a month of data learn far more than the mean
+        assert by["p2n2"]["nu"] < by["mean"]["nu"] / 50, sc
+        assert by["p2n2"]["params"] < by["pawnn"]["params"]
+    assert res["scenarios"]["3"]["wls"]["nu"] is None
+    assert res["scenarios"]["3"]["wls"]["unobservable"] == res["scenarios"]["3"]["wls"]["tried"]
+    assert res["scenarios"]["1"]["wls"]["unobservable"] == 0
+    assert res["scenarios"]["1"]["wls"]["nu"] > 0
+    for key in ("chronological", "unseen_profile_seed", "variability_50", "missing_meters"):
+        assert res[key], key
+    missing = res["missing_meters"]["1"]
+    assert [r["missing"] for r in missing] == sorted(r["missing"] for r in missing)
+
+
+def test_report_and_figures(quick_run):
+    text = (quick_run / "README.md").read_text()
+    assert "Table I" in text and "Table II" in text
+    assert "0.0346" in text  # the paper's figure beside ours
+    res = json.loads((quick_run / "results.json").read_text())
+    for name in res["meta"]["figures"]:
+        png = quick_run / name
+        assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+        assert png.stat().st_size > 10_000

@@ -1,0 +1,212 @@
+"""ONNX export of a trained PAWNN/P2N2 and the ``manifest.json`` the service reads.
+
+The exported graph takes the raw :class:`~grid.features.InputLayout` vector ``x`` of
+shape (batch, size) and gives ``vm_pu`` and ``va_deg`` of shape (batch, nodes), nodes in
+the feeder's order. The masks are baked in (every weight is its masked value; pruned
+weights are stored as zeros or, for pruned neurons, not at all) and so are the input and
+output normalisation. The manifest::
+
+    {"format": "dsse-p2n2/1", "feeder", "feeder_sha256", "arch", "scenario",
+     "inputs": [per measurement: id, type, bus, features, defaults, mean, std, ...],
+     "input_size", "outputs": {"nodes": [...]},
+     "onnx": {"file", "sha256", "input": "x", "outputs": ["vm_pu", "va_deg"], "opset"},
+     "training_data_sha256", "metrics": {...}, "params", "version",
+     "model": {...}, "training": {...}, "topology": {...}}
+"""
+
+from __future__ import annotations
+
+import copy
+import datetime as dt
+import hashlib
+import json
+from importlib.metadata import PackageNotFoundError, version
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+import torch.nn.functional as F  # noqa: N812
+from torch import nn
+
+from grid.errors import ModelError
+from training.dataset import truth_sha256
+from training.models import MaskedLinear, PhysicsAwareNet
+from training.train import TrainResult
+
+FORMAT = "dsse-p2n2/1"
+OPSET = 17
+INPUT_NAME = "x"
+OUTPUT_NAMES = ("vm_pu", "va_deg")
+PARITY_ATOL = 1e-5
+
+
+class _BakedLinear(nn.Module):
+    """A linear layer with a constant (already masked) weight."""
+
+    def __init__(self, lin: MaskedLinear) -> None:
+        super().__init__()
+        self.register_buffer("weight", lin.effective_weight().detach().clone())
+        self.register_buffer("bias", None if lin.bias is None else lin.bias.detach().clone())
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return F.linear(x, self.weight, self.bias)
+
+
+def baked(model: PhysicsAwareNet) -> nn.Module:
+    """A copy of the model whose masked layers are plain constants (what gets exported)."""
+    out = copy.deepcopy(model).eval()
+    for name, mod in list(out.named_modules()):
+        for child_name, child in list(mod.named_children()):
+            if isinstance(child, MaskedLinear):
+                setattr(mod, child_name, _BakedLinear(child))
+        del name
+    return out
+
+
+def _sha256_file(path: Path) -> str:
+    h = hashlib.sha256()
+    with path.open("rb") as fh:
+        for chunk in iter(lambda: fh.read(1 << 20), b""):
+            h.update(chunk)
+    return h.hexdigest()
+
+
+def package_version() -> str:
+    """Version of the installed ``dsse`` package."""
+    try:
+        return version("dsse")
+    except PackageNotFoundError:  # pragma: no cover - running from a plain checkout
+        return "0+unknown"
+
+
+def export_onnx(model: PhysicsAwareNet, path: str | Path) -> Path:
+    """Write the model as ONNX (masks and normalisation baked in) and check it.
+
+    Raises:
+        ModelError: the written graph fails ``onnx.checker``.
+    """
+    import onnx
+
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    m = baked(model)
+    example = model.in_mean.detach().clone()[None, :].repeat(2, 1)
+    torch.onnx.export(
+        m, (example,), str(path), dynamo=False, opset_version=OPSET,
+        input_names=[INPUT_NAME], output_names=list(OUTPUT_NAMES),
+        dynamic_axes={INPUT_NAME: {0: "batch"}, OUTPUT_NAMES[0]: {0: "batch"},
+                      OUTPUT_NAMES[1]: {0: "batch"}},
+        do_constant_folding=True)
+    proto = onnx.load(str(path))
+    try:
+        onnx.checker.check_model(proto, full_check=True)
+    except onnx.checker.ValidationError as exc:
+        raise ModelError(f"{path}: exported graph is invalid: {exc}") from exc
+    return path
+
+
+def onnx_session(path: str | Path, threads: int = 1) -> Any:
+    """An onnxruntime CPU session with ``threads`` intra-op threads."""
+    import onnxruntime as ort
+
+    so = ort.SessionOptions()
+    so.intra_op_num_threads = threads
+    so.inter_op_num_threads = 1
+    so.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
+    return ort.InferenceSession(str(path), sess_options=so, providers=["CPUExecutionProvider"])
+
+
+def parity(model: PhysicsAwareNet, path: str | Path, x: np.ndarray) -> float:
+    """Largest absolute difference between torch and onnxruntime outputs on ``x``."""
+    sess = onnx_session(path)
+    vm_o, va_o = sess.run(list(OUTPUT_NAMES), {INPUT_NAME: np.asarray(x, dtype=np.float32)})
+    with torch.no_grad():
+        vm_t, va_t = model.eval()(torch.as_tensor(np.asarray(x, dtype=np.float32)))
+    return float(max(np.abs(vm_o - vm_t.numpy()).max(), np.abs(va_o - va_t.numpy()).max()))
+
+
+def manifest(res: TrainResult, onnx_path: Path, extra: dict[str, Any] | None = None,
+             ) -> dict[str, Any]:
+    """The manifest of an exported model (see the module docstring)."""
+    ds = res.dataset
+    nf = ds.layout.n_features
+    model = res.model
+    if not (np.allclose(model.in_mean.numpy(), ds.feature_mean, rtol=1e-6, atol=1e-6)
+            and np.allclose(model.in_std.numpy(), ds.feature_std, rtol=1e-6)):
+        raise ModelError("the dataset's normalization is not the model's: export the result "
+                         "train() returned")
+    topo_info = {
+        "layers": model.n_layers,
+        "active_nodes_per_layer": model.n_active,
+        "pmu_buses": [p.bus for p in ds.feeder.pmus] if ds.plan.scenario.pmu_buses is None
+        else list(ds.plan.scenario.pmu_buses),
+    }
+    doc: dict[str, Any] = {
+        "format": FORMAT,
+        "feeder": ds.feeder.name,
+        "feeder_sha256": ds.feeder.sha256,
+        "arch": model.config.arch,
+        "scenario": ds.plan.scenario.to_dict(),
+        "inputs": ds.layout.to_manifest(ds.plan, ds.feature_mean[:nf], ds.feature_std[:nf]),
+        "input_size": int(ds.layout.size),
+        "outputs": {"nodes": list(ds.feeder.nodes)},
+        "onnx": {"file": onnx_path.name, "sha256": _sha256_file(onnx_path),
+                 "input": INPUT_NAME, "outputs": list(OUTPUT_NAMES), "opset": OPSET},
+        "training_data_sha256": truth_sha256(ds.truth),
+        "metrics": {k: v for k, v in res.metrics.items()},
+        "params": int(model.n_params()),
+        "params_network": int(model.n_params(include_skip=False)),
+        "version": package_version(),
+        "model": model.config.to_json(),
+        "training": {
+            **{k: v for k, v in res.config.to_json().items() if k != "model"},
+            "split_sizes": res.split.to_json(),
+            "best_epoch": res.best_epoch,
+            "epochs_run": len(res.history) - 1,
+            "seconds": round(res.seconds, 1),
+            "truth_steps": ds.steps,
+            "profile_seed": ds.truth.metadata.get("seed"),
+            "torch": torch.__version__,
+            "created": dt.datetime.now(dt.UTC).replace(microsecond=0).isoformat(),
+        },
+        "topology": topo_info,
+    }
+    if extra:
+        doc.update(extra)
+    return doc
+
+
+def export(res: TrainResult, out_dir: str | Path, onnx_name: str | None = None,
+           manifest_name: str | None = None, check_rows: int = 256,
+           extra: dict[str, Any] | None = None) -> tuple[Path, Path]:
+    """Export a trained model: ONNX file and manifest beside it.
+
+    Args:
+        res: the training result.
+        out_dir: folder to write into.
+        onnx_name: file name; ``<arch>.onnx`` when None.
+        manifest_name: file name; ``manifest.json`` for P2N2, ``<arch>.manifest.json``
+            otherwise, when None.
+        check_rows: test snapshots on which onnxruntime must match torch.
+        extra: keys added to the manifest.
+
+    Raises:
+        ModelError: the graph is invalid or onnxruntime disagrees with torch.
+    """
+    out = Path(out_dir)
+    arch = res.model.config.arch
+    onnx_path = export_onnx(res.model, out / (onnx_name or f"{arch}.onnx"))
+    rows = res.split.test if res.split.test.size else res.split.val
+    from training.train import held_out_inputs
+
+    x = held_out_inputs(res.dataset, rows[:check_rows], res.config.seed)
+    diff = parity(res.model, onnx_path, x)
+    if not diff <= PARITY_ATOL:
+        raise ModelError(f"{onnx_path}: onnxruntime differs from torch by {diff:.3g}")
+    doc = manifest(res, onnx_path, extra)
+    doc["onnx"]["parity_max_abs"] = diff
+    name = manifest_name or ("manifest.json" if arch == "p2n2" else f"{arch}.manifest.json")
+    man_path = out / name
+    man_path.write_text(json.dumps(doc, indent=1) + "\n")
+    return onnx_path, man_path

@@ -1,0 +1,388 @@
+"""``dsse reproduce``: the paper's study end to end, and the figures to beat it.
+
+On ``feeders/ieee123``: import the feeder, simulate the year, train PAWNN and P2N2 for
+scenarios 1-3, and score WLS, PAWNN, P2N2 and the ``mean`` and ``ridge`` baselines on
+the same held-out snapshots. Beside the paper's random 90/10 split the run reports a
+chronological split (first eleven months / last month), operating points simulated with
+a profile seed no model saw, a second load-variability level (50 %), and the error
+against the number of missing meters. Writes ``results.json``, ``README.md`` (the
+paper's Tables I and II beside ours) and the figures; ships scenario 1's P2N2 to
+``models/ieee123`` unless told not to.
+"""
+
+from __future__ import annotations
+
+import json
+import platform
+import shutil
+import tempfile
+import time
+from dataclasses import replace
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from grid.feeder import Feeder
+from training.dataset import Dataset
+from training.evaluate import (
+    evaluate_methods,
+    node_errors,
+    plot_error_distribution,
+    plot_profile,
+    profile_along_feeder,
+)
+from training.profiles import ProfileConfig
+from training.simulate import Truth, simulate
+from training.train import QUICK, TrainResult, default_config, error_vs_missing, train
+
+PAPER_NU = {"1": {"wls": 0.0019, "pawnn": 0.0345, "p2n2": 0.0346},
+            "2": {"wls": 0.1188, "pawnn": 0.0344, "p2n2": 0.0346},
+            "3": {"wls": None, "pawnn": 0.0342, "p2n2": 0.0347}}
+PAPER_S = {"1": {"wls": 2.7299, "pawnn": 0.0198, "p2n2": 0.0173},
+           "2": {"wls": 2.8212, "pawnn": 0.0189, "p2n2": 0.0171},
+           "3": {"wls": None, "pawnn": 0.0172, "p2n2": 0.0156}}
+METHODS = ("mean", "ridge", "wls", "pawnn", "p2n2")
+QUICK_STEPS = 2500
+FULL_EPOCHS = 14
+
+
+def _truth_for(folder: Path, steps: int | None, config: ProfileConfig, progress: bool) -> Truth:
+    """The stored truth of ``folder`` if it matches, else a fresh simulation."""
+    feeder = Feeder.load(folder)
+    try:
+        t = Truth.load(folder, mmap=False)
+        meta = t.metadata
+        want = steps or 35_040
+        if (meta.get("feeder_sha256") == feeder.sha256 and meta.get("seed") == config.seed
+                and abs(meta.get("sigma", -1) - config.sigma) < 1e-12 and t.steps == want):
+            return t
+    except Exception:  # noqa: BLE001 - anything stale or partial is simulated again
+        pass
+    return simulate(folder, snapshots=steps, config=config, progress=progress)
+
+
+def _config(arch: str, quick: bool, budget_s: float | None, **over: Any) -> Any:
+    cfg = default_config(arch, **over)
+    if quick:
+        cfg = replace(cfg, **QUICK)
+    elif budget_s is not None:
+        # the one-cycle schedule spans the epochs: size them so it completes in the budget
+        cfg = replace(cfg, max_seconds=budget_s, epochs=FULL_EPOCHS)
+    return cfg
+
+
+def reproduce(
+    out_dir: str | Path = "reports",
+    feeder_dss: str | Path = "feeders/ieee123/master.dss",
+    model_dir: str | Path = "models/ieee123",
+    quick: bool = False,
+    seed: int = 0,
+    ship: bool = True,
+    progress: bool = True,
+    budget_s: float | None = 170.0,
+) -> dict[str, Any]:
+    """Run the whole study; returns the results document (also written to ``out_dir``).
+
+    Args:
+        out_dir: where ``results.json``, ``README.md`` and the figures go.
+        feeder_dss: the OpenDSS feeder.
+        model_dir: the model folder (``feeder.json``; the truth is simulated under it).
+        quick: a short year and few epochs (a few minutes), in a temporary folder.
+        seed: seed of splits, noise and weights.
+        ship: export scenario 1's P2N2 to ``model_dir`` (full runs only).
+        progress: progress bars.
+        budget_s: training time limit of each network (full runs).
+    """
+    from training.export import export
+    from training.opendss import import_feeder, write_feeder
+
+    t_start = time.perf_counter()
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    tmp = Path(tempfile.mkdtemp(prefix="dsse-reproduce-"))
+    steps = QUICK_STEPS if quick else None
+    doc = import_feeder(feeder_dss, ["149", "60"], name="ieee123")
+    work = Path(model_dir)
+    if quick or not (work / "feeder.json").is_file() or \
+            Feeder.load(work).sha256 != Feeder(doc).sha256:
+        work = tmp / "ieee123"
+        write_feeder(doc, work)
+    truth = _truth_for(work, steps, ProfileConfig(seed=0), progress)
+    timings: dict[str, float] = {"simulate_s": truth.metadata.get("elapsed_s", 0.0)}
+
+    results: dict[str, Any] = {"scenarios": {}, "chronological": {}, "unseen_profile_seed": {},
+                               "variability_50": {}, "missing_meters": {}}
+    trained: dict[str, dict[str, TrainResult]] = {}
+    datasets: dict[str, Dataset] = {}
+    profiles: dict[str, Any] = {}
+    wls_max = 200 if quick else 1500
+    for sc in ("1", "2", "3"):
+        ds = Dataset.load(work, sc, truth=truth)
+        split = ds.split("random", seed)
+        nets = {}
+        for arch in ("pawnn", "p2n2"):
+            nets[arch] = train(ds, _config(arch, quick, budget_s, seed=seed), progress=progress,
+                               split=split, desc=f"scenario {sc} {arch}")
+        results["scenarios"][sc] = evaluate_methods(ds, split, seed, nets, wls_max=wls_max)
+        trained[sc], datasets[sc] = nets, ds
+        # the snapshot with the lowest voltage of the test rows shows the most
+        vm_t, _ = ds.targets(split.test)
+        row = int(split.test[int(np.argmin(vm_t.min(axis=1)))])
+        profiles[sc] = profile_along_feeder(ds, row, seed, nets)
+    timings["main_s"] = time.perf_counter() - t_start
+
+    # chronological split: train on the first eleven months, test on the last
+    for sc in ("1",) if quick else ("1", "2", "3"):
+        ds = replace(datasets[sc])
+        split = ds.split("chronological", seed)
+        res = train(ds, _config("p2n2", quick, budget_s, seed=seed, split="chronological"),
+                    progress=progress, split=split, desc=f"chronological {sc} p2n2")
+        results["chronological"][sc] = evaluate_methods(ds, split, seed, {"p2n2": res},
+                                                        wls_max=200 if quick else 1000)
+    timings["chronological_s"] = time.perf_counter() - t_start - timings["main_s"]
+
+    # operating points of a profile seed no model saw
+    other = tmp / "seed1"
+    write_feeder(doc if work != Path(model_dir) else Feeder.load(work).data, other)
+    t1 = simulate(other, snapshots=steps, config=ProfileConfig(seed=1), progress=progress)
+    rows1 = np.random.default_rng([seed, 5]).choice(t1.steps, size=min(3504, t1.steps),
+                                                    replace=False)
+    for sc in ("1", "2", "3"):
+        ds = datasets[sc]
+        split = ds.split("random", seed)
+        ds1 = ds.with_truth(t1)
+        res = evaluate_methods(ds1, replace(split, test=np.sort(rows1)), seed, trained[sc],
+                               wls=False, rows=np.sort(rows1))
+        # the baselines are fitted on the original year's training rows
+        base = _baselines_on(ds, split, ds1, np.sort(rows1), seed)
+        res.update(base)
+        results["unseen_profile_seed"][sc] = res
+
+    # a second load-variability level
+    var = tmp / "var50"
+    write_feeder(Feeder.load(work).data, var)
+    t50 = simulate(var, snapshots=steps, config=ProfileConfig(seed=0, sigma=0.5),
+                   progress=progress)
+    ds50 = Dataset.load(var, "1", truth=t50)
+    split50 = ds50.split("random", seed)
+    nets50 = {"p2n2": train(ds50, _config("p2n2", quick, budget_s, seed=seed), progress=progress,
+                            split=split50, desc="variability 50% p2n2")}
+    results["variability_50"]["1"] = evaluate_methods(ds50, split50, seed, nets50,
+                                                      wls_max=200 if quick else 1000)
+
+    # error against the number of missing meters (scenario 1's P2N2)
+    s1 = trained["1"]["p2n2"]
+    results["missing_meters"]["1"] = error_vs_missing(s1, datasets["1"].split("random",
+                                                                              seed).test)
+
+    # figures
+    figures = []
+    for sc, prof in profiles.items():
+        p = plot_profile(prof, f"Scenario {sc}: phase A voltage magnitude, test snapshot "
+                         f"{prof['row']}", out / f"fig_profile_scenario{sc}.png")
+        figures.append(p.name)
+        results["scenarios"][sc]["_profile_row"] = prof["row"]
+    ds1s = datasets["1"]
+    split1 = ds1s.split("random", seed)
+    errs = node_errors(ds1s, split1.test, seed, trained["1"], split1)
+    figures.append(plot_error_distribution(
+        errs, "Scenario 1: per-node magnitude errors on the test snapshots",
+        out / "fig_error_distribution.png").name)
+    figures.append(_plot_missing(results["missing_meters"]["1"], out / "fig_missing_meters.png"))
+
+    if ship and not quick:
+        export(s1, model_dir, extra={"reproduce": {"split": "random", "seed": seed}})
+
+    from grid.topology import Topology
+
+    topo = Topology.from_feeder(Feeder.load(work))
+    results["topology"] = topo.describe()
+    results["meta"] = {
+        "quick": quick, "seed": seed, "steps": int(truth.steps),
+        "feeder_sha256": Feeder.load(work).sha256, "figures": figures,
+        "seconds": round(time.perf_counter() - t_start, 1),
+        "machine": f"{platform.machine()}, {platform.python_version()}",
+        "paper": {"nu": PAPER_NU, "seconds_per_snapshot": PAPER_S},
+        "timings": {k: round(v, 1) for k, v in timings.items()},
+    }
+    (out / "results.json").write_text(json.dumps(_clean(results), indent=1) + "\n")
+    (out / "README.md").write_text(render_readme(results))
+    shutil.rmtree(tmp, ignore_errors=True)
+    return results
+
+
+def _baselines_on(ds: Dataset, split: Any, test_ds: Dataset, rows: np.ndarray, seed: int,
+                  ) -> dict[str, Any]:
+    from training.baselines import MeanBaseline, RidgeBaseline
+    from training.dataset import STREAM_TRAIN
+    from training.train import metrics, test_inputs
+
+    x = test_inputs(test_ds, rows, seed)
+    vm_t, va_t = test_ds.targets(rows)
+    tr_vm, tr_va = ds.targets(split.train)
+    vm, va = MeanBaseline.fit(tr_vm, tr_va).predict(x)
+    out = {"mean": metrics(vm, vm_t, va, va_t)}
+    xn_tr = ds.inputs(split.train, seed=seed, stream=STREAM_TRAIN, epoch=0, normalized=True)
+    vm, va = RidgeBaseline.fit(xn_tr, tr_vm, tr_va).predict(ds.normalize(x))
+    out["ridge"] = metrics(vm, vm_t, va, va_t)
+    return out
+
+
+def _plot_missing(rows: list[dict[str, Any]], path: Path) -> str:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(6, 3.5))
+    key = "missing" if rows and "missing" in rows[0] else next(iter(rows[0]))
+    ax.plot([r[key] for r in rows], [r["nu"] for r in rows], marker="o", color="tab:red",
+            label="P2N2")
+    ax.axhline(3.46e-4, color="gray", linestyle="--", linewidth=1, label="goal (paper / 100)")
+    ax.set_xlabel("load meters missing from each snapshot")
+    ax.set_ylabel("ν (p.u.²)")
+    ax.set_yscale("log")
+    ax.set_title("Scenario 1: P2N2 error against missing meters")
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path.name
+
+
+def _clean(obj: Any) -> Any:
+    if isinstance(obj, dict):
+        return {str(k): _clean(v) for k, v in obj.items()}
+    if isinstance(obj, list | tuple):
+        return [_clean(v) for v in obj]
+    if isinstance(obj, np.generic):
+        return obj.item()
+    if isinstance(obj, float) and not np.isfinite(obj):
+        return None
+    return obj
+
+
+def _fmt(x: Any, spec: str = ".3g") -> str:
+    if x is None:
+        return "–"
+    return format(x, spec)
+
+
+def render_readme(results: dict[str, Any]) -> str:
+    """The report: the paper's tables with ours beside them, and what differs and why."""
+    meta = results["meta"]
+    sc = results["scenarios"]
+    lines = [
+        "# Reproducing and beating P2N2 on the IEEE 123-node feeder",
+        "",
+        f"Generated by `dsse reproduce{' --quick' if meta['quick'] else ''}` "
+        f"({meta['steps']} simulated 15-minute steps, seed {meta['seed']}, "
+        f"{meta['seconds']:.0f} s on {meta['machine']}). Every figure below comes from "
+        "`results.json` beside this file; every method is scored on the same held-out "
+        "snapshots (random 90/10 split, as the paper).",
+        "",
+        "## Table I: average estimation accuracy ν (p.u.²)",
+        "",
+        "ν is the paper's figure: the mean over test snapshots of the sum over all 247 "
+        "bus-phase nodes of the squared voltage-magnitude error.",
+        "",
+        "| scenario | WLS (paper) | WLS (ours) | PAWNN (paper) | PAWNN (ours) | P2N2 (paper) "
+        "| P2N2 (ours) | mean baseline | ridge baseline |",
+        "|---|---|---|---|---|---|---|---|---|",
+    ]
+    for s in ("1", "2", "3"):
+        r = sc[s]
+        wls = r.get("wls", {})
+        wls_txt = _fmt(wls.get("nu")) if wls.get("nu") is not None else \
+            f"unobservable ({wls.get('unobservable', 0)}/{wls.get('snapshots', 0)})"
+        lines.append(
+            f"| {s} | {_fmt(PAPER_NU[s]['wls'])} | {wls_txt} | {PAPER_NU[s]['pawnn']} | "
+            f"{_fmt(r['pawnn']['nu'])} | {PAPER_NU[s]['p2n2']} | **{_fmt(r['p2n2']['nu'])}** | "
+            f"{_fmt(r['mean']['nu'])} | {_fmt(r['ridge']['nu'])} |")
+    lines += [
+        "",
+        "## Table II: estimation time per snapshot",
+        "",
+        "Ours: median of single snapshots on one CPU thread (onnxruntime for the networks, "
+        "our sparse Gauss-Newton for WLS); the paper's MATLAB/TensorFlow figures beside them.",
+        "",
+        "| scenario | WLS (paper) | WLS (ours) | PAWNN (paper) | PAWNN (ours) | P2N2 (paper) "
+        "| P2N2 (ours) |",
+        "|---|---|---|---|---|---|---|",
+    ]
+    for s in ("1", "2", "3"):
+        r = sc[s]
+        wms = r.get("wls", {}).get("ms_per_snapshot")
+        lines.append(
+            f"| {s} | {_fmt(PAPER_S[s]['wls'])} s | "
+            f"{'–' if wms is None else f'{wms:.2f} ms'} | {PAPER_S[s]['pawnn']} s | "
+            f"{r['pawnn']['ms_per_snapshot']:.3f} ms | {PAPER_S[s]['p2n2']} s | "
+            f"{r['p2n2']['ms_per_snapshot']:.3f} ms |")
+    lines += ["", "## Every method, every figure", ""]
+    lines += _method_table(sc)
+    lines += ["", "## Chronological split (train on January-November, test on December)", ""]
+    lines += _method_table(results["chronological"])
+    lines += ["", "## Operating points from a profile seed no model saw (seed 1)", ""]
+    lines += _method_table(results["unseen_profile_seed"])
+    lines += ["", "## Load variability 50 % (scenario 1)", ""]
+    lines += _method_table(results["variability_50"])
+    lines += ["", "## Missing meters (scenario 1, P2N2)", "",
+              "| meters missing | ν | MAE (p.u.) |", "|---|---|---|"]
+    for r in results["missing_meters"].get("1", []):
+        k = r.get("missing", r.get("count"))
+        lines.append(f"| {k} | {_fmt(r['nu'])} | {_fmt(r.get('mae_pu'))} |")
+    topo = results.get("topology", {})
+    lines += ["", "## Topology", ""]
+    for k, p in enumerate(topo.get("partitions", []), start=1):
+        lines.append(f"- partition {k}: {len(p['buses'])} buses, diameter "
+                     f"{p['diameter_hops']} hops, PMUs {', '.join(p['pmu_buses'])}")
+    lines.append(f"- layers: {topo.get('layers')}")
+    lines += ["", "## Figures", ""]
+    for f in meta["figures"]:
+        lines.append(f"![{f}]({f})")
+    lines += ["", "## What differs from the paper, and why", "", DIFFERENCES, ""]
+    return "\n".join(lines)
+
+
+def _method_table(block: dict[str, Any]) -> list[str]:
+    out = ["| scenario | method | ν | MAE (p.u.) | RMSE (p.u.) | max (p.u.) | angle MAE (°) "
+           "| ms/snapshot | params |", "|---|---|---|---|---|---|---|---|---|"]
+    for s, by in block.items():
+        for m in METHODS:
+            r = by.get(m)
+            if not r:
+                continue
+            if r.get("nu") is None:
+                out.append(f"| {s} | {m} | unobservable in {r.get('unobservable')} of "
+                           f"{r.get('snapshots')} | | | | | | |")
+                continue
+            out.append(
+                f"| {s} | {m} | {_fmt(r['nu'])} | {_fmt(r.get('mae_pu'))} | "
+                f"{_fmt(r.get('rmse_pu'))} | {_fmt(r.get('max_pu'))} | "
+                f"{_fmt(r.get('va_mae_deg'))} | {_fmt(r.get('ms_per_snapshot'))} | "
+                f"{r.get('params', '–')} |")
+    return out
+
+
+DIFFERENCES = """\
+- **Our own year.** The paper's smart-meter year is not public. Ours is demandlib's BDEW
+  standard load profiles (H0 and G0-G6) with an autocorrelated per-load variation of 25 %
+  and a drifting power factor, through OpenDSS with regulator controls off.
+- **Measurements.** As the paper: PMU voltage and branch-current phasors at buses 149 and
+  60 (1 % / 0.01 rad maximum error), pseudo loads (30 % / 50 %), zero injections
+  (0.001 %); maximum error = 3σ. We keep one power measurement per load (91), where the
+  paper counts load buses (85); we find 34 zero-injection buses where the paper counts
+  33 (our count includes bus 610, the transformer's secondary).
+- **Why our figures are so much lower than the paper's.** Predicting every node's
+  training mean with no measurement at all already gives ν of the order of the paper's
+  P2N2 figure (see the mean baseline), so the paper's networks learned little beyond
+  the mean. Ours are trained on the normalized errors with fresh measurement noise every
+  epoch, start from the masked least-squares map (so they are never worse than a linear
+  estimator) and stop early on a validation split.
+- **WLS.** Our WLS eliminates zero injections and delta-load structure exactly, weights
+  the PMU phasors with their correlated rectangular covariance, and runs in
+  milliseconds rather than seconds. In scenario 3 the 14 removed loads leave the
+  feeder unobservable, as in the paper: WLS names the nodes and does not answer.
+"""
