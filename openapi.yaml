@@ -148,11 +148,15 @@ paths:
           one too, they must agree.'
       responses:
         '200':
-          description: The estimates, in order.
+          description: 'The estimates, in order: a list of estimates for snapshots, columns for a columnar
+            batch.'
           content:
             application/json:
               schema:
-                $ref: '#/components/schemas/BatchOut'
+                anyOf:
+                - $ref: '#/components/schemas/BatchOut'
+                - $ref: '#/components/schemas/ColumnarBatchOut'
+                title: Response 200 Estimate Batch V1 Feeders  Feeder  Estimate Batch Post
         '400':
           description: The body is not JSON, or a header is malformed.
           content:
@@ -198,12 +202,16 @@ paths:
                 $ref: '#/components/schemas/ErrorOut'
       requestBody:
         required: true
-        description: Snapshots of this feeder; each answered as a single call would answer it. All are
-          answered or none (422 naming each failing snapshot).
+        description: 'Snapshots of this feeder, each answered as a single call would answer it; or the
+          columnar form: the measurements described once (`layout`) and one row of numbers per snapshot
+          (`values`, optional `sigmas`), answered in columns. All are answered or none (422 naming each
+          failing snapshot or row).'
         content:
           application/json:
             schema:
-              $ref: '#/components/schemas/BatchIn'
+              oneOf:
+              - $ref: '#/components/schemas/BatchIn'
+              - $ref: '#/components/schemas/ColumnarBatchIn'
   /v1/feeders:
     get:
       tags:
@@ -364,6 +372,130 @@ components:
       - elapsed_ms
       title: BatchOut
       description: The estimates of a batch, in the order of its snapshots.
+    ColumnarBatchOut:
+      properties:
+        feeder:
+          type: string
+          title: Feeder
+        nodes:
+          items:
+            $ref: '#/components/schemas/NodeOut'
+          type: array
+          title: Nodes
+        method_used:
+          items:
+            type: string
+            enum:
+            - p2n2
+            - wls
+          type: array
+          title: Method Used
+        observable:
+          items:
+            anyOf:
+            - type: boolean
+            - type: 'null'
+          type: array
+          title: Observable
+        reason:
+          items:
+            type: string
+          type: array
+          title: Reason
+        vm_pu:
+          items:
+            items:
+              anyOf:
+              - type: number
+              - type: 'null'
+            type: array
+          type: array
+          title: Vm Pu
+        va_deg:
+          items:
+            items:
+              anyOf:
+              - type: number
+              - type: 'null'
+            type: array
+          type: array
+          title: Va Deg
+        sigma_vm_pu:
+          items:
+            anyOf:
+            - items:
+                anyOf:
+                - type: number
+                - type: 'null'
+              type: array
+            - type: 'null'
+          type: array
+          title: Sigma Vm Pu
+        sigma_va_deg:
+          items:
+            anyOf:
+            - items:
+                anyOf:
+                - type: number
+                - type: 'null'
+              type: array
+            - type: 'null'
+          type: array
+          title: Sigma Va Deg
+        wls:
+          items:
+            anyOf:
+            - $ref: '#/components/schemas/WlsOut'
+            - type: 'null'
+          type: array
+          title: Wls
+        model:
+          items:
+            anyOf:
+            - $ref: '#/components/schemas/ModelOut'
+            - type: 'null'
+          type: array
+          title: Model
+        imputed:
+          items:
+            items:
+              type: string
+            type: array
+          type: array
+          title: Imputed
+        ignored:
+          items:
+            items:
+              type: string
+            type: array
+          type: array
+          title: Ignored
+        elapsed_ms:
+          type: number
+          title: Elapsed Ms
+      type: object
+      required:
+      - feeder
+      - nodes
+      - method_used
+      - observable
+      - reason
+      - vm_pu
+      - va_deg
+      - sigma_vm_pu
+      - sigma_va_deg
+      - wls
+      - model
+      - imputed
+      - ignored
+      - elapsed_ms
+      title: ColumnarBatchOut
+      description: 'The estimates of a columnar batch: one entry per row in every list.
+
+
+        Row ``k`` of each list is what the single estimate of snapshot ``k`` gives; the
+
+        voltages are matrices (rows: snapshots, columns: ``nodes``).'
     ErrorDetail:
       properties:
         code:
@@ -609,6 +741,24 @@ components:
       - scenario
       title: ModelOut
       description: The neural model's identity.
+    NodeOut:
+      properties:
+        bus:
+          type: string
+          title: Bus
+        phase:
+          type: string
+          enum:
+          - a
+          - b
+          - c
+          title: Phase
+      type: object
+      required:
+      - bus
+      - phase
+      title: NodeOut
+      description: 'A node: bus and phase.'
     PlannedMeasurementOut:
       properties:
         id:
@@ -827,6 +977,64 @@ components:
       - snapshots
       title: BatchIn
       type: object
+    ColumnarBatchIn:
+      additionalProperties: false
+      description: 'Many snapshots of one measurement layout: the measurements once, numbers as rows.
+
+
+        Each row of ``values`` holds every measurement''s channel values in layout order (a
+
+        voltage phasor ``vm_pu, va_deg``; a current phasor ``i_a, ia_deg``; a power ``p_kw,
+
+        q_kvar``; a voltage magnitude ``vm_pu``; a zero injection none). Sigmas come from
+
+        ``sigmas`` (same shape), else from sigma keys of the layout (then the same for every
+
+        row), else from the model''s scenario as for a snapshot without them.'
+      properties:
+        layout:
+          description: At most DSSE_MAX_MEASUREMENTS measurements.
+          items:
+            $ref: '#/components/schemas/LayoutEntryIn'
+          minItems: 1
+          title: Layout
+          type: array
+        values:
+          description: One row per snapshot, at most DSSE_MAX_BATCH.
+          items:
+            items:
+              type: number
+            type: array
+          minItems: 1
+          title: Values
+          type: array
+        sigmas:
+          anyOf:
+          - items:
+              items:
+                exclusiveMinimum: 0
+                type: number
+              type: array
+            type: array
+          - type: 'null'
+          default: null
+          description: The sigma of every value, same shape as values.
+          title: Sigmas
+        method:
+          anyOf:
+          - enum:
+            - auto
+            - p2n2
+            - wls
+            type: string
+          - type: 'null'
+          default: null
+          title: Method
+      required:
+      - layout
+      - values
+      title: ColumnarBatchIn
+      type: object
     CurrentPhasorIn:
       additionalProperties: true
       description: A PMU branch-current phasor, measured at ``bus`` on branch ``element``.
@@ -886,6 +1094,76 @@ components:
       - i_a
       - ia_deg
       title: CurrentPhasorIn
+      type: object
+    LayoutEntryIn:
+      additionalProperties: true
+      description: 'One measurement of a columnar batch, described once.
+
+
+        A snapshot measurement without its values (``vm_pu``, ``p_kw``, ...: they are the
+
+        rows'' numbers).'
+      properties:
+        id:
+          description: Unique in the layout.
+          minLength: 1
+          title: Id
+          type: string
+        type:
+          enum:
+          - voltage_phasor
+          - current_phasor
+          - power
+          - zero_injection
+          - voltage_magnitude
+          title: Type
+          type: string
+        bus:
+          anyOf:
+          - type: string
+          - type: 'null'
+          default: null
+          description: All but power measurements.
+          title: Bus
+        phase:
+          anyOf:
+          - enum:
+            - a
+            - b
+            - c
+            type: string
+          - type: 'null'
+          default: null
+          description: Phasors and magnitudes.
+          title: Phase
+        element:
+          anyOf:
+          - type: string
+          - type: 'null'
+          default: null
+          description: 'Current phasors: the branch.'
+          title: Element
+        load:
+          anyOf:
+          - type: string
+          - type: 'null'
+          default: null
+          description: 'Power measurements: the load.'
+          title: Load
+        source:
+          anyOf:
+          - enum:
+            - smart_meter
+            - pseudo
+            type: string
+          - type: 'null'
+          default: null
+          description: Power measurements; pseudo when left out.
+          title: Source
+      required:
+      - id
+      - type
+      title: LayoutEntryIn
       type: object
     PowerIn:
       additionalProperties: true

@@ -14,7 +14,9 @@ Figures (group ``http``)::
     http_echo_rps, http_p2n2_vs_echo                    the bare route, and the ratio
                                                         (medians of alternating rounds)
     http_wls_p50_ms, http_auto_p50_ms                   one connection, sequential
-    http_batch_1000_ms                                  1,000 P2N2 snapshots in one request
+    http_batch_1000_ms                                  1,000 P2N2 snapshots in one request,
+                                                        columnar (layout once, rows of values)
+    http_batch_1000_json_ms                             the same as 1,000 snapshot objects
 
 Group ``soak`` (opt-in): 100,000 P2N2 requests; errors, and the server's RSS at the start
 (after warm-up) and the end.
@@ -230,6 +232,24 @@ def sequential_p50_ms(url: str, body: bytes, n: int) -> tuple[float | None, str]
     return statistics.median(times) * 1e3, reason
 
 
+def _post_times(url: str, body: bytes, n: int) -> tuple[list[float], list[float]]:
+    """Wall times (s) and the server's elapsed_ms of n POSTs on one connection.
+
+    One warm-up POST goes first and is not counted.
+    """
+    times, server_ms = [], []
+    with httpx.Client(timeout=120, headers={"content-type": "application/json"}) as c:
+        for k in range(n + 1):
+            t0 = time.perf_counter()
+            r = c.post(url, content=body)
+            dt = time.perf_counter() - t0
+            r.raise_for_status()
+            if k:
+                times.append(dt)
+                server_ms.append(r.json()["elapsed_ms"])
+    return times, server_ms
+
+
 # --- the figures ---------------------------------------------------------------------------
 
 
@@ -246,6 +266,39 @@ def _snapshots(model_dir: Path, count: int) -> list[dict[str, Any]]:
 
 def _compact(doc: Any) -> bytes:
     return json.dumps(doc, separators=(",", ":")).encode()
+
+
+def columnar(snaps: list[dict[str, Any]], method: str | None = None,
+             with_sigmas: bool = True) -> dict[str, Any]:
+    """The columnar batch of snapshots that share one layout (the first one's).
+
+    Channel values become rows, and their sigmas too (``with_sigmas``; else the layout
+    keeps none and the service takes its defaults). A zero injection's ``sigma_i_pu``
+    stays in the layout (it must then be the same in every snapshot).
+    """
+    from grid.measurements import CHANNELS
+
+    channel_sigmas = {k: tuple(f"sigma_{c}" for c in v) for k, v in CHANNELS.items()}
+    first = snaps[0]["measurements"]
+    numbers = {k for m in first for k in CHANNELS[m["type"]] + channel_sigmas[m["type"]]}
+    layout = [{k: v for k, v in m.items() if k not in numbers} for m in first]
+    ids = [m["id"] for m in first]
+
+    def rows(keys: dict[str, tuple[str, ...]]) -> list[list[float]]:
+        out = []
+        for snap in snaps:
+            ms = snap["measurements"]
+            if [m["id"] for m in ms] != ids:
+                raise ValueError("the snapshots do not share one layout")
+            out.append([m[k] for m in ms for k in keys[m["type"]]])
+        return out
+
+    doc: dict[str, Any] = {"layout": layout, "values": rows(CHANNELS)}
+    if with_sigmas:
+        doc["sigmas"] = rows(channel_sigmas)
+    if method is not None:
+        doc["method"] = method
+    return doc
 
 
 @bench("http")
@@ -274,17 +327,10 @@ def bench_http(model_dir: Path) -> dict[str, Any]:
             p2n2, echo = _median_load(p2n2_runs), _median_load(echo_runs)
             wls_ms, wls_reason = sequential_p50_ms(est + "?method=wls", body.read_bytes(), 30)
             auto_ms, auto_reason = sequential_p50_ms(est + "?method=auto", body.read_bytes(), 30)
-            batch = _compact({"snapshots": snaps, "method": "p2n2"})
-            times, server_ms = [], []
-            with httpx.Client(timeout=120, headers={"content-type": "application/json"}) as c:
-                for k in range(4):
-                    t0 = time.perf_counter()
-                    r = c.post(est + "/batch", content=batch)
-                    dt = time.perf_counter() - t0
-                    r.raise_for_status()
-                    if k:
-                        times.append(dt)
-                        server_ms.append(r.json()["elapsed_ms"])
+            batch = _compact(columnar(snaps, "p2n2"))
+            batch_json = _compact({"snapshots": snaps, "method": "p2n2"})
+            times, server_ms = _post_times(est + "/batch", batch, 6)
+            json_times, json_server_ms = _post_times(est + "/batch", batch_json, 4)
         out.update({
             "http_load_generator": p2n2.generator,
             "http_p2n2_requests": p2n2.requests,
@@ -304,6 +350,9 @@ def bench_http(model_dir: Path) -> dict[str, Any]:
             "http_batch_1000_ms": round(statistics.median(times) * 1e3, 1),
             "http_batch_1000_server_ms": round(statistics.median(server_ms), 1),
             "http_batch_1000_request_mb": round(len(batch) / 2**20, 1),
+            "http_batch_1000_json_ms": round(statistics.median(json_times) * 1e3, 1),
+            "http_batch_1000_json_server_ms": round(statistics.median(json_server_ms), 1),
+            "http_batch_1000_json_request_mb": round(len(batch_json) / 2**20, 1),
         })
         out["http_goals_met"] = {
             "p2n2_half_of_echo": out["http_p2n2_vs_echo"] >= 0.5,

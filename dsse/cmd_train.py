@@ -109,7 +109,8 @@ def train(
     width: Annotated[int | None, typer.Option(help="Neurons per node.")] = None,
     epochs: Annotated[int | None, typer.Option(help="Maximum epochs.")] = None,
     seed: Annotated[int, typer.Option(help="Seed of split, noise and weights.")] = 0,
-    threads: Annotated[int, typer.Option(help="torch threads.")] = 2,
+    threads: Annotated[int, typer.Option(
+        help="torch threads (1 is fastest on a shared 2-core machine).")] = 1,
     budget_s: Annotated[float | None, typer.Option(
         "--budget-s", help="Stop training after this many seconds (default 200).")] = None,
 ) -> None:

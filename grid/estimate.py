@@ -22,10 +22,12 @@ Standard deviations are null where the method gives none.
 
 from __future__ import annotations
 
+import weakref
 from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
+import orjson
 
 from grid.feeder import Feeder
 
@@ -104,16 +106,17 @@ class Estimate:
     def to_json(self) -> dict[str, Any]:
         """The estimate JSON (see the module docstring)."""
         # column-wise: the service answers with this on its hot path
-        none: list[float | None] = [None] * self.feeder.n_nodes
-        sv = _fs(self.sigma_vm_pu) if self.sigma_vm_pu is not None else none
-        sa = _fs(self.sigma_va_deg) if self.sigma_va_deg is not None else none
+        f = self.feeder
+        none: list[float | None] = [None] * f.n_nodes
+        sv = json_numbers(self.sigma_vm_pu) if self.sigma_vm_pu is not None else none
+        sa = json_numbers(self.sigma_va_deg) if self.sigma_va_deg is not None else none
         volts = [
             {"bus": b, "phase": p, "vm_pu": m, "va_deg": a, "sigma_vm_pu": s1, "sigma_va_deg": s2}
-            for b, p, m, a, s1, s2 in zip(self.feeder.node_bus, self.feeder.node_phase,
-                                          _fs(self.vm_pu), _fs(self.va_deg), sv, sa, strict=True)
+            for b, p, m, a, s1, s2 in zip(f.node_bus, f.node_phase, json_numbers(self.vm_pu),
+                                          json_numbers(self.va_deg), sv, sa, strict=True)
         ]
         return {
-            "feeder": self.feeder.name,
+            "feeder": f.name,
             "method_used": self.method,
             "observable": self.observable,
             "reason": self.reason,
@@ -125,8 +128,69 @@ class Estimate:
             "elapsed_ms": round(float(self.elapsed_ms), 4),
         }
 
+    def to_json_bytes(self) -> bytes:
+        """``orjson.dumps(self.to_json())``, byte for byte, without building the node dicts.
+
+        The service answers with this: the numbers are rounded as arrays, written by
+        orjson as arrays, and filled into the feeder's text of the node list (its buses
+        and phases, fixed).
+        """
+        f = self.feeder
+        sig = [self.sigma_vm_pu, self.sigma_va_deg]
+        plain = sig[0] is None and sig[1] is None
+        cols = [self.vm_pu, self.va_deg] + ([] if plain else [
+            np.full(f.n_nodes, np.nan) if s is None else s for s in sig])
+        # node by node: vm, va(, sigmas) of node 0, then of node 1, ...
+        numbers = round_significant(np.stack(cols, axis=1)).ravel()
+        texts = orjson.dumps(numbers, option=orjson.OPT_SERIALIZE_NUMPY)[1:-1].split(b",")
+        tpl = _templates(f)
+        nodes = (tpl.plain if plain else tpl.with_sigmas) % tuple(texts)
+        head = orjson.dumps({"feeder": f.name, "method_used": self.method,
+                             "observable": self.observable, "reason": self.reason})
+        tail = orjson.dumps({
+            "wls": self.wls.to_json() if self.wls else None,
+            "model": self.model,
+            "imputed": list(self.imputed),
+            "ignored": list(self.ignored),
+            "elapsed_ms": round(float(self.elapsed_ms), 4),
+        })
+        return b"".join((head[:-1], b',"voltages":[', nodes, b"],", tail[1:]))
+
+
+@dataclass(frozen=True)
+class _Templates:
+    """A feeder's node list in the estimate JSON with ``%s`` for each number.
+
+    ``plain`` has the magnitude and angle of each node (standard deviations null),
+    ``with_sigmas`` also both standard deviations.
+    """
+
+    plain: bytes
+    with_sigmas: bytes
+
+
+_TEMPLATES: weakref.WeakKeyDictionary[Feeder, _Templates] = weakref.WeakKeyDictionary()
+
+
+def _templates(feeder: Feeder) -> _Templates:
+    tpl = _TEMPLATES.get(feeder)
+    if tpl is None:
+        heads = [(b"," if i else b"") + b'{"bus":' + orjson.dumps(b).replace(b"%", b"%%")
+                 + b',"phase":' + orjson.dumps(p).replace(b"%", b"%%") + b',"vm_pu":%s'
+                 for i, (b, p) in enumerate(zip(feeder.node_bus, feeder.node_phase,
+                                                strict=True))]
+        plain = b',"va_deg":%s,"sigma_vm_pu":null,"sigma_va_deg":null}'
+        sigmas = b',"va_deg":%s,"sigma_vm_pu":%s,"sigma_va_deg":%s}'
+        tpl = _TEMPLATES.setdefault(feeder, _Templates(b"".join(h + plain for h in heads),
+                                                       b"".join(h + sigmas for h in heads)))
+    return tpl
+
+
+SIGNIFICANT_DIGITS = 10
+
 
 def _f(x: float | None) -> float | None:
+    """One number as the estimate JSON writes it: 10 significant digits, None if not finite."""
     if x is None:
         return None
     x = float(x)
@@ -135,9 +199,49 @@ def _f(x: float | None) -> float | None:
     return float(f"{x:.10g}")
 
 
-def _fs(values: np.ndarray) -> list[float | None]:
-    """:func:`_f` of every element."""
+def round_significant(values: np.ndarray) -> np.ndarray:
+    """Every element rounded to 10 significant digits; non-finite ones become NaN.
+
+    Vectorised :func:`_f`: the value is scaled by an exact power of ten, rounded half
+    to even and scaled back, which gives the decimal's nearest double, as
+    ``float(f"{x:.10g}")`` does, except where the scaling itself moved the value across
+    a rounding tie (then one unit of the tenth digit apart: within 1e-9 relative).
+    Magnitudes outside 1e-13 to 1e32, where no exact power of ten does, go through
+    :func:`_f` one by one.
+    """
     a = np.asarray(values, dtype=float)
-    if np.isfinite(a).all():
-        return [float(f"{x:.10g}") for x in a.tolist()]
-    return [_f(x) for x in a.tolist()]
+    exp10 = np.abs(a)
+    np.log10(exp10, out=exp10, where=exp10 > 0)  # zeros stay 0: any exponent rounds them
+    np.floor(exp10, out=exp10)
+    if a.size and exp10.min() >= -13.0 and exp10.max() <= 9.0:  # False if any is not finite
+        # the common case, 1e-13 <= |x| < 1e10: scale by 10**(9 - exponent) <= 10**22
+        scale = _POW10_UP.take(31 - exp10.astype(np.intp))
+        out = np.multiply(a, scale)
+        np.round(out, out=out)
+        return np.divide(out, scale, out=out)
+    places = (SIGNIFICANT_DIGITS - 1) - exp10
+    fits = (places >= -22.0) & (places <= 22.0)  # 10**22 is exact; False where not finite
+    k = np.where(fits, places, 0.0).astype(np.intp) + 22
+    up, down = _POW10_UP.take(k), _POW10_DOWN.take(k)
+    out = np.round(a * up / down) * down / up
+    if not fits.all():
+        for i in np.flatnonzero(~fits):
+            r = _f(a.flat[i])
+            out.flat[i] = np.nan if r is None else r
+    return out
+
+
+# 10**max(p, 0) and 10**max(-p, 0) for p = -22..22, exact
+_POW10_UP = np.array([10.0 ** max(p, 0) for p in range(-22, 23)])
+_POW10_DOWN = np.array([10.0 ** max(-p, 0) for p in range(-22, 23)])
+
+
+def json_numbers(values: np.ndarray) -> list[float | None]:
+    """:func:`_f` of every element, as a list (vectorised by :func:`round_significant`)."""
+    r = round_significant(values)
+    out: list[float | None] = r.tolist()
+    bad = ~np.isfinite(r)
+    if bad.any():
+        for i in np.flatnonzero(bad):
+            out[i] = None
+    return out

@@ -22,7 +22,7 @@ carries is computed from the measured value (as an operator would), never the tr
 from __future__ import annotations
 
 import math
-from collections.abc import Iterable, Mapping, Sequence
+from collections.abc import Iterable, Iterator, Mapping, Sequence
 from dataclasses import dataclass, field
 from importlib import resources
 from pathlib import Path
@@ -294,6 +294,126 @@ class Measurement:
         for c, s in zip(SIGMA_KEYS[self.kind], self.sigmas, strict=True):
             d[c] = s
         return d
+
+
+class MeasurementLayout:
+    """A snapshot's measurements without their numbers: ids, kinds and places, in order.
+
+    What every snapshot from one SCADA configuration shares. Built from resolved
+    measurements (parsed ones, or anything with the same fields); the numbers of one
+    snapshot go with it in a :class:`MeasurementBlock`.
+
+    Layouts compare and hash by identity: a parser interns them, so the snapshots of one
+    configuration share one object, and consumers (the P2N2 encoder, the WLS estimator
+    cache) key what they derive from a layout by the object itself.
+
+    Attributes:
+        ids, kinds, buses, phases, elements, sources, nodes: per measurement, as in
+            :class:`Measurement`.
+        key: ``(id, kind, bus, phase, element)`` per measurement (``grid.wls.layout_key``).
+        value_offsets: where each measurement's channel values start in a row of values
+            (one more entry than measurements: the row's length last).
+        sigma_offsets: the same for its sigmas (:data:`SIGMA_KEYS` order).
+    """
+
+    def __init__(self, measurements: Sequence[Measurement]) -> None:
+        self.ids: tuple[str, ...] = tuple(m.id for m in measurements)
+        self.kinds: tuple[str, ...] = tuple(m.kind for m in measurements)
+        self.buses: tuple[str, ...] = tuple(m.bus for m in measurements)
+        self.phases: tuple[str | None, ...] = tuple(m.phase for m in measurements)
+        self.elements: tuple[str | None, ...] = tuple(m.element for m in measurements)
+        self.sources: tuple[str | None, ...] = tuple(m.source for m in measurements)
+        self.nodes: tuple[tuple[int, ...], ...] = tuple(m.nodes for m in measurements)
+        self.key: tuple[tuple[Any, ...], ...] = tuple(zip(
+            self.ids, self.kinds, self.buses, self.phases, self.elements, strict=True))
+        self.value_offsets: tuple[int, ...] = _offsets(len(CHANNELS[k]) for k in self.kinds)
+        self.sigma_offsets: tuple[int, ...] = _offsets(len(SIGMA_KEYS[k]) for k in self.kinds)
+
+    def __len__(self) -> int:
+        return len(self.ids)
+
+    @property
+    def n_values(self) -> int:
+        """Channel values in one snapshot of this layout."""
+        return self.value_offsets[-1]
+
+    @property
+    def n_sigmas(self) -> int:
+        """Sigmas in one snapshot of this layout."""
+        return self.sigma_offsets[-1]
+
+    def channel_labels(self) -> list[tuple[str, str]]:
+        """(measurement id, channel) of every value of a row, in order."""
+        return [(mid, c) for mid, kind in zip(self.ids, self.kinds, strict=True)
+                for c in CHANNELS[kind]]
+
+    def sigma_labels(self) -> list[tuple[str, str]]:
+        """(measurement id, sigma key) of every sigma of a row, in order."""
+        return [(mid, s) for mid, kind in zip(self.ids, self.kinds, strict=True)
+                for s in SIGMA_KEYS[kind]]
+
+    def block(self, values: np.ndarray, sigmas: np.ndarray) -> MeasurementBlock:
+        """One snapshot of this layout from its rows of values and sigmas."""
+        return MeasurementBlock(self, values, sigmas)
+
+
+def _offsets(counts: Iterable[int]) -> tuple[int, ...]:
+    out = [0]
+    for c in counts:
+        out.append(out[-1] + c)
+    return tuple(out)
+
+
+class MeasurementBlock(Sequence[Measurement]):
+    """One snapshot's measurements as a layout and two rows of numbers.
+
+    A sequence of :class:`Measurement` (built on first access, then kept), equal to the
+    list :func:`parse_snapshot` gives for the same snapshot. Consumers that know the
+    layout read :attr:`values` and :attr:`sigmas` directly and never build the objects.
+
+    Args:
+        layout: the measurements' layout.
+        values: every channel value, in layout order (``layout.n_values`` floats).
+        sigmas: every sigma, in layout order (``layout.n_sigmas`` floats, all resolved).
+    """
+
+    __slots__ = ("_items", "layout", "sigmas", "values")
+
+    def __init__(self, layout: MeasurementLayout, values: np.ndarray, sigmas: np.ndarray) -> None:
+        self.layout = layout
+        self.values = values
+        self.sigmas = sigmas
+        self._items: list[Measurement] | None = None
+
+    def _materialise(self) -> list[Measurement]:
+        items = self._items
+        if items is None:
+            lay = self.layout
+            vals, sigs = self.values.tolist(), self.sigmas.tolist()
+            vo, so = lay.value_offsets, lay.sigma_offsets
+            items = [Measurement(lay.ids[k], lay.kinds[k], lay.buses[k], lay.phases[k],
+                                 lay.elements[k], lay.sources[k], tuple(vals[vo[k]:vo[k + 1]]),
+                                 tuple(sigs[so[k]:so[k + 1]]), lay.nodes[k])
+                     for k in range(len(lay.ids))]
+            self._items = items
+        return items
+
+    def __len__(self) -> int:
+        return len(self.layout.ids)
+
+    def __getitem__(self, index: Any) -> Any:
+        return self._materialise()[index]
+
+    def __iter__(self) -> Iterator[Measurement]:
+        return iter(self._materialise())
+
+    def __eq__(self, other: object) -> bool:
+        if isinstance(other, MeasurementBlock | list | tuple):
+            return self._materialise() == list(other)
+        return NotImplemented
+
+    def __repr__(self) -> str:
+        return f"MeasurementBlock({len(self)} measurements)"
 
 
 @dataclass
@@ -683,34 +803,46 @@ def parse_snapshot(
     return out
 
 
-def _default_sigmas(kind: str, vals: Sequence[float], given: Sequence[float | None],
-                    planned: PlannedMeasurement | None, sc: Scenario) -> tuple[float, ...]:
-    k = sc.sigma_per_max_error
+def default_sigma_rules(kind: str, planned: PlannedMeasurement | None,
+                        scenario: Scenario) -> tuple[tuple[float, float], ...]:
+    """How a missing sigma is made, per sigma key of ``kind`` (:data:`SIGMA_KEYS` order).
+
+    Each is ``(scale, floor)``: the sigma is ``max(|value| * scale, floor)`` of the
+    channel's measured value where ``scale`` is non-zero, else ``floor`` itself (angles,
+    zero injections). The accuracies are the planned measurement's where ``planned`` is
+    one of this kind, else the scenario's for the kind.
+    """
+    k = scenario.sigma_per_max_error
     if kind == "zero_injection":
-        s = given[0] if given and given[0] is not None else sc.zero_injection / k
-        return (s,)
+        return ((0.0, scenario.zero_injection / k),)
     if planned is not None and planned.kind == kind:
         rel, ang = planned.rel_sigma, planned.angle_sigma_deg
     elif kind == "voltage_phasor":
-        rel, ang = sc.pmu_voltage.magnitude / k, math.degrees(sc.pmu_voltage.angle_rad / k)
+        rel = scenario.pmu_voltage.magnitude / k
+        ang = math.degrees(scenario.pmu_voltage.angle_rad / k)
     elif kind == "current_phasor":
-        rel, ang = sc.pmu_current.magnitude / k, math.degrees(sc.pmu_current.angle_rad / k)
+        rel = scenario.pmu_current.magnitude / k
+        ang = math.degrees(scenario.pmu_current.angle_rad / k)
     elif kind == "voltage_magnitude":
-        rel, ang = sc.voltage_magnitude / k, 0.0
+        rel, ang = scenario.voltage_magnitude / k, 0.0
     else:
-        rel, ang = sc.pseudo / k, 0.0
+        rel, ang = scenario.pseudo / k, 0.0
+    if kind == "power":
+        return ((rel, _MIN_SIGMA_KW), (rel, _MIN_SIGMA_KW))
+    floor = _MIN_SIGMA_A if kind == "current_phasor" else 1e-9
+    return ((rel, floor), (0.0, ang))[:len(SIGMA_KEYS[kind])]
+
+
+def _default_sigmas(kind: str, vals: Sequence[float], given: Sequence[float | None],
+                    planned: PlannedMeasurement | None, sc: Scenario) -> tuple[float, ...]:
+    rules = default_sigma_rules(kind, planned, sc)
     out: list[float] = []
     for i, g in enumerate(given):
         if g is not None:
             out.append(g)
             continue
-        if kind == "power":
-            out.append(max(abs(vals[i]) * rel, _MIN_SIGMA_KW))
-        elif i == 0:
-            floor = _MIN_SIGMA_A if kind == "current_phasor" else 1e-9
-            out.append(max(abs(vals[0]) * rel, floor))
-        else:
-            out.append(ang)
+        scale, floor = rules[i]
+        out.append(max(abs(vals[i]) * scale, floor) if scale else floor)
     return tuple(out)
 
 

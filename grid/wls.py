@@ -56,6 +56,18 @@ nodes whose voltage those directions leave undetermined (standard deviation abov
 p.u.; an exact null direction gives them an astronomic one) are named in
 :class:`~grid.errors.NotObservableError`. A gain that is merely ill conditioned goes on.
 
+How weak a direction is depends on the snapshot's values (its sigmas weight the rows,
+its measured powers set the start point's currents); whether a direction is *exactly*
+null does not: that is decided by which quantities are measured, the layout. So each
+estimator (one layout) remembers its *structural* verdict: after its first unobservable
+snapshot, the gain at a generic point (that snapshot's start, perturbed) is examined for
+exact null directions only (Jacobi-scaled eigenvalues below ``_EXACT_NULL`` of the
+largest); where they leave nodes undetermined, every later snapshot of the layout is
+answered at once with a NotObservableError naming those nodes, without factorizing.
+Such an answer names the nodes no values of the layout can determine; nodes that only a
+snapshot's own values would leave weakly determined are not examined again (a
+structurally observable layout is still checked snapshot by snapshot, as above).
+
 **Statistics.** ``Cov(u) = G⁻¹`` and ``Cov(V) = T_V G⁻¹ T_V^H``, wanted on its 2x2
 diagonal blocks only; the residual covariance ``Omega = R - H G⁻¹ H^T`` on its diagonal
 only. Both are squared row norms of ``A L^-T`` (``G = L L^T``). Rows that keep almost
@@ -97,7 +109,7 @@ from scipy.stats import chi2
 from grid.errors import ConvergenceError, InvalidMeasurement, NotObservableError
 from grid.estimate import Estimate, WlsDiagnostics
 from grid.feeder import S_BASE_VA, Feeder
-from grid.measurements import CHANNELS, SIGMA_KEYS
+from grid.measurements import CHANNELS, SIGMA_KEYS, MeasurementBlock
 
 KW_PER_PU = S_BASE_VA / 1e3  # 1 p.u. of power is 1000 kW
 LOAD_EXPONENTS: dict[int, tuple[int, int]] = {
@@ -117,6 +129,10 @@ _DENSE_MAX = 4000  # "auto": reduced states up to this size are factorized dense
 _CHORD_STEP_PU = 1e-4
 _START_SWEEPS = 2  # current-voltage sweeps of the start (a rough power flow)
 _UNOBSERVABLE_SIGMA_PU = 0.1  # a node whose sigma would exceed this cannot be estimated
+# A Jacobi-scaled gain eigenvalue below this share of the largest is an exact null
+# direction: those sit at round-off (~1e-16), while directions the measurements see only
+# weakly (IEEE 123 without loads S28a and S29a: ~3e-12) are value-dependent.
+_EXACT_NULL = 1e-14
 
 
 @dataclass(frozen=True)
@@ -405,6 +421,9 @@ class WlsEstimator:
         self._sigma_slots = np.asarray([2 * k + i for k, c in enumerate(n_sigmas)
                                         for i in range(c)], dtype=np.intp)
         self._perm: np.ndarray | None = None
+        # the layout's structural verdict: None until its first unobservable snapshot,
+        # then the nodes no values can determine ([]: none, checked per snapshot)
+        self.structurally_unobservable: list[str] | None = None
         self._build(layout)
 
     # --- structure ---------------------------------------------------------------------
@@ -556,21 +575,27 @@ class WlsEstimator:
 
     def _snapshot(self, measurements: Sequence[Any]) -> _Snapshot:
         """Whitening and targets of every row from the measured values and sigmas."""
-        if [m.id for m in measurements] != self.ids:
-            raise ValueError("the measurements differ from this estimator's layout; build a "
-                             "WlsEstimator for them (or call estimate_wls)")
         vals = np.zeros(2 * self.n_meas)
         sigs = np.ones(2 * self.n_meas)
-        try:
-            vals[self._value_slots] = np.fromiter(
-                chain.from_iterable(m.values for m in measurements), float,
-                len(self._value_slots))
-            sigs[self._sigma_slots] = np.fromiter(
-                chain.from_iterable(m.sigmas for m in measurements), float,
-                len(self._sigma_slots))
-        except ValueError as exc:
-            raise InvalidMeasurement([f"measurement values or sigmas do not match their "
-                                      f"types: {exc}"]) from exc
+        if isinstance(measurements, MeasurementBlock) and (
+                measurements.layout.key is self.key or measurements.layout.key == self.key):
+            # the block's rows are the measurements' values and sigmas, concatenated
+            vals[self._value_slots] = measurements.values
+            sigs[self._sigma_slots] = measurements.sigmas
+        else:
+            if [m.id for m in measurements] != self.ids:
+                raise ValueError("the measurements differ from this estimator's layout; build "
+                                 "a WlsEstimator for them (or call estimate_wls)")
+            try:
+                vals[self._value_slots] = np.fromiter(
+                    chain.from_iterable(m.values for m in measurements), float,
+                    len(self._value_slots))
+                sigs[self._sigma_slots] = np.fromiter(
+                    chain.from_iterable(m.sigmas for m in measurements), float,
+                    len(self._sigma_slots))
+            except ValueError as exc:
+                raise InvalidMeasurement([f"measurement values or sigmas do not match their "
+                                          f"types: {exc}"]) from exc
         vals = vals.reshape(-1, 2)
         sigs = sigs.reshape(-1, 2)
         bad = ~(np.isfinite(vals).all(axis=1) & np.isfinite(sigs).all(axis=1)
@@ -794,7 +819,8 @@ class WlsEstimator:
                 raise NotObservableError(nodes)
         return fac
 
-    def _unobservable_nodes(self, gain: np.ndarray, singular: bool) -> list[str]:
+    def _unobservable_nodes(self, gain: np.ndarray, singular: bool,
+                            exact_only: bool = False) -> list[str]:
         """The nodes the measurements do not determine.
 
         The directions of the (Jacobi-scaled) gain with negligible eigenvalues are what
@@ -802,12 +828,19 @@ class WlsEstimator:
         ``|T_V x|^2 / eigenvalue``. Nodes whose standard deviation from those directions
         exceeds ``_UNOBSERVABLE_SIGMA_PU`` cannot be estimated: an exact null direction
         gives them an astronomic one, while round-off leaves the others far below.
+
+        Args:
+            gain: the reduced gain.
+            singular: its factorization failed (then at least one node is named).
+            exact_only: examine the exact null directions only (none: no node named).
         """
         d = np.diagonal(gain)
         s = 1.0 / np.sqrt(np.where(d > 0, d, 1.0))
         vals, vecs = np.linalg.eigh(gain * s[:, None] * s[None, :])
         top = max(vals.max(), 1.0)
-        weak = vals < self.options.pivot_tolerance * top
+        weak = vals < (_EXACT_NULL if exact_only else self.options.pivot_tolerance) * top
+        if exact_only and not weak.any():
+            return []
         if not weak.any():
             weak[0] = True
         x = vecs[:, weak] * s[:, None]
@@ -817,6 +850,26 @@ class WlsEstimator:
         if singular and not len(bad):
             bad = np.argsort(-var)[:1]
         return [self.feeder.nodes[i] for i in bad]
+
+    def _structural_verdict(self, snap: _Snapshot, x0: np.ndarray, weight: np.ndarray
+                            ) -> list[str]:
+        """The nodes the layout leaves undetermined whatever the values.
+
+        The gain is taken at a generic point, ``x0`` perturbed at random (a seeded
+        generator: the verdict is reproducible), so that no special value of the
+        snapshot (a zero current, say) can make a direction null; only its exact null
+        directions are examined. Those come from what the layout measures, not from the
+        numbers: the linear rows only rotate and scale with the values, the power,
+        magnitude and split rows keep their rank at any point with non-zero voltages.
+        """
+        rng = np.random.default_rng(0)
+        u = x0.view(complex)
+        noise = rng.standard_normal((2, len(u))) + 1j * rng.standard_normal((2, len(u)))
+        u = u * (1.0 + 0.1 * noise[0]) + 1e-3 * noise[1]
+        nl0 = self.n_lin_rows
+        h_lin, _ = self._linear(snap, weight[:nl0])
+        h_nl, _ = self._nonlinear(u, snap, weight[nl0:])
+        return self._unobservable_nodes(h_lin.T @ h_lin + h_nl.T @ h_nl, False, exact_only=True)
 
     # --- statistics ------------------------------------------------------------------------
 
@@ -866,8 +919,16 @@ class WlsEstimator:
         t0 = time.perf_counter()
         opts = self.options
         snap = self._snapshot(measurements)
+        if self.structurally_unobservable:
+            raise NotObservableError(self.structurally_unobservable)
         weight = np.ones(self.n_rows)
-        sol = self._solve(snap, self._start(snap, start), weight)
+        x0 = self._start(snap, start)
+        try:
+            sol = self._solve(snap, x0, weight)
+        except NotObservableError:
+            if self.structurally_unobservable is None:
+                self.structurally_unobservable = self._structural_verdict(snap, x0, weight)
+            raise
         stats = self._statistics(sol, weight)
         removed: list[str] = []
         while (opts.bad_data and opts.covariance and not stats["chi2_passed"]
@@ -930,6 +991,8 @@ def _chi2_threshold(dof: int, confidence: float) -> float:
 
 def layout_key(measurements: Sequence[Any]) -> tuple[tuple[Any, ...], ...]:
     """What makes two snapshots share a measurement layout: ids, kinds and places."""
+    if isinstance(measurements, MeasurementBlock):
+        return measurements.layout.key
     return tuple((m.id, m.kind, m.bus, m.phase, m.element) for m in measurements)
 
 

@@ -26,7 +26,7 @@ from service.metrics import Metrics
 from service.middleware import RequestContextMiddleware
 from service.registry import Registry
 from service.routers import estimate, feeders, ops
-from service.schemas import BatchIn, SnapshotIn
+from service.schemas import BatchIn, ColumnarBatchIn, SnapshotIn
 from service.settings import Settings, load_settings
 
 DESCRIPTION = """\
@@ -70,6 +70,10 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     @asynccontextmanager
     async def lifespan(app: FastAPI) -> AsyncIterator[None]:
         # Concurrency comes from requests: a multi-threaded BLAS under WLS only contends.
+        # SciPy's LAPACK has its own OpenBLAS, loaded with scipy.linalg: load it first, or
+        # the limit misses it (a 196 x 196 Cholesky then takes ~100 ms on a busy machine).
+        import scipy.linalg  # noqa: F401
+
         threadpool_limits(limits=1, user_api="blas")
         app.state.registry = await run_in_threadpool(
             Registry.load, settings.models_dir, settings.max_measurements, settings.onnx_threads)
@@ -106,7 +110,8 @@ def _openapi(app: FastAPI) -> dict[str, Any]:
         return app.openapi_schema
     schema = get_openapi(title=app.title, version=app.version, description=app.description,
                          routes=app.routes)
-    _, defs = models_json_schema([(SnapshotIn, "validation"), (BatchIn, "validation")],
+    _, defs = models_json_schema([(SnapshotIn, "validation"), (BatchIn, "validation"),
+                                  (ColumnarBatchIn, "validation")],
                                  ref_template="#/components/schemas/{model}")
     schema.setdefault("components", {}).setdefault("schemas", {}).update(defs["$defs"])
     app.openapi_schema = schema

@@ -1,4 +1,9 @@
-"""Dependencies of the routes: settings, the feeder registry, a feeder, the token check."""
+"""Dependencies of the routes: settings, the feeder registry, a feeder, the token check.
+
+Each check is also a plain function of the request (:func:`authorize`,
+:func:`feeder_entry`) for the estimate routes, which take the request alone and skip
+FastAPI's per-request dependency solving (:class:`service.routers.common.RequestOnlyRoute`).
+"""
 
 from __future__ import annotations
 
@@ -7,6 +12,7 @@ from typing import Annotated
 
 from fastapi import Depends, Path, Request
 from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
+from fastapi.security.utils import get_authorization_scheme_param
 
 from service.errors import ApiError
 from service.metrics import Metrics
@@ -33,6 +39,11 @@ async def get_registry(request: Request) -> Registry:
     Raises:
         ApiError: 503 before the lifespan has loaded them.
     """
+    return registry_of(request)
+
+
+def registry_of(request: Request) -> Registry:
+    """The loaded feeders (:func:`get_registry` as a plain function)."""
     reg = getattr(request.app.state, "registry", None)
     if reg is None:
         raise ApiError(503, "not_ready", "the service is starting; feeders are not loaded yet")
@@ -42,7 +53,11 @@ async def get_registry(request: Request) -> Registry:
 SettingsDep = Annotated[Settings, Depends(get_settings)]
 MetricsDep = Annotated[Metrics, Depends(get_metrics)]
 RegistryDep = Annotated[Registry, Depends(get_registry)]
-FeederName = Annotated[str, Path(description="Feeder name, e.g. ieee123.", max_length=200)]
+
+
+FEEDER_MAX_LENGTH = 200
+FeederName = Annotated[str, Path(description="Feeder name, e.g. ieee123.",
+                                 max_length=FEEDER_MAX_LENGTH)]
 
 
 async def get_entry(request: Request, feeder: FeederName) -> FeederEntry:
@@ -52,7 +67,26 @@ async def get_entry(request: Request, feeder: FeederName) -> FeederEntry:
         ApiError: 404 for a feeder not served, 503 for one that is unavailable (or
             before the feeders are loaded).
     """
-    registry = await get_registry(request)  # not a sub-dependency: this is the hot path
+    return entry_named(request, feeder)
+
+
+def feeder_entry(request: Request) -> FeederEntry:
+    """The feeder of the path's ``{feeder}``, checked as :data:`FeederName` declares it.
+
+    Raises:
+        ApiError: 422 for a name longer than the limit, else as :func:`get_entry`.
+    """
+    feeder: str = request.path_params["feeder"]
+    if len(feeder) > FEEDER_MAX_LENGTH:
+        raise ApiError(422, "invalid_request", "the request's parameters are invalid",
+                       [f"path.feeder: String should have at most {FEEDER_MAX_LENGTH} "
+                        "characters"])
+    return entry_named(request, feeder)
+
+
+def entry_named(request: Request, feeder: str) -> FeederEntry:
+    """The feeder called ``feeder`` (see :func:`get_entry`)."""
+    registry = registry_of(request)
     entry = registry.entries.get(feeder)
     if entry is None:
         known = ", ".join(sorted(registry.entries)) or "none"
@@ -75,10 +109,25 @@ async def require_token(
     Raises:
         ApiError: 401 without the right token.
     """
+    _check_token(request, credentials.credentials if credentials is not None else "")
+
+
+def authorize(request: Request) -> None:
+    """:func:`require_token` as a plain function: the bearer token read as HTTPBearer reads it.
+
+    Raises:
+        ApiError: 401 without the right token.
+    """
+    if request.app.state.settings.api_token is None:
+        return
+    scheme, credentials = get_authorization_scheme_param(request.headers.get("authorization"))
+    _check_token(request, credentials if scheme.lower() == "bearer" else "")
+
+
+def _check_token(request: Request, given: str) -> None:
     token = request.app.state.settings.api_token
     if token is None:
         return
-    given = credentials.credentials if credentials is not None else ""
     if not given or not hmac.compare_digest(given.encode(), token.get_secret_value().encode()):
         raise ApiError(401, "unauthorized", "missing or wrong bearer token",
                        ["send 'Authorization: Bearer <token>'"],

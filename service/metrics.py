@@ -2,6 +2,10 @@
 
 from __future__ import annotations
 
+import collections
+from collections.abc import Sequence
+from typing import Any
+
 from prometheus_client import CollectorRegistry, Counter, Histogram, generate_latest
 
 from grid.estimate import Estimate
@@ -61,6 +65,28 @@ class Metrics:
             self.unobservable.labels(feeder).inc()
         if est.wls is not None and est.wls.bad_data_removed:
             self.bad_data.labels(feeder).inc(len(est.wls.bad_data_removed))
+
+    def record_estimates(self, feeder: str, requested: str, ests: Sequence[Estimate]) -> None:
+        """Count the answered snapshots of a batch (as :meth:`record_estimate` each)."""
+        latency: dict[str, Any] = {}
+        for est in ests:
+            child = latency.get(est.method)
+            if child is None:
+                child = latency[est.method] = self.estimate_seconds.labels(feeder, est.method,
+                                                                          "ok")
+            child.observe(est.elapsed_ms / 1e3)
+        if requested == "auto":
+            for method, n in collections.Counter(e.method for e in ests).items():
+                self.auto_choices.labels(feeder, method).inc(n)
+            kinds = collections.Counter(k for k in map(fallback_kind, ests) if k is not None)
+            for kind, n in kinds.items():
+                self.fallbacks.labels(feeder, kind).inc(n)
+        unobservable = sum(e.observable is False for e in ests)
+        if unobservable:
+            self.unobservable.labels(feeder).inc(unobservable)
+        removed = sum(len(e.wls.bad_data_removed) for e in ests if e.wls is not None)
+        if removed:
+            self.bad_data.labels(feeder).inc(removed)
 
     def record_failure(self, feeder: str, requested: str, code: str, elapsed_s: float) -> None:
         """Count one snapshot that could not be estimated."""

@@ -16,7 +16,9 @@ from __future__ import annotations
 import hashlib
 import json
 import time
-from collections.abc import Sequence
+import weakref
+from collections.abc import Iterable, Sequence
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -27,12 +29,56 @@ from grid.errors import DsseError, InvalidMeasurement, InvalidScenario, ModelErr
 from grid.estimate import Estimate
 from grid.features import FEATURES, InputLayout, channels_to_features
 from grid.feeder import Feeder
-from grid.measurements import Measurement, MeasurementPlan, Scenario, make_plan
+from grid.measurements import (
+    Measurement,
+    MeasurementBlock,
+    MeasurementLayout,
+    MeasurementPlan,
+    Scenario,
+    make_plan,
+)
+from service.batching import InferenceBatcher
 
 FORMAT = "dsse-p2n2/1"
 MANIFEST = "manifest.json"
 ONNX_FILE = "p2n2.onnx"
 _F32_MAX = float(np.finfo(np.float32).max)
+
+
+# One inference slower than this (at batch size one) is worth stacking with those of
+# concurrent requests: a thread hand-off costs some tens of µs.
+BATCHING_MIN_US = 100.0
+
+
+@dataclass
+class _Prepared:
+    """Snapshots encoded for one inference: the rows the model can take, and the rest."""
+
+    t0: float
+    x: np.ndarray  # the inputs of the snapshots in ok
+    ok: list[int]
+    out: list[Estimate | DsseError]  # the refused snapshots' errors (placeholders for ok)
+    imputed: list[list[str]]
+    ignored: list[list[str]]
+
+
+@dataclass(frozen=True, eq=False)
+class _Encoding:
+    """How every snapshot of one layout becomes the network's input.
+
+    Positions index a row of the layout's values; columns index the input vector.
+    Phasors give their rectangular parts at ``phasor_column`` and the next column;
+    powers and magnitudes are copied; every input present has its indicator cleared.
+    """
+
+    magnitude: np.ndarray
+    angle: np.ndarray
+    phasor_column: np.ndarray
+    raw_position: np.ndarray
+    raw_column: np.ndarray
+    present_column: np.ndarray
+    imputed: tuple[str, ...]
+    ignored: tuple[str, ...]
 
 
 def file_sha256(path: Path) -> str:
@@ -59,6 +105,9 @@ class P2N2Model:
         layout: the input layout.
         plan: the measurement plan of the model's scenario on the feeder.
         info: the model's identity as estimates report it (arch, version, sha256, scenario).
+        inference_us: median time of one inference of one snapshot, measured at load.
+        batching: whether :meth:`estimate_many_async` stacks concurrent inferences (one
+            takes longer than ``BATCHING_MIN_US``).
 
     Raises:
         ModelError: a file is missing or unreadable, or the manifest disagrees with the
@@ -177,6 +226,11 @@ class P2N2Model:
     def _prepare_encoding(self) -> None:
         lay = self.layout
         self._index: dict[str, int] = {mid: i for i, mid in enumerate(lay.ids)}
+        # per measurement layout, as long as the layout lives (parsers intern them)
+        self._checked: weakref.WeakKeyDictionary[MeasurementLayout, dict[bool, list[str]]] = \
+            weakref.WeakKeyDictionary()
+        self._encodings: weakref.WeakKeyDictionary[MeasurementLayout, _Encoding | None] = \
+            weakref.WeakKeyDictionary()
         widths = [len(FEATURES[k]) for k in lay.kinds]
         self._offset = np.concatenate([[0], np.cumsum(widths)]).astype(int)
         self._base = np.concatenate([lay.defaults, np.ones(len(lay.ids))]).astype(float)
@@ -191,13 +245,22 @@ class P2N2Model:
             self._expect[mid] = (kind, item["bus"], phase, element)
 
     def _smoke_test(self) -> None:
+        x = self._base[None, :].astype(np.float32)
         try:
-            vm, va = self._run(self._base[None, :].astype(np.float32))
+            vm, va = self._run(x)
         except Exception as exc:
             raise ModelError(f"{self.onnx_path}: a test inference failed: {exc}") from exc
         if vm.shape != (1, self.feeder.n_nodes) or va.shape != vm.shape:
             raise ModelError(f"{self.onnx_path}: outputs have shapes {vm.shape} and {va.shape}, "
                              f"expected (1, {self.feeder.n_nodes})")
+        times = []
+        for _ in range(15):
+            t0 = time.perf_counter()
+            self._run(x)
+            times.append(time.perf_counter() - t0)
+        self.inference_us = float(np.median(times)) * 1e6
+        self.batching = self.inference_us > BATCHING_MIN_US
+        self._batcher = InferenceBatcher(self._run, name=f"p2n2-{self.feeder.name}")
 
     # --- estimating ----------------------------------------------------------------------
 
@@ -211,31 +274,99 @@ class P2N2Model:
 
         A measurement whose id is an input of the model must be that input (kind, bus,
         phase, load or element); one the model does not know is refused unless
-        ``allow_unknown`` (then it is reported as ignored).
+        ``allow_unknown`` (then it is reported as ignored). The verdict depends on the
+        layout only, so it is kept per layout for measurement blocks.
 
         Raises:
             InvalidMeasurement: naming every such measurement.
         """
+        if isinstance(measurements, MeasurementBlock):
+            lay = measurements.layout
+            verdicts = self._checked.get(lay)
+            if verdicts is None:
+                verdicts = self._checked.setdefault(lay, {})
+            problems = verdicts.get(allow_unknown)
+            if problems is None:
+                problems = verdicts.setdefault(allow_unknown,
+                                               self._problems(lay.key, allow_unknown))
+        else:
+            problems = self._problems(((m.id, m.kind, m.bus, m.phase, m.element)
+                                       for m in measurements), allow_unknown)
+        if problems:
+            raise InvalidMeasurement(problems)
+
+    def _problems(self, places: Iterable[tuple[Any, ...]], allow_unknown: bool) -> list[str]:
+        """What :meth:`check` refuses, from each measurement's (id, kind, bus, phase, element)."""
         problems: list[str] = []
         expect = self._expect
-        for meas in measurements:
-            want = expect.get(meas.id)
+        for mid, *got in places:
+            want = expect.get(mid)
             if want is None:
-                if not allow_unknown and FEATURES[meas.kind]:
-                    problems.append(f"measurement {meas.id!r}: not an input of the P2N2 model "
+                if not allow_unknown and FEATURES[got[0]]:
+                    problems.append(f"measurement {mid!r}: not an input of the P2N2 model "
                                     f"(trained on {self.plan.scenario.name}); send it with "
                                     "method auto or wls, or leave it out")
                 continue
-            got = (meas.kind, meas.bus, meas.phase, meas.element)
-            if got != want:
-                problems.append(f"measurement {meas.id!r}: is {_where(got)} but the model's "
-                                f"input {meas.id!r} is {_where(want)}")
-        if problems:
-            raise InvalidMeasurement(problems)
+            if tuple(got) != want:
+                problems.append(f"measurement {mid!r}: is {_where(tuple(got))} but the "
+                                f"model's input {mid!r} is {_where(want)}")
+        return problems
+
+    def _encoding(self, layout: MeasurementLayout) -> _Encoding | None:
+        """How snapshots of ``layout`` become network inputs, worked out once per layout.
+
+        None where a measurement reuses an input's id with another kind: the generic
+        path (and :meth:`check`) decide about those.
+        """
+        enc = self._encodings.get(layout, False)
+        if enc is not False:
+            return enc  # type: ignore[return-value]
+        index, kinds = self._index, self.layout.kinds
+        mag: list[int] = []
+        ang: list[int] = []
+        col: list[int] = []
+        raw_pos: list[int] = []
+        raw_col: list[int] = []
+        present: list[int] = []
+        ignored: list[str] = []
+        found: dict[int, None] = {}
+        ok = True
+        for k, (mid, kind) in enumerate(zip(layout.ids, layout.kinds, strict=True)):
+            i = index.get(mid)
+            if i is None:
+                if FEATURES[kind]:
+                    ignored.append(mid)
+                continue
+            if kinds[i] != kind:
+                ok = False
+                break
+            v0, start = layout.value_offsets[k], int(self._offset[i])
+            if kind in ("voltage_phasor", "current_phasor"):
+                mag.append(v0)
+                ang.append(v0 + 1)
+                col.append(start)
+            else:
+                n = len(FEATURES[kind])
+                raw_pos.extend(range(v0, v0 + n))
+                raw_col.extend(range(start, start + n))
+            present.append(self.layout.n_features + i)
+            found[i] = None
+        enc = None
+        if ok:
+            arr = [np.asarray(a, dtype=np.intp) for a in (mag, ang, col, raw_pos, raw_col,
+                                                          present)]
+            enc = _Encoding(*arr, imputed=tuple(mid for i, mid in enumerate(self.layout.ids)
+                                                if i not in found),
+                            ignored=tuple(ignored))
+        self._encodings[layout] = enc
+        return enc
 
     def encode_batch(self, batch: Sequence[Sequence[Measurement]]) -> tuple[
             np.ndarray, list[list[str]], list[list[str]], dict[int, list[str]]]:
         """The network inputs of many snapshots (as ``InputLayout.encode``, stacked).
+
+        Snapshots given as measurement blocks are encoded a layout at a time, from their
+        rows of values; the others measurement by measurement. Both give the same inputs.
 
         Returns:
             (x of shape (snapshots, input_size) float32, imputed ids per snapshot,
@@ -244,34 +375,35 @@ class P2N2Model:
         """
         n_feat = self.layout.n_features
         x = np.tile(self._base, (len(batch), 1))
-        index = self._index
-        bs: list[int] = []
-        ins: list[int] = []
-        vals: list[tuple[float, ...]] = []
-        ignored_all: list[list[str]] = []
+        imputed_all: list[list[str] | None] = [None] * len(batch)
+        ignored_all: list[list[str]] = [[] for _ in batch]
+        groups: dict[_Encoding, list[int]] = {}
+        generic: list[int] = []
         for b, measurements in enumerate(batch):
-            ignored: list[str] = []
-            for meas in measurements:
-                i = index.get(meas.id)
-                if i is None:
-                    if FEATURES[meas.kind]:
-                        ignored.append(meas.id)
-                    continue
-                bs.append(b)
-                ins.append(i)
-                vals.append(meas.values)
-            ignored_all.append(ignored)
-        if ins:
-            b_idx, i_idx = np.asarray(bs), np.asarray(ins)
-            codes = self._kind_code[i_idx]
-            for code in np.unique(codes):
-                sel = np.flatnonzero(codes == code)
-                kind = self._kinds[code]
-                feats = channels_to_features(kind, np.asarray([vals[j] for j in sel], dtype=float))
-                start = self._offset[i_idx[sel]]
-                for k in range(feats.shape[1]):
-                    x[b_idx[sel], start + k] = feats[:, k]
-            x[b_idx, n_feat + i_idx] = 0.0
+            enc = (self._encoding(measurements.layout)
+                   if isinstance(measurements, MeasurementBlock) else None)
+            if enc is None:
+                generic.append(b)
+            else:
+                groups.setdefault(enc, []).append(b)
+        for enc, rows in groups.items():
+            whole = len(rows) == len(batch)  # then fill x itself, by columns only
+            sub = x if whole else x[rows]
+            vals = (batch[rows[0]].values[None, :] if len(rows) == 1  # type: ignore[attr-defined]
+                    else np.stack([batch[b].values for b in rows]))  # type: ignore[attr-defined]
+            if len(enc.magnitude):
+                mag, ang = vals[:, enc.magnitude], np.radians(vals[:, enc.angle])
+                sub[:, enc.phasor_column] = mag * np.cos(ang)
+                sub[:, enc.phasor_column + 1] = mag * np.sin(ang)
+            sub[:, enc.raw_column] = vals[:, enc.raw_position]
+            sub[:, enc.present_column] = 0.0
+            if not whole:
+                x[rows] = sub
+            for b in rows:
+                imputed_all[b] = list(enc.imputed)
+                ignored_all[b] = list(enc.ignored)
+        if generic:
+            self._encode_each(batch, generic, x, ignored_all)
         problems: dict[int, list[str]] = {}
         big = np.abs(x) > _F32_MAX
         if big.any():
@@ -286,10 +418,41 @@ class P2N2Model:
                 "none of the P2N2 model's inputs is in the snapshot; it cannot estimate from "
                 "defaults alone")
         ids = self.layout.ids
-        imputed_all = [[ids[j] for j in np.flatnonzero(row)] for row in ind]
+        for b in generic:
+            imputed_all[b] = [ids[j] for j in np.flatnonzero(ind[b])]
         if problems:
             x[list(problems)] = self._base  # refused rows: keep the cast below finite
-        return x.astype(np.float32), imputed_all, ignored_all, problems
+        return x.astype(np.float32), imputed_all, ignored_all, problems  # type: ignore[return-value]
+
+    def _encode_each(self, batch: Sequence[Sequence[Measurement]], rows: list[int],
+                     x: np.ndarray, ignored_all: list[list[str]]) -> None:
+        """Fill ``x``'s rows measurement by measurement (and each row's ignored ids)."""
+        index = self._index
+        bs: list[int] = []
+        ins: list[int] = []
+        vals: list[tuple[float, ...]] = []
+        for b in rows:
+            ignored = ignored_all[b]
+            for meas in batch[b]:
+                i = index.get(meas.id)
+                if i is None:
+                    if FEATURES[meas.kind]:
+                        ignored.append(meas.id)
+                    continue
+                bs.append(b)
+                ins.append(i)
+                vals.append(meas.values)
+        if ins:
+            b_idx, i_idx = np.asarray(bs), np.asarray(ins)
+            codes = self._kind_code[i_idx]
+            for code in np.unique(codes):
+                sel = np.flatnonzero(codes == code)
+                kind = self._kinds[code]
+                feats = channels_to_features(kind, np.asarray([vals[j] for j in sel], dtype=float))
+                start = self._offset[i_idx[sel]]
+                for k in range(feats.shape[1]):
+                    x[b_idx[sel], start + k] = feats[:, k]
+            x[b_idx, self.layout.n_features + i_idx] = 0.0
 
     def _run(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         vm, va = self.session.run(self.output_names, {self.input_name: x})
@@ -302,27 +465,52 @@ class P2N2Model:
         Errors are :class:`InvalidMeasurement` (see :meth:`encode_batch`) and
         :class:`ModelError` (the network gave a non-finite voltage).
         """
+        prep = self._prepare(batch)
+        if not prep.ok:
+            return prep.out
+        return self._finish(prep, *self._run(prep.x))
+
+    async def estimate_many_async(self, batch: Sequence[Sequence[Measurement]]) -> list[
+            Estimate | DsseError]:
+        """:meth:`estimate_many` for the event loop.
+
+        Where one inference is slow enough (:attr:`batching`), it is awaited from the
+        model's :class:`~service.batching.InferenceBatcher`, stacked with those of
+        concurrent requests; else it runs at once, on the loop.
+        """
+        prep = self._prepare(batch)
+        if not prep.ok:
+            return prep.out
+        if self.batching:
+            vm, va = await self._batcher.run(prep.x)
+        else:
+            vm, va = self._run(prep.x)
+        return self._finish(prep, vm, va)
+
+    def _prepare(self, batch: Sequence[Sequence[Measurement]]) -> _Prepared:
         t0 = time.perf_counter()
         if not batch:
-            return []
+            return _Prepared(t0, np.zeros((0, self.layout.size), np.float32), [], [], [], [])
         x, imputed, ignored, problems = self.encode_batch(batch)
         out: list[Estimate | DsseError] = [InvalidMeasurement(problems[b]) if b in problems
                                            else ModelError("") for b in range(len(batch))]
         ok = [b for b in range(len(batch)) if b not in problems]
-        if not ok:
-            return out
-        vm, va = self._run(x[ok] if problems else x)
+        return _Prepared(t0, x[ok] if problems else x, ok, out, imputed, ignored)
+
+    def _finish(self, prep: _Prepared, vm: np.ndarray, va: np.ndarray) -> list[
+            Estimate | DsseError]:
+        out = prep.out
         finite = (np.isfinite(vm) & np.isfinite(va)).all(axis=1)
         v = vm.astype(float) * np.exp(1j * np.radians(va.astype(float)))
-        each_ms = (time.perf_counter() - t0) * 1e3 / len(batch)
-        for row, b in enumerate(ok):
+        each_ms = (time.perf_counter() - prep.t0) * 1e3 / len(out)
+        for row, b in enumerate(prep.ok):
             if not finite[row]:
                 out[b] = ModelError("the P2N2 model gave non-finite voltages; the snapshot is "
                                     "far outside what it was trained on")
                 continue
             out[b] = Estimate(feeder=self.feeder, v_pu=v[row], method="p2n2",
-                              model=dict(self.info), imputed=imputed[b], ignored=ignored[b],
-                              elapsed_ms=each_ms, reason="P2N2")
+                              model=dict(self.info), imputed=prep.imputed[b],
+                              ignored=prep.ignored[b], elapsed_ms=each_ms, reason="P2N2")
         return out
 
     def estimate_batch(self, batch: Sequence[Sequence[Measurement]]) -> list[Estimate]:

@@ -41,20 +41,24 @@ class BatchError(DsseError):
 
     Attributes:
         errors: (snapshot index, its error) for each failing snapshot.
+        label: what a snapshot is called in the messages: ``snapshots`` (``snapshots[3]``),
+            or ``values`` for the rows of a columnar batch.
     """
 
-    def __init__(self, errors: Sequence[tuple[int, DsseError]], size: int) -> None:
+    def __init__(self, errors: Sequence[tuple[int, DsseError]], size: int,
+                 label: str = "snapshots") -> None:
         self.errors = list(errors)
+        self.label = label
         k, first = self.errors[0]
         super().__init__(f"{len(self.errors)} of {size} snapshot(s) cannot be estimated; "
-                         f"snapshots[{k}]: {first}")
+                         f"{label}[{k}]: {first}")
 
     def details(self) -> list[str]:
         """One line per problem, each naming its snapshot."""
         out: list[str] = []
         for k, exc in self.errors:
             lines = exc.problems if isinstance(exc, InvalidMeasurement) else [str(exc)]
-            out += [f"snapshots[{k}]: {line}" for line in lines]
+            out += [f"{self.label}[{k}]: {line}" for line in lines]
         return out
 
 
@@ -67,6 +71,10 @@ class NeuralModel(Protocol):
     def estimate_many(self, batch: Sequence[Sequence[Measurement]]) -> list[
             Estimate | DsseError]:
         """Each snapshot's estimate, or why it cannot give one."""
+
+    async def estimate_many_async(self, batch: Sequence[Sequence[Measurement]]) -> list[
+            Estimate | DsseError]:
+        """The same, awaited on the event loop."""
 
 
 Outcome = Estimate | DsseError
@@ -95,9 +103,42 @@ def estimate(feeder: Feeder, model: NeuralModel | None, measurements: Sequence[M
     return out
 
 
+async def estimate_p2n2(feeder: Feeder, model: NeuralModel | None,
+                        measurements: Sequence[Measurement]) -> Estimate:
+    """``estimate(..., "p2n2")`` for the event loop: the same answer and errors.
+
+    The inference is awaited (stacked with concurrent requests' where the model batches).
+
+    Raises:
+        MethodUnavailable: a feeder without a model.
+        InvalidMeasurement: measurements the model cannot use.
+        ModelError: the network gave a non-finite voltage.
+    """
+    if model is None:
+        raise MethodUnavailable(f"feeder {feeder.name} has no P2N2 model; use method "
+                                "auto or wls")
+    t0 = time.perf_counter()
+    model.check(measurements, allow_unknown=False)
+    (out,) = await model.estimate_many_async([measurements])
+    if isinstance(out, Estimate):
+        out.reason = "P2N2 (requested)"
+    (out,) = _timed([out], t0)
+    if isinstance(out, DsseError):
+        raise out
+    return out
+
+
 def estimate_batch(feeder: Feeder, model: NeuralModel | None,
-                   batch: Sequence[Sequence[Measurement]], method: str = "auto") -> list[Estimate]:
+                   batch: Sequence[Sequence[Measurement]], method: str = "auto",
+                   label: str = "snapshots") -> list[Estimate]:
     """Estimate many snapshots: P2N2 in one inference, WLS through its batch path.
+
+    Args:
+        feeder: the feeder.
+        model: its P2N2 model, or None where it has none.
+        batch: the snapshots, parsed.
+        method: ``auto``, ``p2n2`` or ``wls``.
+        label: what the errors call a snapshot (see :class:`BatchError`).
 
     Raises:
         MethodUnavailable: ``p2n2`` on a feeder without a model.
@@ -106,7 +147,7 @@ def estimate_batch(feeder: Feeder, model: NeuralModel | None,
     outs = estimate_outcomes(feeder, model, batch, method)
     errors = [(k, o) for k, o in enumerate(outs) if isinstance(o, DsseError)]
     if errors:
-        raise BatchError(errors, len(outs))
+        raise BatchError(errors, len(outs), label)
     return outs  # type: ignore[return-value]
 
 

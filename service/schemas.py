@@ -112,6 +112,54 @@ class BatchIn(BaseModel):
     method: MethodName | None = None
 
 
+class LayoutEntryIn(BaseModel):
+    """One measurement of a columnar batch, described once.
+
+    A snapshot measurement without its values (``vm_pu``, ``p_kw``, ...: they are the
+    rows' numbers).
+    """
+
+    model_config = ConfigDict(extra="allow")
+
+    id: Annotated[str, Field(min_length=1, description="Unique in the layout.")]
+    type: Literal["voltage_phasor", "current_phasor", "power", "zero_injection",
+                  "voltage_magnitude"]
+    bus: str | None = Field(default=None, description="All but power measurements.")
+    phase: Phase | None = Field(default=None, description="Phasors and magnitudes.")
+    element: str | None = Field(default=None, description="Current phasors: the branch.")
+    load: str | None = Field(default=None, description="Power measurements: the load.")
+    source: Literal["smart_meter", "pseudo"] | None = Field(
+        default=None, description="Power measurements; pseudo when left out.")
+
+
+class ColumnarBatchIn(BaseModel):
+    """Many snapshots of one measurement layout: the measurements once, numbers as rows.
+
+    Each row of ``values`` holds every measurement's channel values in layout order (a
+    voltage phasor ``vm_pu, va_deg``; a current phasor ``i_a, ia_deg``; a power ``p_kw,
+    q_kvar``; a voltage magnitude ``vm_pu``; a zero injection none). Sigmas come from
+    ``sigmas`` (same shape), else from sigma keys of the layout (then the same for every
+    row), else from the model's scenario as for a snapshot without them.
+    """
+
+    model_config = ConfigDict(extra="forbid")
+
+    layout: Annotated[list[LayoutEntryIn], Field(
+        min_length=1, description="At most DSSE_MAX_MEASUREMENTS measurements.")]
+    values: Annotated[list[list[float]], Field(
+        min_length=1, description="One row per snapshot, at most DSSE_MAX_BATCH.")]
+    sigmas: list[list[Annotated[float, Field(gt=0)]]] | None = Field(
+        default=None, description="The sigma of every value, same shape as values.")
+    method: MethodName | None = None
+
+
+class NodeOut(BaseModel):
+    """A node: bus and phase."""
+
+    bus: str
+    phase: Phase
+
+
 class VoltageOut(BaseModel):
     """One node's estimated voltage."""
 
@@ -168,6 +216,29 @@ class BatchOut(BaseModel):
 
     feeder: str
     estimates: list[EstimateOut]
+    elapsed_ms: float
+
+
+class ColumnarBatchOut(BaseModel):
+    """The estimates of a columnar batch: one entry per row in every list.
+
+    Row ``k`` of each list is what the single estimate of snapshot ``k`` gives; the
+    voltages are matrices (rows: snapshots, columns: ``nodes``).
+    """
+
+    feeder: str
+    nodes: list[NodeOut]
+    method_used: list[Literal["p2n2", "wls"]]
+    observable: list[bool | None]
+    reason: list[str]
+    vm_pu: list[list[float | None]]
+    va_deg: list[list[float | None]]
+    sigma_vm_pu: list[list[float | None] | None]
+    sigma_va_deg: list[list[float | None] | None]
+    wls: list[WlsOut | None]
+    model: list[ModelOut | None]
+    imputed: list[list[str]]
+    ignored: list[list[str]]
     elapsed_ms: float
 
 

@@ -14,9 +14,12 @@ from __future__ import annotations
 
 import json
 import math
-from collections.abc import Callable, Mapping
+import threading
+from collections import OrderedDict
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
-from operator import itemgetter
+from itertools import chain
+from operator import call, itemgetter
 from typing import Any
 
 import numpy as np
@@ -31,6 +34,8 @@ from grid.measurements import (
     SIGMA_KEYS,
     SOURCES,
     Measurement,
+    MeasurementBlock,
+    MeasurementLayout,
     MeasurementPlan,
     parse_snapshot,
 )
@@ -143,6 +148,7 @@ class _Template:
     sigma_keys: tuple[str, ...]
     magnitude_first: bool
     kind: str
+    power: bool
     bus: str
     phase: str | None
     element: str | None
@@ -154,12 +160,39 @@ class _Template:
     numbers: Callable[[dict[str, Any]], tuple[Any, ...]]  # itemgetter of value_keys
 
 
+@dataclass(frozen=True, eq=False)
+class _FastLayout:
+    """A layout of template measurements, and how a snapshot of it is read.
+
+    ``describe``, ``numbers`` and ``expected`` are per measurement, in order: reading a
+    snapshot of the layout maps them over its items (one C-level pass each). The numbers
+    gathered are each measurement's channels then its sigmas; ``value_index`` and
+    ``sigma_index`` pick the values and the sigmas out of them, ``magnitudes`` the values
+    that must not be negative. ``power_items`` picks the power measurements' items, whose
+    ``source`` must be ``sources``.
+    """
+
+    layout: MeasurementLayout
+    describe: tuple[Callable[[dict[str, Any]], tuple[Any, ...]], ...]
+    expected: list[tuple[Any, ...]]
+    numbers: tuple[Callable[[dict[str, Any]], tuple[Any, ...]], ...]
+    power_items: Callable[[list[Any]], tuple[Any, ...]]
+    sources: tuple[str, ...]
+    magnitudes: np.ndarray
+    value_index: np.ndarray
+    sigma_index: np.ndarray
+
+
 class _Fallback(Exception):
     pass
 
 
 class SnapshotParser:
     """``parse_snapshot`` for one feeder, with the hot path of known measurements.
+
+    Snapshots on the hot path come back as a :class:`~grid.measurements.MeasurementBlock`
+    whose layout is interned: every snapshot with the same measurements, described the
+    same way, shares one layout object (what the estimators key their per-layout work by).
 
     Args:
         feeder: the feeder.
@@ -168,13 +201,18 @@ class SnapshotParser:
         max_measurements: refuse larger snapshots.
     """
 
+    _LAYOUTS_KEPT = 64
+
     def __init__(self, feeder: Feeder, defaults: MeasurementPlan,
                  max_measurements: int = MAX_MEASUREMENTS) -> None:
         self.feeder = feeder
         self.defaults = defaults
         self.max_measurements = max_measurements
         self._templates = self._build_templates(defaults)
-        self._flags_cache: tuple[tuple[str, ...], tuple[np.ndarray, np.ndarray]] | None = None
+        self._fast_layouts: OrderedDict[tuple[Any, ...], _FastLayout | None] = OrderedDict()
+        self._by_ids: dict[tuple[str, ...], _FastLayout] = {}  # the last layout of these ids
+        self._layouts: OrderedDict[tuple[Any, ...], MeasurementLayout] = OrderedDict()
+        self._lock = threading.Lock()  # the batch routes parse in worker threads
 
     def _build_templates(self, plan: MeasurementPlan) -> dict[str, _Template]:
         items = []
@@ -201,14 +239,19 @@ class SnapshotParser:
             out[m.id] = _Template(
                 keys=keys, expected=tuple(item.get(k) for k in keys), channels=CHANNELS[m.kind],
                 sigma_keys=SIGMA_KEYS[m.kind], magnitude_first=m.kind in _MAGNITUDE_FIRST,
-                kind=m.kind, bus=m.bus, phase=m.phase, element=m.element, nodes=m.nodes,
+                kind=m.kind, power=m.kind == "power", bus=m.bus, phase=m.phase,
+                element=m.element, nodes=m.nodes,
                 value_keys=CHANNELS[m.kind] + SIGMA_KEYS[m.kind], n_channels=len(CHANNELS[m.kind]),
                 n_values=len(CHANNELS[m.kind]) + len(SIGMA_KEYS[m.kind]),
                 describe=_getter(keys), numbers=_getter(CHANNELS[m.kind] + SIGMA_KEYS[m.kind]))
         return out
 
-    def parse(self, body: Any) -> list[Measurement]:
+    def parse(self, body: Any) -> Sequence[Measurement]:
         """Validate a snapshot body; the same result and errors as ``parse_snapshot``.
+
+        Returns:
+            The measurements: a :class:`~grid.measurements.MeasurementBlock` on the hot
+            path, else the list ``parse_snapshot`` gives (equal either way).
 
         Raises:
             InvalidMeasurement: with one line per problem.
@@ -218,65 +261,131 @@ class SnapshotParser:
         except _Fallback:
             return parse_snapshot(self.feeder, body, self.defaults, self.max_measurements)
 
-    def _parse_fast(self, body: Any) -> list[Measurement]:
+    def layout_of(self, measurements: Sequence[Measurement]) -> MeasurementLayout:
+        """The interned layout of parsed measurements (one object per distinct layout)."""
+        key = tuple((m.id, m.kind, m.bus, m.phase, m.element, m.source, m.nodes)
+                    for m in measurements)
+        with self._lock:
+            lay = self._layouts.get(key)
+            if lay is not None:
+                self._layouts.move_to_end(key)
+                return lay
+        lay = MeasurementLayout(measurements)
+        with self._lock:
+            lay = self._layouts.setdefault(key, lay)
+            if len(self._layouts) > self._LAYOUTS_KEPT:
+                self._layouts.popitem(last=False)
+        return lay
+
+    def _parse_fast(self, body: Any) -> Sequence[Measurement]:
         if type(body) is not dict:
             raise _Fallback
         items = body.get("measurements")
         if type(items) is not list or not items or len(items) > self.max_measurements:
             raise _Fallback
+        try:
+            ids = tuple(map(_ID, items))
+            fast = self._by_ids.get(ids)
+        except (KeyError, TypeError):  # an item without an id, not an object, a list as id
+            return self._parse_each(items)
+        if fast is None:
+            return self._parse_first(items)
+        try:
+            same = list(map(call, fast.describe, items)) == fast.expected
+            sources = tuple(map(_source, fast.power_items(items))) if fast.sources else ()
+            numbers = list(chain.from_iterable(map(call, fast.numbers, items)))
+        except (KeyError, TypeError):  # a field missing (e.g. a sigma)
+            return self._parse_each(items)
+        if not same:
+            return self._parse_each(items)
+        if sources != fast.sources:
+            return self._parse_first(items)  # the same ids with other sources
+        return self._block(fast, numbers, items)
+
+    def _parse_first(self, items: list[Any]) -> Sequence[Measurement]:
+        """Item by item: find the layout of template measurements the snapshot has."""
         templates = self._templates
-        # First pass: match descriptions and gather every number; check them all at once.
-        picked: list[tuple[str, _Template, Any]] = []
+        ids: list[str] = []
+        sources: list[Any] = []
         numbers: list[Any] = []
         try:
             for item in items:
                 mid = item["id"]
-                t = templates.get(mid)
-                if t is None or t.describe(item) != t.expected:
+                t = templates[mid]
+                if t.describe(item) != t.expected:
                     break
                 numbers += t.numbers(item)
-                picked.append((mid, t, item.get("source", "pseudo") if t.kind == "power"
-                               else None))
-        except (KeyError, TypeError):  # a field missing (e.g. a sigma), or not an object
+                ids.append(mid)
+                if t.power:
+                    sources.append(item.get("source", "pseudo"))
+        except (KeyError, TypeError):  # unknown id, a field missing, or not an object
             pass
-        if len(picked) < len(items):
+        if len(ids) < len(items):
             return self._parse_each(items)
+        fast = self._fast_layout(tuple(ids), tuple(sources))
+        if fast is None:
+            return self._parse_each(items)  # a duplicate id or a bad source
+        return self._block(fast, numbers, items)
+
+    def _block(self, fast: _FastLayout, numbers: list[Any], items: list[Any]
+               ) -> Sequence[Measurement]:
+        """The snapshot as a block, if every number is valid; else item by item."""
         if not set(map(type, numbers)) <= _NUMBER_TYPES:
             return self._parse_each(items)  # a missing sigma (None) or a wrong type
         arr = np.array(numbers, dtype=float)
-        flags = self._flags(picked)
-        if not (np.isfinite(arr).all() and (arr[flags[0]] >= 0).all()
-                and (arr[flags[1]] > 0).all()):
+        if not (np.isfinite(arr).all() and (arr[fast.magnitudes] >= 0).all()
+                and (arr[fast.sigma_index] > 0).all()):
             return self._parse_each(items)
-        if len({p[0] for p in picked}) != len(picked) or any(
-                p[2] is not None and p[2] not in SOURCES for p in picked):
-            return self._parse_each(items)
-        values = arr.tolist()
-        out: list[Measurement] = []
-        k = 0
-        for mid, t, source in picked:
-            n, m = k + t.n_channels, k + t.n_values
-            out.append(Measurement(mid, t.kind, t.bus, t.phase, t.element, source,
-                                   tuple(values[k:n]), tuple(values[n:m]), t.nodes))
-            k = m
-        return out
+        return MeasurementBlock(fast.layout, arr[fast.value_index], arr[fast.sigma_index])
 
-    def _flags(self, picked: list[tuple[str, _Template, Any]]) -> tuple[np.ndarray, np.ndarray]:
-        """Positions of the magnitudes (must be >= 0) and of the sigmas (must be > 0)."""
-        key = tuple(p[0] for p in picked)
-        if self._flags_cache is not None and self._flags_cache[0] == key:
-            return self._flags_cache[1]
+    def _fast_layout(self, ids: tuple[str, ...], sources: tuple[Any, ...]) -> _FastLayout | None:
+        """The layout of these template ids (None: duplicates or an unknown source)."""
+        key = (ids, sources)
+        with self._lock:
+            if key in self._fast_layouts:
+                self._fast_layouts.move_to_end(key)
+                fast = self._fast_layouts[key]
+                if fast is not None:
+                    self._by_ids[ids] = fast
+                return fast
+        fast = self._build_fast_layout(ids, sources)
+        with self._lock:
+            self._fast_layouts[key] = fast
+            if fast is not None:
+                self._by_ids[ids] = fast
+            if len(self._fast_layouts) > self._LAYOUTS_KEPT:
+                old_ids, _ = self._fast_layouts.popitem(last=False)[0]
+                if old_ids not in {k[0] for k in self._fast_layouts}:
+                    self._by_ids.pop(old_ids, None)
+        return fast
+
+    def _build_fast_layout(self, ids: tuple[str, ...], sources: tuple[Any, ...]
+                           ) -> _FastLayout | None:
+        if len(set(ids)) != len(ids) or any(s not in SOURCES for s in sources):
+            return None
+        power_source = iter(sources)
+        templates = [self._templates[mid] for mid in ids]
+        measurements: list[Measurement] = []
         mags: list[int] = []
         sigs: list[int] = []
+        vals: list[int] = []
         k = 0
-        for _, t, _ in picked:
+        for mid, t in zip(ids, templates, strict=True):
+            measurements.append(Measurement(mid, t.kind, t.bus, t.phase, t.element,
+                                            next(power_source) if t.power else None, (), (),
+                                            t.nodes))
             if t.magnitude_first:
                 mags.append(k)
+            vals.extend(range(k, k + t.n_channels))
             sigs.extend(range(k + t.n_channels, k + t.n_values))
             k += t.n_values
-        flags = (np.asarray(mags, dtype=int), np.asarray(sigs, dtype=int))
-        self._flags_cache = (key, flags)
-        return flags
+        powers = [i for i, t in enumerate(templates) if t.power]
+        idx = [np.asarray(x, dtype=np.intp) for x in (mags, vals, sigs)]
+        return _FastLayout(
+            layout=self.layout_of(measurements), describe=tuple(t.describe for t in templates),
+            expected=[t.expected for t in templates], numbers=tuple(t.numbers for t in templates),
+            power_items=_items_at(powers), sources=sources, magnitudes=idx[0],
+            value_index=idx[1], sigma_index=idx[2])
 
     def _parse_each(self, items: list[Any]) -> list[Measurement]:
         """Measurement by measurement: a template where it fits, else the core."""
@@ -332,6 +441,21 @@ def _fast_one(item: dict[str, Any], mid: str, t: _Template) -> Measurement | Non
             return None
     return Measurement(id=mid, kind=t.kind, bus=t.bus, phase=t.phase, element=t.element,
                        source=source, values=tuple(vals), sigmas=tuple(sigmas), nodes=t.nodes)
+
+
+_ID = itemgetter("id")
+
+
+def _source(item: dict[str, Any]) -> Any:
+    return item.get("source", "pseudo")
+
+
+def _items_at(positions: list[int]) -> Callable[[list[Any]], tuple[Any, ...]]:
+    """``items -> tuple of items[i]`` for these positions (a tuple even for one)."""
+    if not positions:
+        return lambda items: ()
+    get = itemgetter(*positions)
+    return get if len(positions) > 1 else (lambda items: (get(items),))
 
 
 def _getter(keys: tuple[str, ...]) -> Callable[[dict[str, Any]], tuple[Any, ...]]:

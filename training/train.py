@@ -7,12 +7,22 @@ held-out metrics). The loop:
 1. split the truth rows (random 90/10 as the paper, chronological, or all);
 2. fit the input normalization on noisy training inputs; the means are the defaults a
    missing measurement takes;
-3. initialise the linear path of the model by least squares on the training inputs;
-4. train with Adam on the mean squared error of the normalized outputs (one scale for all
-   magnitudes, one for all angles, so the magnitude term is proportional to nu), drawing
-   fresh measurement noise every epoch and dropping a share of the load meters;
+3. start the model's linear path at its masked least-squares fit on a few noise draws of
+   the complete training snapshots (the hidden readouts start at zero, so the fresh
+   model *is* that linear estimator); by default the linear path then stays fixed;
+4. train the hidden network with Adam on the mean squared error of the normalized outputs
+   (one scale for all magnitudes, one for all angles, so the magnitude term is
+   proportional to nu), drawing fresh measurement noise every epoch and dropping a
+   share of the load meters, so it learns what the linear map cannot: the correction
+   when meters are missing, and any nonlinearity;
 5. stop early on the validation nu (validation snapshots miss meters as the training
    ones do) and keep the best epoch.
+
+Why the linear path: in these scenarios the map from measurements to voltages is close
+to linear and its error is set by the measurement noise. A linear least-squares map
+reaches nu of about 2.5e-6 p.u.^2 on IEEE 123, a dense two-layer MLP trained on top of it
+does not improve on it, and the masked networks alone (no linear path) reach about 8e-5
+within the CPU budget.
 
 Every random choice is seeded (split, noise ``[seed, stream, epoch]``, torch).
 """
@@ -68,7 +78,9 @@ class TrainConfig:
         split: ``random``, ``chronological`` or ``all``.
         val_fraction: share of the training rows used for validation.
         train_rows: use at most this many training rows (quick runs).
-        threads: torch intra-op threads.
+        threads: torch intra-op threads. One by default: the networks' matrices are small,
+            and on a shared two-core machine a second thread fights other processes
+            (seven times slower when the machine was busy, in our measurements).
         max_seconds: stop after this much training time (the best epoch is kept).
     """
 
@@ -90,7 +102,7 @@ class TrainConfig:
     split: str = "random"
     val_fraction: float = 0.1
     train_rows: int | None = None
-    threads: int = 2
+    threads: int = 1
     max_seconds: float | None = 200.0
 
     def __post_init__(self) -> None:

@@ -1,12 +1,18 @@
-"""What the routers share: documented error answers and body checks."""
+"""What the routers share: documented error answers, body checks, the request-only route."""
 
 from __future__ import annotations
 
-from typing import Any
+import inspect
+from collections.abc import Callable, Coroutine
+from typing import Annotated, Any
+
+from fastapi import Query, Request
+from fastapi.routing import APIRoute
+from starlette.responses import Response
 
 from service.errors import ApiError
 from service.policy import METHODS
-from service.schemas import ErrorOut
+from service.schemas import ErrorOut, MethodName
 
 _ERROR_TEXT = {
     400: "The body is not JSON, or a header is malformed.",
@@ -76,3 +82,52 @@ def pick_method(query: str | None, body: str | None, where: str = "") -> str:
         raise ApiError(422, "invalid_request", f"{where}method is {body!r} in the body but "
                        f"{query!r} in the query", [f"{where}method: {body!r} vs {query!r}"])
     return query or body or "auto"
+
+
+MethodQuery = Annotated[MethodName | None, Query(
+    description="Estimator: auto (P2N2, then WLS where observable), p2n2 or wls. When the "
+    "body names one too, they must agree.")]
+
+
+_PLAIN_QUERIES = {f"method={m}".encode(): m for m in METHODS}
+
+
+def method_query(request: Request) -> str | None:
+    """The ``method`` query parameter, checked as :data:`MethodQuery` declares it.
+
+    Raises:
+        ApiError: 422 for a value that is not a method, as FastAPI's own check words it.
+    """
+    query: bytes = request.scope["query_string"]
+    if not query:
+        return None
+    method = _PLAIN_QUERIES.get(query)  # "method=p2n2" as clients send it: no parsing
+    if method is None:
+        method = request.query_params.get("method")
+    if method is not None and method not in METHODS:
+        allowed = ", ".join(repr(m) for m in METHODS[:-1]) + f" or {METHODS[-1]!r}"
+        raise ApiError(422, "invalid_request", "the request's parameters are invalid",
+                       [f"query.method: Input should be {allowed}"])
+    return method
+
+
+class RequestOnlyRoute(APIRoute):
+    """A route documented from its declaration, whose endpoint takes the request alone.
+
+    The OpenAPI schema comes from the route's declaration as for any route: its (and its
+    router's) dependencies give the path and query parameters and the bearer scheme.
+    At run time, though, FastAPI's dependency solving (some 50 µs a request, a large
+    share of a P2N2 estimate) is skipped: the endpoint is called with the request and
+    must itself run the plain-function form of each declared check
+    (:func:`service.deps.authorize`, :func:`service.deps.feeder_entry`,
+    :func:`method_query`). Endpoints that declare anything besides the request are
+    refused when the route is built.
+    """
+
+    def get_route_handler(self) -> Callable[[Request], Coroutine[Any, Any, Response]]:
+        """The endpoint itself: ``endpoint(request) -> Response``."""
+        params = list(inspect.signature(self.endpoint).parameters)
+        if params != ["request"] or not inspect.iscoroutinefunction(self.endpoint):
+            raise TypeError(f"{self.endpoint.__name__}: a RequestOnlyRoute endpoint is "
+                            "'async def f(request: Request) -> Response'")
+        return self.endpoint  # type: ignore[return-value]

@@ -1,50 +1,76 @@
 """``POST /v1/feeders/{feeder}/estimate`` and ``.../estimate/batch``.
 
 The hot path: read the body within its limit, decode it with orjson, check it with the
-snapshot parser, estimate, and answer ``Estimate.to_json()`` serialised by orjson. P2N2
-runs on the event loop (well under a millisecond); WLS and batches run in the thread
-pool so that a long one does not stall other requests.
+snapshot parser, estimate, and answer ``Estimate.to_json_bytes()``. P2N2 runs on the
+event loop, its inference awaited from the model's batcher where one is slow enough to
+be worth stacking with concurrent requests' (:mod:`service.batching`); WLS and batches
+run in the thread pool so that a long one does not stall other requests.
+
+Both routes are :class:`~service.routers.common.RequestOnlyRoute`: documented from their
+declared dependencies (the bearer token, the feeder path, the method query), but the
+endpoints run those checks themselves, as plain functions, first thing.
 """
 
 from __future__ import annotations
 
 import time
 from collections.abc import Sequence
-from typing import Annotated, Any
+from typing import Any
 
 import orjson
-from fastapi import APIRouter, Depends, Query, Request
+from fastapi import APIRouter, Depends, Request
 from starlette.concurrency import run_in_threadpool
 from starlette.responses import Response
 
 from grid.errors import DsseError, InvalidMeasurement
+from grid.estimate import Estimate
 from grid.measurements import Measurement
 from service import policy
-from service.deps import EntryDep, require_token
+from service.columnar import ColumnarBatch, columnar_answer, is_columnar, parse_columnar
+from service.deps import FeederName, authorize, feeder_entry, require_token
 from service.errors import ApiError, dsse_error_status
 from service.metrics import Metrics
 from service.registry import FeederEntry
-from service.routers.common import error_responses, json_body, pick_method, snapshot_header
-from service.schemas import BatchOut, EstimateOut, MethodName
+from service.routers.common import (
+    MethodQuery,
+    RequestOnlyRoute,
+    error_responses,
+    method_query,
+    pick_method,
+    snapshot_header,
+)
+from service.schemas import BatchOut, ColumnarBatchOut, EstimateOut
 from service.snapshot import check_json_content_type, decode_json, read_body
 
 router = APIRouter(prefix="/v1/feeders/{feeder}", tags=["estimate"],
-                   dependencies=[Depends(require_token)])
+                   dependencies=[Depends(require_token)], route_class=RequestOnlyRoute)
 
-MethodQuery = Annotated[MethodName | None, Query(
-    description="Estimator: auto (P2N2, then WLS where observable), p2n2 or wls. When the "
-    "body names one too, they must agree.")]
 _ERRORS = error_responses(400, 401, 404, 413, 415, 422, 503)
 _JSON = "application/json"
 
 
+async def _parameters(feeder: FeederName, method: MethodQuery = None) -> None:
+    """The routes' parameters, for the schema (checked by feeder_entry and method_query)."""
+
+
+def _body(description: str, *schemas: str) -> dict[str, Any]:
+    refs = [{"$ref": f"#/components/schemas/{s}"} for s in schemas]
+    schema = refs[0] if len(refs) == 1 else {"oneOf": refs}
+    return {"requestBody": {"required": True, "description": description,
+                            "content": {_JSON: {"schema": schema}}}}
+
+
 @router.post(
     "/estimate", response_model=None, summary="Estimate every node's voltage from a snapshot",
+    dependencies=[Depends(_parameters)],
     responses={200: {"model": EstimateOut, "description": "The estimate."}, **_ERRORS},
-    openapi_extra=json_body("SnapshotIn", "A measurement snapshot (what `dsse snapshot` prints)."),
+    openapi_extra=_body("A measurement snapshot (what `dsse snapshot` prints).", "SnapshotIn"),
 )
-async def estimate(request: Request, entry: EntryDep, method: MethodQuery = None) -> Response:
+async def estimate(request: Request) -> Response:
     """Estimate one snapshot; the answer is what ``dsse estimate`` prints."""
+    authorize(request)
+    entry = feeder_entry(request)
+    method = method_query(request)
     settings, metrics = request.app.state.settings, request.app.state.metrics
     check_json_content_type(request)
     body = decode_json(await read_body(request, settings.max_body_bytes))
@@ -55,7 +81,7 @@ async def estimate(request: Request, entry: EntryDep, method: MethodQuery = None
     t0 = time.perf_counter()
     try:
         if chosen == "p2n2":
-            est = policy.estimate(entry.feeder, entry.model, measurements, chosen)  # type: ignore
+            est = await policy.estimate_p2n2(entry.feeder, entry.model, measurements)  # type: ignore
         else:
             est = await run_in_threadpool(policy.estimate, entry.feeder, entry.model,
                                           measurements, chosen)
@@ -64,18 +90,26 @@ async def estimate(request: Request, entry: EntryDep, method: MethodQuery = None
                                time.perf_counter() - t0)
         raise
     metrics.record_estimate(entry.name, chosen, est)
-    return Response(orjson.dumps(est.to_json()), media_type=_JSON)
+    return Response(est.to_json_bytes(), media_type=_JSON)
 
 
 @router.post(
     "/estimate/batch", response_model=None, summary="Estimate many snapshots in one call",
-    responses={200: {"model": BatchOut, "description": "The estimates, in order."}, **_ERRORS},
-    openapi_extra=json_body("BatchIn", "Snapshots of this feeder; each answered as a single "
-                            "call would answer it. All are answered or none (422 naming each "
-                            "failing snapshot)."),
+    dependencies=[Depends(_parameters)],
+    responses={200: {"model": BatchOut | ColumnarBatchOut,
+                     "description": "The estimates, in order: a list of estimates for "
+                     "snapshots, columns for a columnar batch."}, **_ERRORS},
+    openapi_extra=_body(
+        "Snapshots of this feeder, each answered as a single call would answer it; or the "
+        "columnar form: the measurements described once (`layout`) and one row of numbers "
+        "per snapshot (`values`, optional `sigmas`), answered in columns. All are answered "
+        "or none (422 naming each failing snapshot or row).", "BatchIn", "ColumnarBatchIn"),
 )
-async def estimate_batch(request: Request, entry: EntryDep, method: MethodQuery = None) -> Response:
+async def estimate_batch(request: Request) -> Response:
     """Estimate many snapshots: P2N2 in one inference, WLS through its batch path."""
+    authorize(request)
+    entry = feeder_entry(request)
+    method = method_query(request)
     settings = request.app.state.settings
     check_json_content_type(request)
     raw = await read_body(request, settings.max_body_bytes)
@@ -86,8 +120,11 @@ async def estimate_batch(request: Request, entry: EntryDep, method: MethodQuery 
 def _batch(request: Request, entry: FeederEntry, raw: bytes, method: str | None) -> Response:
     settings, metrics = request.app.state.settings, request.app.state.metrics
     body = decode_json(raw)
+    if is_columnar(body):
+        return _columnar(request, entry, body, method)
     if not isinstance(body, dict) or not isinstance(body.get("snapshots"), list):
-        raise ApiError(422, "invalid_request", "body must be an object with a 'snapshots' list")
+        raise ApiError(422, "invalid_request", "body must be an object with a 'snapshots' list "
+                       "(or, columnar, a 'layout' and 'values')")
     extra = sorted(k for k in body if k not in ("snapshots", "method"))
     snaps = body["snapshots"]
     problems = [f"unknown field {k!r}; a batch has snapshots, method" for k in extra]
@@ -109,7 +146,7 @@ def _batch(request: Request, entry: FeederEntry, raw: bytes, method: str | None)
 
 def _run_batch(entry: FeederEntry, snaps: Sequence[Any], method: str, metrics: Metrics) -> Response:
     t0 = time.perf_counter()
-    batch: list[list[Measurement]] = []
+    batch: list[Sequence[Measurement]] = []
     problems: list[str] = []
     for k, snap in enumerate(snaps):
         where = f"snapshots[{k}]: "
@@ -122,20 +159,54 @@ def _run_batch(entry: FeederEntry, snaps: Sequence[Any], method: str, metrics: M
             problems += [p if p.startswith(where) else where + p for p in exc.problems]
     if problems:
         raise InvalidMeasurement(problems)
+    ests = _estimate_all(entry, batch, method, metrics, t0, "snapshots")
+    # {"feeder", "estimates", "elapsed_ms"} with each estimate's own bytes spliced in
+    head = orjson.dumps({"feeder": entry.name})[:-1] + b',"estimates":['
+    tail = b"]," + orjson.dumps({"elapsed_ms": round((time.perf_counter() - t0) * 1e3, 4)})[1:]
+    return Response(b"".join((head, b",".join(e.to_json_bytes() for e in ests), tail)),
+                    media_type=_JSON)
+
+
+def _columnar(request: Request, entry: FeederEntry, body: dict[str, Any],
+              method: str | None) -> Response:
+    """A columnar batch: the layout checked once, the numbers as matrices."""
+    settings, metrics = request.app.state.settings, request.app.state.metrics
+    t0 = time.perf_counter()
+    batch: ColumnarBatch = parse_columnar(entry.parser, body,  # type: ignore[arg-type]
+                                          settings.max_batch)
+    chosen = pick_method(method, batch.method)
+    request.state.estimate_method = chosen
+    blocks = batch.blocks()
+    _check_layout(entry, blocks[0], chosen)
+    ests = _estimate_all(entry, blocks, chosen, metrics, t0, "values")
+    return Response(columnar_answer(entry.feeder, ests, (time.perf_counter() - t0) * 1e3),  # type: ignore[arg-type]
+                    media_type=_JSON)
+
+
+def _check_layout(entry: FeederEntry, first: Sequence[Measurement], method: str) -> None:
+    """Refuse, once, a layout the method cannot use (rather than once per row)."""
+    if entry.model is not None and method != "wls":
+        entry.model.check(first, allow_unknown=method == "auto")
+    elif method != "p2n2":  # WLS answers alone (p2n2 without a model: the policy refuses)
+        from grid.wls import estimator_for
+
+        estimator_for(entry.feeder, first)  # type: ignore[arg-type]
+
+
+def _estimate_all(entry: FeederEntry, batch: Sequence[Sequence[Measurement]], method: str,
+                  metrics: Metrics, t0: float, label: str) -> list[Estimate]:
     try:
-        ests = policy.estimate_batch(entry.feeder, entry.model, batch, method)  # type: ignore
+        ests = policy.estimate_batch(entry.feeder, entry.model, batch, method,  # type: ignore
+                                     label)
     except DsseError as exc:
         metrics.record_failure(entry.name, method, dsse_error_status(exc)[1],
                                time.perf_counter() - t0)
         raise
-    for est in ests:
-        metrics.record_estimate(entry.name, method, est)
-    doc = {"feeder": entry.name, "estimates": [e.to_json() for e in ests],
-           "elapsed_ms": round((time.perf_counter() - t0) * 1e3, 4)}
-    return Response(orjson.dumps(doc), media_type=_JSON)
+    metrics.record_estimates(entry.name, method, ests)
+    return ests
 
 
-def _parse(entry: FeederEntry, body: Any, problems: list[str]) -> list[Measurement]:
+def _parse(entry: FeederEntry, body: Any, problems: list[str]) -> Sequence[Measurement]:
     """The snapshot's measurements; every problem (``problems`` first) in one error."""
     if not isinstance(body, dict):
         raise InvalidMeasurement(problems)
@@ -146,6 +217,3 @@ def _parse(entry: FeederEntry, body: Any, problems: list[str]) -> list[Measureme
     if problems:
         raise InvalidMeasurement(problems)
     return measurements
-
-
-

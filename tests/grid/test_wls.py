@@ -10,6 +10,7 @@ deviations must match the actual errors (a chi-square test per node).
 from __future__ import annotations
 
 import dataclasses
+import time
 from collections.abc import Iterator, Sequence
 
 import numpy as np
@@ -19,7 +20,13 @@ from scipy import stats
 import grid.wls as wls  # loads the BLAS before the fixture below limits it
 from grid.errors import ConvergenceError, InvalidMeasurement, NotObservableError
 from grid.feeder import Feeder
-from grid.measurements import Measurement, MeasurementPlan, load_scenario, make_plan
+from grid.measurements import (
+    Measurement,
+    MeasurementLayout,
+    MeasurementPlan,
+    load_scenario,
+    make_plan,
+)
 from grid.wls import WlsEstimator, estimate_wls, estimate_wls_batch
 from tests.feeders import write_generated_feeder
 
@@ -313,3 +320,68 @@ def test_errors_are_clear(ieee123, truth123):
 def test_floating_delta_secondary_is_held_at_zero_sequence(ieee123):
     net = wls._network(ieee123)
     assert {ieee123.nodes[i].split(".")[0] for i in net.floating_nodes} == {"610"}
+
+
+# --- the structural observability verdict ---------------------------------------------------
+
+
+def test_unobservable_layout_is_answered_at_once_the_second_time(ieee123, truth123):
+    plan = make_plan(ieee123, load_scenario("3"))
+    first = snapshot(plan, truth123, 0)
+    second = snapshot(plan, truth123, 3, np.random.default_rng(5))
+    est = WlsEstimator(ieee123, first)
+    assert est.structurally_unobservable is None
+    with pytest.raises(NotObservableError) as a:
+        est.estimate(first)
+    assert est.structurally_unobservable == a.value.nodes
+    t0 = time.perf_counter()
+    with pytest.raises(NotObservableError) as b:
+        est.estimate(second, start=truth123.voltages_pu[3])
+    assert time.perf_counter() - t0 < 0.02
+    assert b.value.nodes == a.value.nodes
+    # what a fresh estimator finds on the second snapshot: the verdict is the layout's
+    with pytest.raises(NotObservableError) as c:
+        WlsEstimator(ieee123, second).estimate(second)
+    assert c.value.nodes == a.value.nodes
+
+
+@pytest.mark.parametrize(("removed", "structural"), [
+    (("load-S4c", "load-S6c"), True),
+    (("zi-3", "load-S4c"), True),
+    # the PMU voltages see these two currents, if only just: how well depends on the
+    # values (the sigmas), so every snapshot is examined on its own
+    (("load-S28a", "load-S29a"), False),
+], ids=lambda v: "+".join(v) if isinstance(v, tuple) else str(v))
+def test_cached_verdict_names_what_each_snapshot_would(ieee123, truth123, removed, structural):
+    plan = make_plan(ieee123, load_scenario("1"))
+    rows = [without(snapshot(plan, truth123, r, np.random.default_rng(r)), removed)
+            for r in (1, 2, 4)]
+    est = WlsEstimator(ieee123, rows[0])
+    for ms in rows:
+        with pytest.raises(NotObservableError) as cached:
+            est.estimate(ms)
+        with pytest.raises(NotObservableError) as fresh:
+            WlsEstimator(ieee123, ms).estimate(ms)
+        assert cached.value.nodes == fresh.value.nodes
+    assert est.structurally_unobservable == (cached.value.nodes if structural else [])
+
+
+def test_observable_layout_keeps_no_verdict(ieee123, truth123):
+    plan = make_plan(ieee123, load_scenario("1"))
+    est = WlsEstimator(ieee123, plan.measurements)
+    est.estimate(snapshot(plan, truth123, 1, np.random.default_rng(1)))
+    assert est.structurally_unobservable is None
+
+
+def test_measurement_block_estimates_as_its_list(ieee123, truth123):
+    plan = make_plan(ieee123, load_scenario("1"))
+    ms = snapshot(plan, truth123, 2, np.random.default_rng(3))
+    layout = MeasurementLayout(ms)
+    block = layout.block(np.array([v for m in ms for v in m.values]),
+                         np.array([s for m in ms for s in m.sigmas]))
+    assert block == ms and wls.layout_key(block) == wls.layout_key(ms)
+    est = WlsEstimator(ieee123, ms)
+    a, b = est.estimate(ms).to_json(), est.estimate(block).to_json()
+    a.pop("elapsed_ms")
+    b.pop("elapsed_ms")
+    assert a == b

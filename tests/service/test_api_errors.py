@@ -295,3 +295,30 @@ def test_snapshot_with_truth_and_metadata_is_accepted(client: TestClient,
     assert {"feeder", "scenario", "index"} <= set(snap)
     r = client.post(URL, params={"method": "p2n2"}, json=snap)
     assert r.status_code == 200, r.text
+
+
+def test_parameters_are_checked_as_declared(client: TestClient, snap: dict[str, Any]) -> None:
+    """The estimate routes check their parameters themselves; as FastAPI does elsewhere."""
+    long = "f" * 201
+    a = assert_error(client.get(f"/v1/feeders/{long}"), 422, "invalid_request")
+    for path in (f"/v1/feeders/{long}/estimate", f"/v1/feeders/{long}/estimate/batch"):
+        b = assert_error(client.post(path, json=snap), 422, "invalid_request")
+        assert (b["message"], b["details"]) == (a["message"], a["details"])
+    fastapi_says = assert_error(client.post(URL, params={"method": "fast"}, json=snap), 422)
+    assert fastapi_says["details"] == ["query.method: Input should be 'auto', 'p2n2' or 'wls'"]
+    r = client.post(URL, params=[("method", "wls"), ("method", "p2n2")], json=snap)
+    assert r.status_code == 200 and r.json()["method_used"] == "p2n2"  # the last one
+
+
+def test_request_only_routes_take_the_request_alone() -> None:
+    from fastapi import APIRouter
+
+    from service.routers.common import RequestOnlyRoute
+
+    router = APIRouter(route_class=RequestOnlyRoute)
+
+    async def endpoint(request: Any, feeder: str) -> Any:  # pragma: no cover
+        return None
+
+    with pytest.raises(TypeError, match="RequestOnlyRoute endpoint"):
+        router.post("/x/{feeder}")(endpoint)

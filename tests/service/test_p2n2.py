@@ -13,8 +13,8 @@ from fastapi.testclient import TestClient
 
 from grid.errors import InvalidMeasurement, ModelError
 from grid.feeder import Feeder
-from grid.measurements import parse_snapshot
-from service.p2n2 import P2N2Model
+from grid.measurements import MeasurementBlock, parse_snapshot
+from service.p2n2 import BATCHING_MIN_US, P2N2Model
 
 URL = "/v1/feeders/ieee123/estimate"
 
@@ -109,3 +109,92 @@ def test_http_batch_method_per_snapshot_must_agree(client: TestClient,
     r = client.post(URL + "/batch?method=p2n2", json={"snapshots": [body]})
     assert r.status_code == 422
     assert "differs from the batch's 'p2n2'" in r.json()["error"]["details"][0]
+
+
+def test_blocks_encode_as_measurement_lists(model: P2N2Model, ieee123: Feeder,
+                                            snapshot: Callable[..., dict[str, Any]]) -> None:
+    from service.snapshot import SnapshotParser
+
+    parser = SnapshotParser(ieee123, model.plan)
+    bodies = snapshots(snapshot)
+    blocks = [parser.parse(b) for b in bodies]
+    lists = [parse_snapshot(ieee123, b, model.plan) for b in bodies]
+    assert any(isinstance(b, MeasurementBlock) for b in blocks)
+    mixed = [blocks[0], lists[1], blocks[2], lists[3], blocks[0]]
+    xb, imp_b, ign_b, prob_b = model.encode_batch(mixed)
+    xl, imp_l, ign_l, prob_l = model.encode_batch(lists[:4] + lists[:1])
+    np.testing.assert_array_equal(xb, xl)
+    assert (imp_b, ign_b, prob_b) == (imp_l, ign_l, prob_l)
+    model.check(blocks[0], allow_unknown=False)  # kept per layout: the same verdict
+    model.check(blocks[0], allow_unknown=False)
+
+
+def test_async_estimates_equal_sync_ones_batched_or_not(
+        model: P2N2Model, ieee123: Feeder, snapshot: Callable[..., dict[str, Any]]) -> None:
+    import asyncio
+
+    def timeless(doc: dict[str, Any]) -> dict[str, Any]:
+        return {k: v for k, v in doc.items() if k != "elapsed_ms"}
+
+    batch = [parse_snapshot(ieee123, b, model.plan) for b in snapshots(snapshot)]
+    want = [timeless(e.to_json()) for e in model.estimate_many(batch)]  # type: ignore[union-attr]
+
+    async def concurrently() -> list[Any]:
+        return await asyncio.gather(*(model.estimate_many_async([ms]) for ms in batch))
+
+    for batching in (False, True):
+        model.batching = batching
+        try:
+            got = [timeless(out.to_json()) for (out,) in asyncio.run(concurrently())]
+        finally:
+            model.batching = model.inference_us > BATCHING_MIN_US
+        assert got == want
+
+
+def test_batcher_stacks_what_arrives_while_it_runs() -> None:
+    import asyncio
+    import threading
+    import time
+
+    from service.batching import InferenceBatcher
+
+    calls: list[int] = []
+    first_started = threading.Event()
+
+    def run(x: np.ndarray) -> tuple[np.ndarray, ...]:
+        calls.append(len(x))
+        first_started.set()
+        time.sleep(0.05)  # the later requests arrive meanwhile
+        return (x * 2, x + 1)
+
+    batcher = InferenceBatcher(run, max_rows=4)
+
+    async def main() -> list[tuple[np.ndarray, ...]]:
+        first = asyncio.ensure_future(batcher.run(np.array([[0.0]])))
+        await asyncio.get_running_loop().run_in_executor(None, first_started.wait)
+        rest = [batcher.run(np.array([[float(k)], [k + 0.5]])) for k in range(1, 4)]
+        return [await first, *await asyncio.gather(*rest)]
+
+    outs = asyncio.run(main())
+    assert calls == [1, 4, 2]  # alone, then stacked up to max_rows, then the rest
+    for k, (double, plus) in enumerate(outs):
+        x = np.array([[0.0]]) if k == 0 else np.array([[float(k)], [k + 0.5]])
+        np.testing.assert_array_equal(double, x * 2)
+        np.testing.assert_array_equal(plus, x + 1)
+
+
+def test_batcher_hands_each_caller_the_error() -> None:
+    import asyncio
+
+    from service.batching import InferenceBatcher
+
+    def run(x: np.ndarray) -> tuple[np.ndarray, ...]:
+        raise RuntimeError("onnxruntime says no")
+
+    batcher = InferenceBatcher(run)
+
+    async def main() -> None:
+        with pytest.raises(RuntimeError, match="says no"):
+            await batcher.run(np.zeros((1, 2)))
+
+    asyncio.run(main())

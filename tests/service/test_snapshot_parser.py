@@ -5,13 +5,14 @@ from __future__ import annotations
 import copy
 import random
 from collections.abc import Callable
+from itertools import pairwise
 from typing import Any
 
 import pytest
 
 from grid.errors import InvalidMeasurement
 from grid.feeder import Feeder
-from grid.measurements import load_scenario, make_plan, parse_snapshot
+from grid.measurements import MeasurementBlock, load_scenario, make_plan, parse_snapshot
 from service.snapshot import SnapshotParser
 
 
@@ -86,3 +87,23 @@ def test_equal_on_mutated_snapshots(parser: SnapshotParser, ieee123: Feeder,
 def test_equal_on_malformed_bodies(parser: SnapshotParser, ieee123: Feeder, body: Any) -> None:
     assert outcome(lambda: parser.parse(body)) == outcome(
         lambda: parse_snapshot(ieee123, body, parser.defaults, 400))
+
+
+def test_known_snapshots_come_as_blocks_of_one_layout(parser: SnapshotParser,
+                                                      snapshot: Callable[..., dict[str, Any]]
+                                                      ) -> None:
+    a, b = parser.parse(snapshot("1", 4242)), parser.parse(snapshot("1", 100, seed=3))
+    assert isinstance(a, MeasurementBlock) and isinstance(b, MeasurementBlock)
+    assert a.layout is b.layout  # interned: what the estimators key their work by
+    assert len(a.values) == a.layout.n_values and len(a.sigmas) == a.layout.n_sigmas
+    assert [m.values for m in a] == [tuple(a.values[i:j]) for i, j in
+                                     pairwise(a.layout.value_offsets)]
+    body = snapshot("1", 4242)
+    body["measurements"][0]["source"] = "x"  # not a power: ignored, still the same layout
+    assert parser.parse(body) == parse_snapshot(parser.feeder, body, parser.defaults, 400)
+    power = next(m for m in body["measurements"] if m["type"] == "power")
+    power["source"] = "smart_meter"  # the same ids, another layout
+    c = parser.parse(body)
+    assert isinstance(c, MeasurementBlock) and c.layout is not a.layout
+    assert c == parse_snapshot(parser.feeder, body, parser.defaults, 400)
+    assert parser.parse(snapshot("1", 4242)).layout is a.layout

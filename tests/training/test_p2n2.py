@@ -164,9 +164,15 @@ def test_training_beats_the_mean_and_keeps_masks(trained):
         w = lay.weight.detach().numpy()
         assert (w[lay.mask.numpy() == 0] == 0.0).all()
     assert len(res.history) >= 2 and res.best_epoch <= len(res.history) - 1
-    # the same seed gives the same model
-    again = train(ds, res.config)
-    assert again.metrics["nu"] == pytest.approx(res.metrics["nu"], rel=1e-6)
+
+
+def test_training_is_reproducible(small_dir):
+    ds = Dataset.load(small_dir, "1")
+    cfg = _tiny(epochs=1, skip_draws=1, train_rows=150)
+    a, b = train(ds, cfg), train(ds, cfg)
+    assert a.metrics["nu"] == b.metrics["nu"]
+    for pa, pb in zip(a.model.parameters(), b.model.parameters(), strict=True):
+        assert torch.equal(pa, pb)
 
 
 def test_error_grows_with_missing_meters(trained):
