@@ -381,6 +381,23 @@ DIFFERENCES = """\
   the mean. Ours are trained on the normalized errors with fresh measurement noise every
   epoch, start from the masked least-squares map (so they are never worse than a linear
   estimator) and stop early on a validation split.
+- **Why WLS trails the networks here.** The simulated substation holds bus 149 at exactly
+  1.0 p.u. (a stiff source, as in the paper's setup). The networks learn that constant from
+  the training year; WLS knows the feeder's voltage level only through the PMU magnitudes
+  (sigma 0.33 %), which shifts every node together (see the profile figures) and dominates
+  its ν. With a substation voltage that moves (an on-load tap changer) the networks would
+  lose that prior too; we have not simulated one.
+- **P2N2 against ridge and PAWNN.** On this data the masked least-squares map that every
+  network starts from is already most of the answer: P2N2 ends within about 1 % of ridge
+  (better in scenario 2, marginally worse in 1 and 3) and 1-2 % better than PAWNN. The full
+  run's time budget (170 s per network on a shared 2-core machine) stopped the networks
+  after a few epochs. P2N2's pruning saves about 10 % of PAWNN's parameters, not 30 %: the
+  two deep partitions (diameters 16 and 18 hops, 114 of 120 buses) keep almost every node
+  active in almost every layer.
+- **Topology.** The code finds four partitions at the PMU vertex cut (bus 60 separates
+  three laterals) with diameters 16, 18, 5 and 2 hops, hence 18 layers. The paper's "14"
+  and "11" match the distance from each area's PMU to its farthest bus (14 from bus 149;
+  10 from bus 60 here, 11 if bus 160 were kept apart from bus 60), not the diameter.
 - **WLS.** Our WLS eliminates zero injections and delta-load structure exactly, weights
   the PMU phasors with their correlated rectangular covariance, and runs in
   milliseconds rather than seconds. In scenario 3 the 14 removed loads leave the
