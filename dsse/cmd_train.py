@@ -14,37 +14,51 @@ import typer
 from dsse.cli import app, emit, fail, friendly
 
 
-def describe_model_dir(model_dir: Path, scenario: str = "1", width: int = 2) -> dict[str, Any]:
+def describe_model_dir(model_dir: Path, scenario: str = "1", width: int | None = None,
+                       ) -> dict[str, Any]:
     """Partitions, layers and parameter counts of P2N2, PAWNN and a dense network.
 
-    Counts are of the network of ``width`` neurons per node (P2N2 with its boundary
-    readout) and, separately, of the linear input-to-output path each one carries.
+    Counts are of the network of ``width`` neurons per node (P2N2's design width when
+    None) and, separately, of the linear input-to-output path each one carries: P2N2 as
+    ``dsse train`` builds it (:data:`grid.topology.P2N2_DESIGN`), P2N2 under the paper's
+    depth rule with the linear path over its whole receptive field, PAWNN, dense.
     """
     from grid.features import InputLayout
     from grid.feeder import Feeder
     from grid.measurements import load_scenario, make_plan
-    from grid.topology import Topology, layout_input_buses
+    from grid.topology import P2N2_DESIGN, Topology, layout_input_buses
 
     feeder = Feeder.load(model_dir)
     sc = load_scenario(scenario)
     plan = make_plan(feeder, sc)
     layout = InputLayout.from_plan(plan)
-    topo = Topology.from_feeder(feeder, sc.pmu_buses)
-    im = topo.input_mask(layout_input_buses(feeder, plan, layout))
-    counts: dict[str, Any] = {}
-    for arch in ("p2n2", "pawnn"):
-        net = topo.parameter_count(arch, im, width, anchor=arch == "p2n2")
-        lin = 2 * int(topo.receptive_field(arch, im).sum())
-        counts[arch] = {"network": net, "linear_path": lin, "total": net + lin,
-                        "active_nodes_per_layer": topo.active(arch).sum(axis=1).tolist()}
-    dense = topo.parameter_count("dense", im, width)
-    counts["dense"] = {"network": dense, "linear_path": 2 * im.size,
-                       "total": dense + 2 * im.size}
-    counts["p2n2_over_pawnn"] = {
-        "network": round(counts["p2n2"]["network"] / counts["pawnn"]["network"], 4),
-        "total": round(counts["p2n2"]["total"] / counts["pawnn"]["total"], 4),
+    width = int(P2N2_DESIGN["width"]) if width is None else width
+    base = Topology.from_feeder(feeder, sc.pmu_buses)
+    im = base.input_mask(layout_input_buses(feeder, plan, layout))
+    variants = {
+        "p2n2": ("p2n2", base.with_depth_rule(P2N2_DESIGN["depth_rule"]),
+                 P2N2_DESIGN["skip"], int(P2N2_DESIGN["bridge_rank"])),
+        "p2n2_paper_rule": ("p2n2", base.with_depth_rule("partition"), "field", 0),
+        "pawnn": ("pawnn", base, "field", 0),
     }
-    info = topo.describe()
+    counts: dict[str, Any] = {}
+    for key, (arch, topo, skip, rank) in variants.items():
+        net = topo.parameter_count(arch, im, width, anchor=arch == "p2n2")
+        lin = topo.linear_path_count(arch, im, skip, rank)
+        counts[key] = {"network": net, "linear_path": lin, "total": net + lin,
+                       "depth_rule": topo.depth_rule if arch == "p2n2" else None,
+                       "linear_path_kind": skip, "bridge_rank": rank,
+                       "active_nodes_per_layer": topo.active(arch).sum(axis=1).tolist()}
+    dense = base.parameter_count("dense", im, width)
+    lin_dense = base.linear_path_count("dense", im, "dense")
+    counts["dense"] = {"network": dense, "linear_path": lin_dense, "total": dense + lin_dense}
+    for key in ("p2n2", "p2n2_paper_rule"):
+        counts[f"{key}_over_pawnn"] = {
+            "network": round(counts[key]["network"] / counts["pawnn"]["network"], 4),
+            "total": round(counts[key]["total"] / counts["pawnn"]["total"], 4),
+        }
+    info = base.describe()
+    info.pop("depth_rule", None)
     return {
         "feeder": feeder.name,
         "scenario": sc.name,
@@ -69,12 +83,16 @@ def _print_description(d: dict[str, Any]) -> None:
     typer.echo(f"layers: {d['layers']} (the deepest partition)")
     pc = d["parameters"]
     typer.echo(f"parameters at {d['width']} neuron(s) per node (network + linear path):")
-    for arch in ("p2n2", "pawnn", "dense"):
-        c = pc[arch]
-        typer.echo(f"  {arch:6s} {c['network']:>11,d} + {c['linear_path']:>8,d} "
-                   f"= {c['total']:>11,d}")
-    r = pc["p2n2_over_pawnn"]
-    typer.echo(f"  p2n2 / pawnn: {r['network']:.3f} (network), {r['total']:.3f} (total)")
+    labels = {"p2n2": "p2n2 (node depth rule, partition linear path + bridge)",
+              "p2n2_paper_rule": "p2n2 (the paper's depth rule, linear path over its field)",
+              "pawnn": "pawnn", "dense": "dense"}
+    for key, label in labels.items():
+        c = pc[key]
+        typer.echo(f"  {c['network']:>11,d} + {c['linear_path']:>8,d} = {c['total']:>11,d}  "
+                   f"{label}")
+    for key in ("p2n2", "p2n2_paper_rule"):
+        r = pc[f"{key}_over_pawnn"]
+        typer.echo(f"  {key} / pawnn: {r['network']:.3f} (network), {r['total']:.3f} (total)")
 
 
 @app.command()
@@ -82,11 +100,12 @@ def _print_description(d: dict[str, Any]) -> None:
 def describe(
     model_dir: Annotated[Path, typer.Argument(help="Folder holding feeder.json.")],
     scenario: Annotated[str, typer.Option(help="Scenario: 1, 2, 3, a name or YAML.")] = "1",
-    width: Annotated[int, typer.Option(help="Neurons per node.")] = 2,
+    width: Annotated[int | None, typer.Option(help="Neurons per node (default: P2N2's "
+                                              "design width).")] = None,
     as_json: Annotated[bool, typer.Option("--json", help="Print JSON.")] = False,
 ) -> None:
     """Print the PMU partitions, the layer count and the parameter counts."""
-    if width < 1:
+    if width is not None and width < 1:
         fail("--width must be at least 1")
     d = describe_model_dir(model_dir, scenario, width)
     if as_json:

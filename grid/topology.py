@@ -8,9 +8,12 @@ connected component of what remains, together with the PMU buses adjacent to it,
 Counting, made precise (the paper is not consistent, this is our choice)::
 
     depth of a partition     its diameter in hops, at least 1
-    depth of a node          the largest depth of the partitions holding its bus
-                             (a PMU bus lies in several partitions)
-    layers L                 the depth of the deepest partition
+    depth of a node          rule "partition" (the paper's): the largest depth of the
+                             partitions holding its bus (a PMU bus lies in several)
+                             rule "node": two more than the largest distance, in hops,
+                             from its bus to a bus of a partition holding it (its
+                             eccentricity there), capped at that partition's depth
+    layers L                 the depth of the deepest partition (the same either way)
 
     input x --W_in--> h_1 --A_1--> h_2 --A_2--> ... h_L --R--> (vm_pu, va_deg)
 
@@ -28,6 +31,17 @@ PAWNN uses the admittance mask between every pair of layers and reads every node
 of ``h_L``. P2N2 prunes: a node of depth ``d`` is *active* in layers ``1..d``, gives its
 output from ``h_d``, and every connection into or out of it between deeper layers is
 cut (``A_l[i, j]`` exists only where both nodes are active in layer ``l + 1``).
+
+The *node* depth rule prunes further and still gives every node's output every
+measurement of its partitions: a measurement at bus ``s`` enters ``h_1`` at ``s`` and
+travels a shortest path inside the partition one hop a layer, so it is at the path's
+bus ``m`` in layer ``dist(s, m) + 1`` and passes on to layer ``dist(s, m) + 2``, where
+both ends of the connection must be active. A depth of the eccentricity plus two (or
+the partition's depth, which no such path exceeds) is enough for that, and the readout
+takes the last hop. Only the outermost buses of a partition (its periphery) need all of
+its diameter; a bus at its centre is done after about half. The paper's rule keeps
+every bus of a deep partition to the last layer, which on a feeder whose two PMUs leave
+two deep partitions holding nearly every bus saves almost nothing.
 
 *Boundary readout* (our addition to P2N2, :meth:`Topology.anchor_mask`): the paper's
 separability argument says a partition's state follows from its own measurements once
@@ -66,6 +80,13 @@ import numpy as np
 from grid.feeder import Feeder
 
 ARCHS = ("p2n2", "pawnn")
+DEPTH_RULES = ("partition", "node")
+
+P2N2_DESIGN: dict[str, Any] = {"width": 1, "depth_rule": "node", "skip": "partition",
+                               "bridge_rank": 16}
+"""The P2N2 that ``dsse train`` builds (``training.train.default_config`` reads it): one
+neuron per node, the node depth rule, the linear path inside each partition and a
+rank-16 bridge across them. ``dsse describe`` counts its parameters from this."""
 
 
 @dataclass(frozen=True)
@@ -110,13 +131,21 @@ class Topology:
         edges: branches as (bus1, bus2).
         node_bus: the bus of every node, in node order.
         pmu_buses: buses with a PMU.
+        depth_rule: how P2N2 prunes, one of :data:`DEPTH_RULES` (see the module
+            docstring): ``partition`` (the paper's rule) or ``node``.
 
     Raises:
-        ValueError: an edge, node or PMU names a bus that is not in ``buses``.
+        ValueError: an edge, node or PMU names a bus that is not in ``buses``, or the
+            depth rule is unknown.
     """
 
     def __init__(self, buses: Sequence[str], edges: Sequence[tuple[str, str]],
-                 node_bus: Sequence[str], pmu_buses: Sequence[str]) -> None:
+                 node_bus: Sequence[str], pmu_buses: Sequence[str],
+                 depth_rule: str = "partition") -> None:
+        if depth_rule not in DEPTH_RULES:
+            raise ValueError(f"unknown depth rule {depth_rule!r}; expected one of "
+                             f"{', '.join(DEPTH_RULES)}")
+        self.depth_rule = depth_rule
         self.buses = list(buses)
         index = {b: i for i, b in enumerate(self.buses)}
         unknown = sorted({b for e in edges for b in e if b not in index}
@@ -133,11 +162,18 @@ class Topology:
         self.graph.add_edges_from(self.edges)
 
     @classmethod
-    def from_feeder(cls, feeder: Feeder, pmu_buses: Sequence[str] | None = None) -> Topology:
+    def from_feeder(cls, feeder: Feeder, pmu_buses: Sequence[str] | None = None,
+                    depth_rule: str = "partition") -> Topology:
         """The topology of a feeder; its own PMU buses when ``pmu_buses`` is None."""
         pmus = list(pmu_buses) if pmu_buses is not None else [p.bus for p in feeder.pmus]
         return cls(feeder.bus_names, [(b.bus1, b.bus2) for b in feeder.branches],
-                   feeder.node_bus, pmus)
+                   feeder.node_bus, pmus, depth_rule)
+
+    def with_depth_rule(self, depth_rule: str) -> Topology:
+        """The same network and PMUs under another depth rule (self if it is the same)."""
+        if depth_rule == self.depth_rule:
+            return self
+        return Topology(self.buses, self.edges, self.node_bus, self.pmu_buses, depth_rule)
 
     @property
     def n_nodes(self) -> int:
@@ -184,11 +220,21 @@ class Topology:
 
     @cached_property
     def bus_depth(self) -> dict[str, int]:
-        """Depth of every bus: the largest depth of the partitions that hold it."""
+        """Depth of every bus under the depth rule, at least 1.
+
+        ``partition``: the largest depth of the partitions that hold it. ``node``: two
+        more than the largest distance from it to a bus of a partition that holds it (its
+        eccentricity there), but no more than that partition's depth.
+        """
         out: dict[str, int] = {}
         for p in self.partitions:
+            if self.depth_rule == "partition" or len(p.buses) == 1:
+                depth = dict.fromkeys(p.buses, p.depth)
+            else:
+                ecc = nx.eccentricity(self.graph.subgraph(p.buses))
+                depth = {b: min(e + 2, p.depth) for b, e in ecc.items()}
             for b in p.buses:
-                out[b] = max(out.get(b, 0), p.depth)
+                out[b] = max(out.get(b, 0), depth[b], 1)
         return out
 
     def node_depth(self, arch: str = "p2n2") -> np.ndarray:
@@ -262,6 +308,22 @@ class Topology:
             sources = [j for b in p.pmu_buses for j in nodes_of.get(b, [])]
             out[np.ix_(targets, sources)] = True
         return out
+
+    def partition_field(self, input_mask: np.ndarray) -> np.ndarray:
+        """(nodes, inputs) bool: the input is measured inside a partition of the node's bus.
+
+        An input's buses are those of the nodes it feeds (``input_mask``); it lies inside
+        a partition when all of them do. This is what the paper's separability asks of a
+        node: its own partitions' measurements (the boundary readout brings the rest).
+        """
+        member = np.zeros((len(self.buses), len(self.partitions)), dtype=bool)
+        for j, p in enumerate(self.partitions):
+            member[[self.bus_index[b] for b in p.buses], j] = True
+        nb = np.array([self.bus_index[b] for b in self.node_bus])
+        node_member = member[nb]  # (nodes, partitions)
+        # input k lies inside partition j when every node it feeds is a member of j
+        outside = (input_mask.T.astype(np.int64) @ (~node_member).astype(np.int64)) > 0
+        return (node_member.astype(np.int64) @ (~outside).T.astype(np.int64)) > 0
 
     def input_mask(self, input_buses: Sequence[Sequence[str]]) -> np.ndarray:
         """(nodes, inputs) bool: input ``k`` feeds the nodes of the buses it names.
@@ -337,6 +399,29 @@ class Topology:
             count += int(self.anchor_mask(arch).sum()) * n_out * n_out
         return count + n * n_out
 
+    def linear_path_count(self, arch: str, input_mask: np.ndarray, skip: str,
+                          bridge_rank: int = 0, n_outputs_per_node: int = 2) -> int:
+        """Weights of the linear input-to-output path of a network (and its bridge).
+
+        Args:
+            arch: ``p2n2``, ``pawnn`` or ``dense``.
+            input_mask: the (nodes, inputs) input mask.
+            skip: ``none``, ``field``, ``partition`` (P2N2 only) or ``dense``.
+            bridge_rank: rank of the low-rank bridge beside the path.
+            n_outputs_per_node: outputs of every node.
+        """
+        n, n_in = input_mask.shape
+        if skip == "none":
+            path = 0
+        elif skip == "dense" or arch == "dense":
+            path = n * n_in
+        else:
+            field = self.receptive_field(arch, input_mask)
+            if skip == "partition" and arch == "p2n2":
+                field = field & self.partition_field(input_mask)
+            path = int(field.sum())
+        return n_outputs_per_node * path + bridge_rank * (n_in + n_outputs_per_node * n)
+
     def describe(self) -> dict[str, Any]:
         """Partitions, depths and layer count (JSON-ready)."""
         return {
@@ -345,6 +430,7 @@ class Topology:
             "nodes": self.n_nodes,
             "partitions": [p.to_json() for p in self.partitions],
             "layers": self.n_layers,
+            "depth_rule": self.depth_rule,
         }
 
 

@@ -197,8 +197,14 @@ class Dataset:
         std = x.astype(np.float64).std(axis=0)
         mean[nf:], std[nf:] = 0.0, 1.0
         std[:nf] = np.maximum(std[:nf], _MIN_STD * np.maximum(np.abs(mean[:nf]), 1.0))
-        self.feature_mean, self.feature_std = mean, std
-        self.layout = replace(self.layout, defaults=mean[:nf].copy())
+        self.set_normalization(mean, std)
+
+    def set_normalization(self, mean: np.ndarray, std: np.ndarray) -> None:
+        """Take input means and scales fitted elsewhere; the means become the defaults."""
+        self.feature_mean = np.asarray(mean, dtype=np.float64)
+        self.feature_std = np.asarray(std, dtype=np.float64)
+        nf = self.layout.n_features
+        self.layout = replace(self.layout, defaults=self.feature_mean[:nf].copy())
 
     def missing_mask(self, n: int, missing: Missing, rng: np.random.Generator) -> np.ndarray:
         """(n, measurements) bool presence: some power meters dropped per ``missing``."""

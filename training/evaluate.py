@@ -33,7 +33,6 @@ from training.dataset import STREAM_TEST, STREAM_TRAIN, Dataset, Split
 from training.simulate import Truth, simulate
 from training.train import TrainResult, metrics, predict, test_inputs
 
-
 UNOBSERVABLE_STOP = 50
 """WLS stops trying a test set whose first this many snapshots were all unobservable."""
 

@@ -52,6 +52,11 @@ class _BakedLinear(nn.Module):
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         return F.linear(x, self.weight, self.bias)
 
+    def forward_t(self, xt: torch.Tensor) -> torch.Tensor:
+        if self.bias is None:
+            return self.weight @ xt
+        return torch.addmm(self.bias[:, None], self.weight, xt)
+
 
 def baked(model: PhysicsAwareNet) -> nn.Module:
     """A copy of the model whose masked layers are plain constants (what gets exported)."""

@@ -3,7 +3,7 @@
 Both follow :mod:`grid.topology`: an input layer masked by measurement location, ``L - 1``
 hidden-to-hidden connections masked by the admittance structure, and readouts (also
 admittance-masked) from the layer where each node's depth ends. P2N2 drops the neurons
-of nodes whose partition has ended; PAWNN keeps every node to the last layer.
+of nodes whose depth has ended; PAWNN keeps every node to the last layer.
 
 Implementation choices:
 
@@ -11,12 +11,20 @@ Implementation choices:
   the masked weights at initialisation, so a pruned weight is exactly zero and stays so
   (its gradient is zero too).
 - ``width`` neurons per node: node masks are Kronecker-expanded, neuron ``node*k + c``.
-- Hidden neurons are ordered by decreasing node depth, so the nodes still active in a
-  layer are a prefix of those of the layer before: pruning is a slice, not a gather.
+- Neurons are laid out by side of the PMU cut (:func:`layout_order`: the largest
+  partition shallowest first, the shared PMU-bus nodes, the rest deepest first), so the
+  nodes still active in a layer are a contiguous window of those of the layer before,
+  and every hidden layer is a few row chunks, each reading the contiguous window of
+  neurons its rows connect to: about half the products of one dense layer here, and
+  pruning is a slice, not a gather. The hidden state runs node-major (neurons along the
+  first axis), so those windows are contiguous blocks of memory.
 - Optional residual connection inside a node (``h_{l+1} = h_l + act(A h_l + b)``, the
   identity lies within the admittance mask) and an optional linear path from the inputs
   to the outputs (``skip``: ``"field"`` masks it to what the network itself can see,
-  ``"dense"`` lets every input reach every output, ``"none"``). The linear path is
+  ``"partition"`` (P2N2) further to the measurements inside the node's own partitions,
+  as the paper's separability has it (the boundary readout brings in the PMU-bus
+  estimates, which see the rest), ``"dense"`` lets every input reach every output,
+  ``"none"``). The linear path is
   initialised by least squares on the training set (see :mod:`training.train`).
 - Input normalisation ``(x - mean) / std`` and output de-normalisation are buffers of the
   module, so the exported graph takes the raw :class:`~grid.features.InputLayout` vector.
@@ -26,6 +34,7 @@ from __future__ import annotations
 
 from collections.abc import Callable
 from dataclasses import asdict, dataclass
+from itertools import pairwise
 from typing import Any
 
 import numpy as np
@@ -33,7 +42,7 @@ import torch
 import torch.nn.functional as F  # noqa: N812
 from torch import nn
 
-from grid.topology import Topology
+from grid.topology import DEPTH_RULES, Topology
 
 ACTIVATIONS: dict[str, Callable[[torch.Tensor], torch.Tensor]] = {
     "tanh": torch.tanh,
@@ -42,7 +51,7 @@ ACTIVATIONS: dict[str, Callable[[torch.Tensor], torch.Tensor]] = {
     "silu": F.silu,
     "gelu": F.gelu,
 }
-SKIPS = ("none", "field", "dense")
+SKIPS = ("none", "field", "partition", "dense")
 
 
 class MaskedLinear(nn.Module):
@@ -90,6 +99,11 @@ class MaskedLinear(nn.Module):
         """``x @ (W * mask).T + b``."""
         return F.linear(x, self.weight * self.mask, self.bias)
 
+    def forward_t(self, xt: torch.Tensor) -> torch.Tensor:
+        """The same map on transposed data: ``(in, batch) -> (out, batch)``."""
+        w = self.weight * self.mask
+        return w @ xt if self.bias is None else torch.addmm(self.bias[:, None], w, xt)
+
     def n_params(self) -> int:
         """Unmasked weights plus biases."""
         return int(self.mask.sum().item()) + (0 if self.bias is None else self.out_features)
@@ -107,6 +121,15 @@ class ModelConfig:
         skip: linear path from inputs to outputs, one of :data:`SKIPS`.
         anchor: P2N2's boundary readout (:meth:`grid.topology.Topology.anchor_mask`);
             ignored by PAWNN.
+        depth_rule: how P2N2 prunes, one of :data:`grid.topology.DEPTH_RULES`:
+            ``node`` (a node stops at its eccentricity in its partitions) or
+            ``partition`` (the paper's: every node of a partition stops at its diameter);
+            ignored by PAWNN.
+        bridge_rank: rank of the *bridge*, a low-rank linear map from every input to
+            every output beside a ``partition`` linear path (0: none). It carries what
+            a partition's measurements say about the others beyond the PMU-bus voltages
+            the boundary readout passes on: physically, the currents through the PMU
+            bus, a few numbers per phase.
     """
 
     arch: str = "p2n2"
@@ -115,6 +138,8 @@ class ModelConfig:
     residual: bool = True
     skip: str = "field"
     anchor: bool = True
+    depth_rule: str = "node"
+    bridge_rank: int = 0
 
     def __post_init__(self) -> None:
         if self.arch not in ("p2n2", "pawnn"):
@@ -126,6 +151,11 @@ class ModelConfig:
                              f"{', '.join(ACTIVATIONS)}")
         if self.skip not in SKIPS:
             raise ValueError(f"unknown skip {self.skip!r}; expected one of {', '.join(SKIPS)}")
+        if self.bridge_rank < 0:
+            raise ValueError("bridge_rank must be 0 or more")
+        if self.depth_rule not in DEPTH_RULES:
+            raise ValueError(f"unknown depth rule {self.depth_rule!r}; expected one of "
+                             f"{', '.join(DEPTH_RULES)}")
 
     def to_json(self) -> dict[str, Any]:
         """JSON form."""
@@ -153,6 +183,64 @@ def _kron(mask: np.ndarray, rows: int, cols: int) -> np.ndarray:
     return np.kron(mask.astype(np.float32), np.ones((rows, cols), dtype=np.float32))
 
 
+def layout_sides(topo: Topology) -> np.ndarray:
+    """Side of every node in the layout: 0 the largest partition, 1 shared, 2 the rest.
+
+    A bus of several partitions (a PMU bus on the cut) is shared. Nodes of the largest
+    partition connect only to it and the shared buses, as do the rest's nodes, so with
+    the sides laid out 0, 1, 2 every hidden layer splits into row chunks that each read
+    a contiguous window: about half the products of one dense layer on a feeder cut in
+    two. With a single partition everything is on side 2.
+    """
+    parts = topo.partitions
+    seen: dict[str, int] = {}
+    for p in parts:
+        for b in p.buses:
+            seen[b] = seen.get(b, 0) + 1
+    big = set(parts[0].buses) if len(parts) > 1 else set()
+    return np.array([1 if seen.get(b, 0) > 1 else 0 if b in big else 2
+                     for b in topo.node_bus], dtype=int)
+
+
+def layout_order(topo: Topology, arch: str) -> np.ndarray:
+    """The order of the nodes' neurons: by side, side 0 shallowest first, the others deepest.
+
+    A layer's active nodes are then a suffix of side 0, the active shared nodes and a
+    prefix of side 2: contiguous, and each layer's neurons a sub-window of the last's.
+    """
+    depth = topo.node_depth(arch)
+    side = layout_sides(topo)
+    key = np.where(side == 0, depth, -depth)
+    return np.lexsort((np.arange(depth.size), key, side))
+
+
+def _runs_by_key(keys: np.ndarray) -> list[tuple[int, int]]:
+    """Maximal runs of equal consecutive keys, as (start, stop)."""
+    if keys.size == 0:
+        return []
+    cut = np.flatnonzero(np.diff(keys)) + 1
+    bounds = np.concatenate([[0], cut, [keys.size]])
+    return [(int(a), int(b)) for a, b in pairwise(bounds)]
+
+
+def _contiguous_runs(pos: np.ndarray) -> list[tuple[int, int]]:
+    """Maximal runs of consecutive integers in ``pos``, as (start, stop) values."""
+    cut = np.flatnonzero(np.diff(pos) != 1) + 1
+    bounds = np.concatenate([[0], cut, [pos.size]])
+    return [(int(pos[a]), int(pos[b - 1]) + 1) for a, b in pairwise(bounds)]
+
+
+def _window(mask: np.ndarray) -> tuple[int, int]:
+    """The smallest column range holding every True of ``mask``."""
+    cols = np.flatnonzero(mask.any(axis=0))
+    return (0, 1) if cols.size == 0 else (int(cols[0]), int(cols[-1]) + 1)
+
+
+def _rows(h: torch.Tensor, a: int, b: int, width: int) -> torch.Tensor:
+    """``h[a:b]``, or ``h`` itself when that is all of it (no slice in the graph)."""
+    return h if (a, b) == (0, width) else h[a:b]
+
+
 class PhysicsAwareNet(nn.Module):
     """PAWNN or P2N2 over a feeder topology.
 
@@ -167,6 +255,8 @@ class PhysicsAwareNet(nn.Module):
                  norm: Normalization) -> None:
         super().__init__()
         self.config = config
+        topo = topo.with_depth_rule(config.depth_rule)
+        self.topology = topo
         k = config.width
         n = topo.n_nodes
         n_in = input_mask.shape[1]
@@ -174,47 +264,75 @@ class PhysicsAwareNet(nn.Module):
         self.n_inputs = n_in
         self.n_layers = topo.n_layers
         depth = topo.node_depth(config.arch)
-        order = np.lexsort((np.arange(n), -depth))  # deepest first, then node order
+        order = layout_order(topo, config.arch)
         self.register_buffer("order", torch.as_tensor(order, dtype=torch.long))
-        inverse = np.argsort(order)
-        self.register_buffer("inverse", torch.as_tensor(inverse, dtype=torch.long))
-        self.register_buffer("out_inverse", torch.as_tensor(np.concatenate([inverse, n + inverse]),
-                                                            dtype=torch.long))
-        self._identity_order = bool((order == np.arange(n)).all())
-        d_sorted = depth[order]
         L = topo.n_layers
-        # n_active[l - 1]: nodes with neurons in layer l (a prefix of ``order``)
-        self.n_active = [int((d_sorted >= layer).sum()) for layer in range(1, L + 1)]
-        im = input_mask[order]
+        act = topo.active(config.arch)
+        # the nodes with neurons in layer l + 1, in layout order (nested: l + 1's in l's)
+        layer_nodes = [order[act[j][order]] for j in range(L)]
+        self.n_active = [int(v.size) for v in layer_nodes]
         hidden_masks = topo.hidden_masks(config.arch)
         readout_masks = topo.readout_masks(config.arch)
 
-        self.inp = MaskedLinear(_kron(im[: self.n_active[0]], k, 1))
+        self.inp = MaskedLinear(_kron(input_mask[layer_nodes[0]], k, 1))
+        # hidden layer l -> l + 1 in row chunks (one per side of the layout), each reading
+        # the contiguous window of layer l's neurons its rows connect to
         self.hidden = nn.ModuleList()
-        for layer in range(1, L):
-            a, b = self.n_active[layer], self.n_active[layer - 1]
-            m = hidden_masks[layer - 1][np.ix_(order[:a], order[:b])]
-            self.hidden.append(MaskedLinear(_kron(m, k, k)))
-        # readout of the nodes whose depth is d, from layer d: rows [n_active[d], n_active[d-1])
+        self.hidden_windows: list[list[tuple[int, int]]] = []
+        self.residual_runs: list[list[tuple[int, int]]] = []
+        side = layout_sides(topo)
+        for j in range(L - 1):
+            rows, cols = layer_nodes[j + 1], layer_nodes[j]
+            m = hidden_masks[j][np.ix_(rows, cols)]
+            chunks, windows = nn.ModuleList(), []
+            for r0, r1 in _runs_by_key(side[rows]):
+                c0, c1 = _window(m[r0:r1])
+                chunks.append(MaskedLinear(_kron(m[r0:r1, c0:c1], k, k)))
+                windows.append((c0 * k, c1 * k))
+            self.hidden.append(chunks)
+            self.hidden_windows.append(windows)
+            where = {int(node): i for i, node in enumerate(cols)}
+            pos = np.array([where[int(node)] for node in rows])
+            self.residual_runs.append([(a * k, b * k) for a, b in _contiguous_runs(pos)])
+        self.hidden_widths = [v * k for v in self.n_active]
+        # readout of the nodes whose depth is d, from layer d (deepest first)
         self.readout_layers: list[int] = []
-        self.readout_rows: list[tuple[int, int]] = []
+        self.readout_nodes: list[np.ndarray] = []
+        self.readout_windows: list[tuple[int, int]] = []
         self.readout = nn.ModuleList()
         for d in range(L, 0, -1):
-            lo = self.n_active[d] if d < L else 0
-            hi = self.n_active[d - 1]
-            if hi <= lo:
+            rows = order[depth[order] == d]
+            if rows.size == 0:
                 continue
-            m = readout_masks[d][np.ix_(order[lo:hi], order[:hi])]
+            m = readout_masks[d][np.ix_(rows, layer_nodes[d - 1])]
+            c0, c1 = _window(m)
             self.readout_layers.append(d)
-            self.readout_rows.append((lo, hi))
-            self.readout.append(MaskedLinear(np.concatenate([_kron(m, 1, k)] * 2), gain=0.0))
+            self.readout_nodes.append(rows)
+            self.readout_windows.append((c0 * k, c1 * k))
+            self.readout.append(MaskedLinear(np.concatenate([_kron(m[:, c0:c1], 1, k)] * 2),
+                                             gain=0.0))
+        seq = np.concatenate(self.readout_nodes)
+        inverse = np.argsort(seq)
+        self.register_buffer("out_inverse", torch.as_tensor(np.concatenate([inverse, n + inverse]),
+                                                            dtype=torch.long))
+        self._identity_order = bool((seq == np.arange(n)).all())
         self.skip: MaskedLinear | None = None
         if config.skip != "none":
             if config.skip == "dense":
                 sm = np.ones((n, n_in), dtype=bool)
+            elif config.skip == "partition" and config.arch == "p2n2":
+                sm = topo.partition_field(input_mask) & topo.receptive_field(
+                    config.arch, input_mask)
             else:
                 sm = topo.receptive_field(config.arch, input_mask)
             self.skip = MaskedLinear(np.concatenate([sm, sm]), bias=False, gain=0.0)
+        self.bridge_in: nn.Linear | None = None
+        self.bridge_out: nn.Linear | None = None
+        if config.bridge_rank > 0:
+            self.bridge_in = nn.Linear(n_in, config.bridge_rank, bias=False)
+            self.bridge_out = nn.Linear(config.bridge_rank, 2 * n, bias=False)
+            with torch.no_grad():
+                self.bridge_out.weight.zero_()
         self.anchor: MaskedLinear | None = None
         am = topo.anchor_mask(config.arch) if config.anchor else np.zeros((n, n), dtype=bool)
         src = np.flatnonzero(am.any(axis=0))
@@ -230,34 +348,43 @@ class PhysicsAwareNet(nn.Module):
 
     def forward_normalized(self, xn: torch.Tensor) -> torch.Tensor:
         """Normalized inputs (batch, inputs) to normalized outputs (batch, 2 * nodes)."""
-        k = self.config.width
-        h = self.act(self.inp(xn))
+        # Neurons run along the first axis (node-major), so a window of a layer's neurons
+        # is a contiguous block of rows: cheap to slice and to concatenate.
+        xt = xn.t()
+        h = self.act(self.inp.forward_t(xt))
         taps: dict[int, torch.Tensor] = {1: h}
-        for layer, lin in enumerate(self.hidden, start=2):
-            z = self.act(lin(h))
+        # python ints throughout, so the exported graph slices by constants (or not at all)
+        for j, (chunks, windows) in enumerate(zip(self.hidden, self.hidden_windows,
+                                                  strict=True)):
+            width = self.hidden_widths[j]
+            parts = [self.act(lin.forward_t(_rows(h, a, b, width)))
+                     for lin, (a, b) in zip(chunks, windows, strict=True)]
+            z = parts[0] if len(parts) == 1 else torch.cat(parts, dim=0)
             if self.config.residual:
-                # python ints, so the exported graph slices by constants (or not at all)
-                n_next = self.n_active[layer - 1] * k
-                h = z + (h if n_next == self.n_active[layer - 2] * k else h[:, :n_next])
+                res = [_rows(h, a, b, width) for a, b in self.residual_runs[j]]
+                h = z + (res[0] if len(res) == 1 else torch.cat(res, dim=0))
             else:
                 h = z
-            taps[layer] = h
+            taps[j + 2] = h
         vm_parts, va_parts = [], []
-        for d, (lo, hi), lin in zip(self.readout_layers, self.readout_rows, self.readout,
-                                    strict=True):
-            y = lin(taps[d][:, : hi * k])
-            vm_parts.append(y[:, : hi - lo])
-            va_parts.append(y[:, hi - lo:])
-        # readouts come deepest first: concatenated, they follow ``order``
-        out = torch.cat(vm_parts + va_parts, dim=1)
+        for d, rows, (a, b), lin in zip(self.readout_layers, self.readout_nodes,
+                                        self.readout_windows, self.readout, strict=True):
+            y = lin.forward_t(_rows(taps[d], a, b, self.hidden_widths[d - 1]))
+            vm_parts.append(y[: rows.size])
+            va_parts.append(y[rows.size:])
+        # stacked, the readouts follow ``readout_nodes``; out_inverse restores node order
+        out = torch.cat(vm_parts + va_parts, dim=0)
         if not self._identity_order:
-            out = out[:, self.out_inverse]
+            out = out[self.out_inverse]
         if self.skip is not None:
-            out = out + self.skip(xn)
+            out = out + self.skip.forward_t(xt)
         if self.anchor is not None:
             # boundary readout: the PMU-bus nodes never read themselves, so one pass suffices
-            out = out + self.anchor(out[:, self.anchor_cols])
-        return out
+            out = out + self.anchor.forward_t(out[self.anchor_cols])
+        if self.bridge_in is not None and self.bridge_out is not None:
+            # after the boundary readout, which reads the PMU-bus outputs without it
+            out = out + self.bridge_out.weight @ (self.bridge_in.weight @ xt)
+        return out.t()
 
     def forward(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """Raw input vectors (batch, inputs) to (vm_pu, va_deg), each (batch, nodes)."""
@@ -267,7 +394,8 @@ class PhysicsAwareNet(nn.Module):
 
     def masked_layers(self) -> list[MaskedLinear]:
         """Every masked layer."""
-        layers: list[MaskedLinear] = [self.inp, *self.hidden, *self.readout]  # type: ignore[list-item]
+        hidden = [lin for chunks in self.hidden for lin in chunks]  # type: ignore[attr-defined]
+        layers: list[MaskedLinear] = [self.inp, *hidden, *self.readout]  # type: ignore[list-item]
         if self.anchor is not None:
             layers.append(self.anchor)
         if self.skip is not None:
@@ -275,10 +403,16 @@ class PhysicsAwareNet(nn.Module):
         return layers
 
     def n_params(self, include_skip: bool = True) -> int:
-        """Trainable parameters that can be nonzero (unmasked weights and biases)."""
+        """Trainable parameters that can be nonzero (unmasked weights and biases).
+
+        Args:
+            include_skip: count the linear path (and its bridge).
+        """
         total = sum(lay.n_params() for lay in self.masked_layers() if lay is not self.skip)
         if include_skip and self.skip is not None:
             total += self.skip.n_params()
+        if include_skip and self.bridge_in is not None and self.bridge_out is not None:
+            total += self.bridge_in.weight.numel() + self.bridge_out.weight.numel()
         return total
 
     @torch.no_grad()

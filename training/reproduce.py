@@ -34,7 +34,14 @@ from training.evaluate import (
 )
 from training.profiles import ProfileConfig
 from training.simulate import Truth, simulate
-from training.train import QUICK, TrainResult, default_config, error_vs_missing, train
+from training.train import (
+    QUICK,
+    TrainJob,
+    TrainResult,
+    default_config,
+    error_vs_missing,
+    train_parallel,
+)
 
 PAPER_NU = {"1": {"wls": 0.0019, "pawnn": 0.0345, "p2n2": 0.0346},
             "2": {"wls": 0.1188, "pawnn": 0.0344, "p2n2": 0.0346},
@@ -44,7 +51,6 @@ PAPER_S = {"1": {"wls": 2.7299, "pawnn": 0.0198, "p2n2": 0.0173},
            "3": {"wls": None, "pawnn": 0.0172, "p2n2": 0.0156}}
 METHODS = ("mean", "ridge", "wls", "pawnn", "p2n2")
 QUICK_STEPS = 2500
-FULL_EPOCHS = 14
 
 
 def _truth_for(folder: Path, steps: int | None, config: ProfileConfig, progress: bool) -> Truth:
@@ -57,7 +63,7 @@ def _truth_for(folder: Path, steps: int | None, config: ProfileConfig, progress:
         if (meta.get("feeder_sha256") == feeder.sha256 and meta.get("seed") == config.seed
                 and abs(meta.get("sigma", -1) - config.sigma) < 1e-12 and t.steps == want):
             return t
-    except Exception:  # noqa: BLE001 - anything stale or partial is simulated again
+    except Exception:
         pass
     return simulate(folder, snapshots=steps, config=config, progress=progress)
 
@@ -67,8 +73,7 @@ def _config(arch: str, quick: bool, budget_s: float | None, **over: Any) -> Any:
     if quick:
         cfg = replace(cfg, **QUICK)
     elif budget_s is not None:
-        # the one-cycle schedule spans the epochs: size them so it completes in the budget
-        cfg = replace(cfg, max_seconds=budget_s, epochs=FULL_EPOCHS)
+        cfg = replace(cfg, max_seconds=budget_s)
     return cfg
 
 
@@ -80,7 +85,8 @@ def reproduce(
     seed: int = 0,
     ship: bool = True,
     progress: bool = True,
-    budget_s: float | None = 170.0,
+    budget_s: float | None = 400.0,
+    workers: int = 2,
 ) -> dict[str, Any]:
     """Run the whole study; returns the results document (also written to ``out_dir``).
 
@@ -93,6 +99,7 @@ def reproduce(
         ship: export scenario 1's P2N2 to ``model_dir`` (full runs only).
         progress: progress bars.
         budget_s: training time limit of each network (full runs).
+        workers: networks trained at once, each in its own process on one thread.
     """
     from training.export import export
     from training.opendss import import_feeder, write_feeder
@@ -113,39 +120,52 @@ def reproduce(
 
     results: dict[str, Any] = {"scenarios": {}, "chronological": {}, "unseen_profile_seed": {},
                                "variability_50": {}, "missing_meters": {}}
+    # the other truths first: every network then trains at once, two at a time
+    other = tmp / "seed1"
+    write_feeder(doc if work != Path(model_dir) else Feeder.load(work).data, other)
+    t1 = simulate(other, snapshots=steps, config=ProfileConfig(seed=1), progress=progress)
+    var = tmp / "var50"
+    write_feeder(Feeder.load(work).data, var)
+    t50 = simulate(var, snapshots=steps, config=ProfileConfig(seed=0, sigma=0.5),
+                   progress=progress)
+    timings["simulate_others_s"] = time.perf_counter() - t_start
+    chrono = ("1",) if quick else ("1", "2", "3")
+    jobs = [TrainJob(str(work), sc, _config(arch, quick, budget_s, seed=seed),
+                     f"scenario {sc} {arch}") for sc in ("1", "2", "3")
+            for arch in ("pawnn", "p2n2")]
+    jobs += [TrainJob(str(work), sc, _config("p2n2", quick, budget_s, seed=seed,
+                                             split="chronological"), f"chronological {sc} p2n2")
+             for sc in chrono]
+    jobs.append(TrainJob(str(var), "1", _config("p2n2", quick, budget_s, seed=seed),
+                         "variability 50% p2n2"))
+    done = dict(zip([j.desc for j in jobs],
+                    train_parallel(jobs, workers=workers, progress=progress,
+                                   truths={str(work): truth, str(var): t50}), strict=True))
+    timings["train_s"] = time.perf_counter() - t_start - timings["simulate_others_s"]
+
     trained: dict[str, dict[str, TrainResult]] = {}
     datasets: dict[str, Dataset] = {}
     profiles: dict[str, Any] = {}
     wls_max = 200 if quick else 1500
     for sc in ("1", "2", "3"):
-        ds = Dataset.load(work, sc, truth=truth)
+        nets = {arch: done[f"scenario {sc} {arch}"] for arch in ("pawnn", "p2n2")}
+        ds = nets["p2n2"].dataset
         split = ds.split("random", seed)
-        nets = {}
-        for arch in ("pawnn", "p2n2"):
-            nets[arch] = train(ds, _config(arch, quick, budget_s, seed=seed), progress=progress,
-                               split=split, desc=f"scenario {sc} {arch}")
         results["scenarios"][sc] = evaluate_methods(ds, split, seed, nets, wls_max=wls_max)
         trained[sc], datasets[sc] = nets, ds
         # the snapshot with the lowest voltage of the test rows shows the most
         vm_t, _ = ds.targets(split.test)
         row = int(split.test[int(np.argmin(vm_t.min(axis=1)))])
         profiles[sc] = profile_along_feeder(ds, row, seed, nets)
-    timings["main_s"] = time.perf_counter() - t_start
 
     # chronological split: train on the first eleven months, test on the last
-    for sc in ("1",) if quick else ("1", "2", "3"):
-        ds = replace(datasets[sc])
-        split = ds.split("chronological", seed)
-        res = train(ds, _config("p2n2", quick, budget_s, seed=seed, split="chronological"),
-                    progress=progress, split=split, desc=f"chronological {sc} p2n2")
-        results["chronological"][sc] = evaluate_methods(ds, split, seed, {"p2n2": res},
+    for sc in chrono:
+        res = done[f"chronological {sc} p2n2"]
+        ds = res.dataset
+        results["chronological"][sc] = evaluate_methods(ds, res.split, seed, {"p2n2": res},
                                                         wls_max=200 if quick else 1000)
-    timings["chronological_s"] = time.perf_counter() - t_start - timings["main_s"]
 
     # operating points of a profile seed no model saw
-    other = tmp / "seed1"
-    write_feeder(doc if work != Path(model_dir) else Feeder.load(work).data, other)
-    t1 = simulate(other, snapshots=steps, config=ProfileConfig(seed=1), progress=progress)
     rows1 = np.random.default_rng([seed, 5]).choice(t1.steps, size=min(3504, t1.steps),
                                                     replace=False)
     for sc in ("1", "2", "3"):
@@ -160,16 +180,12 @@ def reproduce(
         results["unseen_profile_seed"][sc] = res
 
     # a second load-variability level
-    var = tmp / "var50"
-    write_feeder(Feeder.load(work).data, var)
-    t50 = simulate(var, snapshots=steps, config=ProfileConfig(seed=0, sigma=0.5),
-                   progress=progress)
-    ds50 = Dataset.load(var, "1", truth=t50)
-    split50 = ds50.split("random", seed)
-    nets50 = {"p2n2": train(ds50, _config("p2n2", quick, budget_s, seed=seed), progress=progress,
-                            split=split50, desc="variability 50% p2n2")}
-    results["variability_50"]["1"] = evaluate_methods(ds50, split50, seed, nets50,
+    r50 = done["variability 50% p2n2"]
+    results["variability_50"]["1"] = evaluate_methods(r50.dataset, r50.split, seed,
+                                                      {"p2n2": r50},
                                                       wls_max=200 if quick else 1000)
+    timings["evaluate_s"] = (time.perf_counter() - t_start - timings["train_s"]
+                             - timings["simulate_others_s"])
 
     # error against the number of missing meters (scenario 1's P2N2)
     s1 = trained["1"]["p2n2"]
@@ -339,11 +355,32 @@ def render_readme(results: dict[str, Any]) -> str:
         lines.append(f"- partition {k}: {len(p['buses'])} buses, diameter "
                      f"{p['diameter_hops']} hops, PMUs {', '.join(p['pmu_buses'])}")
     lines.append(f"- layers: {topo.get('layers')}")
+    lines += ["", "## Against the goals", ""]
+    lines += _goal_lines(results)
     lines += ["", "## Figures", ""]
     for f in meta["figures"]:
         lines.append(f"![{f}]({f})")
     lines += ["", "## What differs from the paper, and why", "", DIFFERENCES, ""]
     return "\n".join(lines)
+
+
+def _goal_lines(results: dict[str, Any]) -> list[str]:
+    """P2N2 against ridge and PAWNN on every split, from the results."""
+    out = ["| split | scenario | P2N2 ν / ridge ν | P2N2 ν / PAWNN ν | P2N2 params / PAWNN "
+           "params |", "|---|---|---|---|---|"]
+    for key, label in (("scenarios", "random 90/10"), ("chronological", "chronological"),
+                       ("unseen_profile_seed", "unseen profile seed"),
+                       ("variability_50", "variability 50 %")):
+        for s, r in sorted(results.get(key, {}).items()):
+            p2n2, ridge, pawnn = r.get("p2n2", {}), r.get("ridge", {}), r.get("pawnn", {})
+            if p2n2.get("nu") is None or ridge.get("nu") is None:
+                continue
+            vs_pawnn = "–" if pawnn.get("nu") is None else f"{p2n2['nu'] / pawnn['nu']:.4f}"
+            params = "–" if not pawnn.get("params") else \
+                f"{p2n2['params'] / pawnn['params']:.3f}"
+            out.append(f"| {label} | {s} | {p2n2['nu'] / ridge['nu']:.4f} | {vs_pawnn} | "
+                       f"{params} |")
+    return out
 
 
 def _method_table(block: dict[str, Any]) -> list[str]:
@@ -387,13 +424,18 @@ DIFFERENCES = """\
   (sigma 0.33 %), which shifts every node together (see the profile figures) and dominates
   its ν. With a substation voltage that moves (an on-load tap changer) the networks would
   lose that prior too; we have not simulated one.
-- **P2N2 against ridge and PAWNN.** On this data the masked least-squares map that every
-  network starts from is already most of the answer: P2N2 ends within about 1 % of ridge
-  (better in scenario 2, marginally worse in 1 and 3) and 1-2 % better than PAWNN. The full
-  run's time budget (170 s per network on a shared 2-core machine) stopped the networks
-  after a few epochs. P2N2's pruning saves about 10 % of PAWNN's parameters, not 30 %: the
-  two deep partitions (diameters 16 and 18 hops, 114 of 120 buses) keep almost every node
-  active in almost every layer.
+- **Our P2N2.** Built from the paper's rules with three changes, each measured against
+  the paper's form in the session that chose it. (1) The *node* depth rule: a node stops
+  at its own eccentricity inside its partitions (plus the hop into and out of the
+  hidden layers), not at its partition's diameter, which keeps every measurement of its
+  partitions in its view and prunes far more: on this feeder the two deep partitions
+  hold almost every bus, so the paper's rule saves only a few percent. (2) The linear
+  input-to-output path every network starts from (the least-squares map, so that a
+  network is never worse than a linear estimator) stays inside each node's partitions,
+  as the paper's separability argument has it, and the *boundary readout* passes on the
+  estimate of the PMU-bus voltages. (3) A rank-16 *bridge* carries the rest across the
+  cut: what the measurements of one partition say about the current through the PMU bus.
+  `dsse describe models/ieee123` prints the counts under both depth rules.
 - **Topology.** The code finds four partitions at the PMU vertex cut (bus 60 separates
   three laterals) with diameters 16, 18, 5 and 2 hops, hence 18 layers. The paper's "14"
   and "11" match the distance from each area's PMU to its farthest bus (14 from bus 149;

@@ -290,7 +290,8 @@ def simulate(
                 bar.update(s.stop - s.start)
         else:
             import multiprocessing as mp
-            from concurrent.futures import ProcessPoolExecutor, as_completed as done
+            from concurrent.futures import ProcessPoolExecutor
+            from concurrent.futures import as_completed as done
 
             # fork is cheap (workers inherit the imports); spawn where threads of torch
             # or a Dask client live in this process, which fork does not carry safely

@@ -39,7 +39,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from grid.topology import Topology, layout_input_buses
+from grid.topology import P2N2_DESIGN, Topology, layout_input_buses
 from training.baselines import solve_ridge
 from training.dataset import (
     STREAM_TEST,
@@ -119,8 +119,9 @@ class TrainConfig:
 
 def default_config(arch: str = "p2n2", **overrides: Any) -> TrainConfig:
     """The configuration ``dsse train`` uses (chosen in the experiments of the report)."""
-    model = ModelConfig(arch=arch, width=1, activation="tanh", residual=True, skip="field",
-                        anchor=True)
+    design = P2N2_DESIGN if arch == "p2n2" else {"width": P2N2_DESIGN["width"]}
+    model = ModelConfig(arch=arch, activation="tanh", residual=True, anchor=True,
+                        **{"skip": "field", **design})
     cfg = TrainConfig(model=model, epochs=30, batch_size=256, lr=2e-3, schedule="onecycle",
                       patience=10, skip_draws=3, skip_lr_scale=0.0,
                       missing=Missing(share=0.3, max_count=10))
@@ -240,15 +241,46 @@ def init_linear_path(model: PhysicsAwareNet, xn: np.ndarray, yn: np.ndarray,
         with torch.no_grad():
             model.anchor.weight.copy_(torch.as_tensor(a_w, dtype=torch.float32)
                                       * model.anchor.mask)
+    if model.bridge_in is not None and model.bridge_out is not None:
+        intercept += _fit_bridge(model, xn, yn, weight, intercept, alpha)
     with torch.no_grad():
         model.skip.weight.copy_(torch.as_tensor(weight, dtype=torch.float32) * model.skip.mask)
         # the readout biases of each node take the intercept
         inter = torch.as_tensor(intercept, dtype=torch.float32)
         n = model.n_nodes
-        order = model.order.numpy()
-        for (lo, hi), lin in zip(model.readout_rows, model.readout, strict=True):
-            idx = torch.as_tensor(order[lo:hi], dtype=torch.long)
+        for nodes, lin in zip(model.readout_nodes, model.readout, strict=True):
+            idx = torch.as_tensor(nodes, dtype=torch.long)
             lin.bias.copy_(torch.cat([inter[idx], inter[n + idx]]))  # type: ignore[union-attr]
+
+
+def _fit_bridge(model: PhysicsAwareNet, xn: np.ndarray, yn: np.ndarray, weight: np.ndarray,
+                intercept: np.ndarray, alpha: float) -> np.ndarray:
+    """Set the bridge to the best low-rank map of what the masked linear path misses.
+
+    Reduced-rank regression of the residual of the masked fit (boundary readout
+    included) on every input: the full least-squares map projected on the leading
+    directions of its fitted values.
+
+    Returns:
+        the shift the bridge's map needs added to the intercept.
+    """
+    assert model.bridge_in is not None and model.bridge_out is not None
+    pred = xn @ weight.T + intercept
+    if model.anchor is not None:
+        cols = model.anchor_cols.numpy()
+        a_w = (model.anchor.weight * model.anchor.mask).detach().numpy().astype(np.float64)
+        pred = pred + pred[:, cols] @ a_w.T
+    resid = yn - pred
+    w = solve_ridge(xn, resid, alpha)
+    xm = xn.mean(axis=0)
+    fitted = (xn - xm) @ w[:-1]
+    rank = model.bridge_in.out_features
+    _, _, vt = np.linalg.svd(fitted, full_matrices=False)
+    v = vt[:rank].T  # (outputs, rank)
+    with torch.no_grad():
+        model.bridge_in.weight.copy_(torch.as_tensor((w[:-1] @ v).T, dtype=torch.float32))
+        model.bridge_out.weight.copy_(torch.as_tensor(v, dtype=torch.float32))
+    return resid.mean(axis=0) - xm @ w[:-1] @ v @ v.T
 
 
 def held_out_inputs(ds: Dataset, rows: np.ndarray, seed: int, missing: Missing | None = None,
@@ -323,7 +355,7 @@ def train(ds: Dataset, config: TrainConfig, progress: bool = False,
 
     decay, no_decay, linear = [], [], []
     for name, p in model.named_parameters():
-        if name.startswith(("skip.", "anchor.")):
+        if name.startswith(("skip.", "anchor.", "bridge_in.", "bridge_out.")):
             linear.append(p)
         else:
             (decay if name.endswith("weight") else no_decay).append(p)
@@ -401,6 +433,84 @@ def train(ds: Dataset, config: TrainConfig, progress: bool = False,
     res.metrics = evaluate_model(res, eval_rows)
     res.metrics["split"] = "test" if split.test.size else "val"  # type: ignore[assignment]
     return res
+
+
+@dataclass(frozen=True)
+class TrainJob:
+    """A network to train in a worker process (see :func:`train_parallel`).
+
+    Attributes:
+        folder: the model folder whose ``truth/`` the worker loads.
+        scenario: the scenario (number, name or YAML path).
+        config: the training configuration (its split and seed pick the rows).
+        desc: a label for progress and errors.
+    """
+
+    folder: str
+    scenario: str
+    config: TrainConfig
+    desc: str
+
+
+def _run_job(job: TrainJob) -> dict[str, Any]:
+    ds = Dataset.load(job.folder, job.scenario)
+    res = train(ds, job.config, progress=False, desc=job.desc)
+    return {"state": {k: v.detach().numpy() for k, v in res.model.state_dict().items()},
+            "history": res.history, "metrics": res.metrics, "seconds": res.seconds,
+            "best_epoch": res.best_epoch, "feature_mean": res.dataset.feature_mean,
+            "feature_std": res.dataset.feature_std}
+
+
+def _result_of(job: TrainJob, payload: dict[str, Any], truth: Truth | None) -> TrainResult:
+    ds = Dataset.load(job.folder, job.scenario, truth=truth)
+    ds.set_normalization(payload["feature_mean"], payload["feature_std"])
+    model = build_model(ds, job.config.model)
+    model.load_state_dict({k: torch.as_tensor(v) for k, v in payload["state"].items()})
+    model.eval()
+    split = ds.split(job.config.split, job.config.seed, job.config.val_fraction)
+    return TrainResult(model=model, dataset=ds, split=split, config=job.config,
+                       history=payload["history"], metrics=payload["metrics"],
+                       seconds=payload["seconds"], best_epoch=payload["best_epoch"])
+
+
+def train_parallel(jobs: Sequence[TrainJob], workers: int = 2, progress: bool = False,
+                   truths: dict[str, Truth] | None = None) -> list[TrainResult]:
+    """Train several networks at once, one per worker process (one torch thread each).
+
+    Each worker loads its job's truth from disk and sends back the trained weights; the
+    results are rebuilt here around ``truths[job.folder]`` where given (the same truth,
+    already in memory). The results equal what :func:`train` gives for each job.
+
+    Args:
+        jobs: the networks.
+        workers: processes; 1 trains them here, one after the other.
+        progress: a bar over the networks (per epoch when ``workers`` is 1).
+        truths: the truths in memory, by folder.
+    """
+    import multiprocessing as mp
+    from concurrent.futures import ProcessPoolExecutor, as_completed
+
+    from tqdm import tqdm
+
+    truths = truths or {}
+    out: list[TrainResult | None] = [None] * len(jobs)
+    if workers <= 1 or len(jobs) <= 1:
+        for i, job in enumerate(jobs):
+            ds = Dataset.load(job.folder, job.scenario, truth=truths.get(job.folder))
+            out[i] = train(ds, job.config, progress=progress, desc=job.desc)
+        return out  # type: ignore[return-value]
+    bar = tqdm(total=len(jobs), desc=f"training {len(jobs)} networks", unit="net",
+               disable=not progress)
+    # spawn: torch's threads in this process do not survive a fork safely
+    with ProcessPoolExecutor(max_workers=workers, mp_context=mp.get_context("spawn")) as pool:
+        futs = {pool.submit(_run_job, job): i for i, job in enumerate(jobs)}
+        for fut in as_completed(futs):
+            i = futs[fut]
+            out[i] = _result_of(jobs[i], fut.result(), truths.get(jobs[i].folder))
+            bar.set_postfix_str(f"{jobs[i].desc}: nu {out[i].metrics['nu']:.3g}")  # type: ignore[union-attr]
+            bar.update()
+    bar.close()
+    return out  # type: ignore[return-value]
 
 
 def evaluate_model(res: TrainResult, rows: np.ndarray, missing: Missing | None = None,

@@ -192,3 +192,37 @@ def test_ieee123_input_mask_and_parameter_ratio(ieee123):
     dense = t.parameter_count("dense", im, width=2)
     assert p2n2 < pawnn < dense
     assert 0.8 < p2n2 / pawnn < 0.95  # two deep partitions hold 229 of the 247 nodes
+
+
+def test_six_bus_node_depth_rule(six):
+    node = six.with_depth_rule("node")
+    # chain 1-2-3-4 (PMU at 4) plus 4-5 and 4-6: eccentricities 3, 2, 2, 3 and 1, 1,
+    # plus one, capped at the partition depths 3 and 1: nothing left to prune here
+    assert node.node_depth("p2n2").tolist() == [3, 3, 3, 3, 1, 1]
+    assert node.n_layers == six.n_layers == 3
+    assert node.node_depth("pawnn").tolist() == [3] * 6
+
+
+@pytest.mark.parametrize("anchor", [False, True])
+def test_node_rule_keeps_every_partition_measurement_in_view(ieee123, anchor):
+    plan = make_plan(ieee123, load_scenario("1"))
+    layout = InputLayout.from_plan(plan)
+    cols = layout_input_buses(ieee123, plan, layout)
+    part = Topology.from_feeder(ieee123)
+    node = part.with_depth_rule("node")
+    im = part.input_mask(cols)
+    # every input measured inside a partition of a node's bus reaches that node
+    own = np.zeros(im.shape, dtype=bool)
+    for p in part.partitions:
+        rows = np.isin(ieee123.node_bus, p.buses)
+        inside = np.array([all(b in p.buses for b in c) for c in cols])
+        own[np.ix_(rows, inside)] = True
+    field_node = node.receptive_field("p2n2", im, anchor)
+    field_part = part.receptive_field("p2n2", im, anchor)
+    assert (field_node >= own & field_part).all() and (field_node <= field_part).all()
+    assert own.sum() > 0.4 * im.size
+    d_node, d_part = node.node_depth("p2n2"), part.node_depth("p2n2")
+    assert (d_node <= d_part).all() and d_node.max() == d_part.max() == 18
+    assert d_node.mean() < 0.9 * d_part.mean()
+    ratio = node.parameter_count("p2n2", im, 2) / node.parameter_count("pawnn", im, 2)
+    assert ratio < 0.78  # the paper's rule: 0.90

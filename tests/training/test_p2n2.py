@@ -82,23 +82,42 @@ def test_masked_weights_are_zero_and_stay_zero():
     np.testing.assert_allclose(out[:, 0], lin.bias.detach().numpy()[0], atol=1e-6)
 
 
-@pytest.mark.parametrize("arch", ["p2n2", "pawnn"])
-def test_model_structure_follows_the_topology(ieee123, small_dir, arch):
+@pytest.mark.parametrize(("arch", "rule"), [("p2n2", "node"), ("p2n2", "partition"),
+                                            ("pawnn", "node")])
+def test_model_structure_follows_the_topology(ieee123, small_dir, arch, rule):
     ds = Dataset.load(small_dir, "1")
-    topo = Topology.from_feeder(ieee123)
+    topo = Topology.from_feeder(ieee123, depth_rule=rule)
     im = topo.input_mask(layout_input_buses(ieee123, ds.plan, ds.layout))
     k = 2
-    model = build_model(ds, ModelConfig(arch=arch, width=k, skip="none", anchor=True), topo=topo)
+    config = ModelConfig(arch=arch, width=k, skip="none", anchor=True, depth_rule=rule)
+    model = build_model(ds, config, topo=Topology.from_feeder(ieee123))
+    assert model.topology.depth_rule == rule
     assert model.n_layers == 18
     assert model.n_active == topo.active(arch).sum(axis=1).tolist()
     assert model.n_params() == topo.parameter_count(arch, im, k, anchor=arch == "p2n2")
     # the width kron: each node's k x k block is all on or all off
+    # the chunks of every hidden layer put together are the layer's admittance mask
     order = model.order.numpy()
+    act = topo.active(arch)
     hm = topo.hidden_masks(arch)
-    for layer, lin in enumerate(model.hidden, start=1):
-        a, b = model.n_active[layer], model.n_active[layer - 1]
-        node = hm[layer - 1][np.ix_(order[:a], order[:b])]
-        np.testing.assert_array_equal(lin.mask.numpy(), np.kron(node, np.ones((k, k))))
+    for layer, (chunks, windows) in enumerate(zip(model.hidden, model.hidden_windows,
+                                                  strict=True), start=1):
+        rows, cols = order[act[layer][order]], order[act[layer - 1][order]]
+        full = np.zeros((rows.size * k, cols.size * k))
+        r = 0
+        for lin, (a, b) in zip(chunks, windows, strict=True):
+            m = lin.mask.numpy()
+            full[r:r + m.shape[0], a:b] = m
+            r += m.shape[0]
+        assert r == rows.size * k
+        node = hm[layer - 1][np.ix_(rows, cols)]
+        np.testing.assert_array_equal(full, np.kron(node, np.ones((k, k))))
+    if arch == "pawnn" or rule == "node":
+        # the largest partition and the rest, apart from bus 60: two chunks and a small one
+        assert max(len(c) for c in model.hidden) == 3
+        dense = sum(lin.mask.numel() for c in model.hidden for lin in c)
+        assert dense < 0.6 * sum(a * b for a, b in zip(model.n_active[1:], model.n_active[:-1],
+                                                         strict=False)) * k * k
     x = torch.as_tensor(ds.inputs(np.arange(5)))
     vm, va = model(x)
     assert vm.shape == (5, 247) and va.shape == (5, 247)
@@ -106,12 +125,18 @@ def test_model_structure_follows_the_topology(ieee123, small_dir, arch):
 
 def test_p2n2_has_fewer_parameters_than_pawnn(small_dir):
     ds = Dataset.load(small_dir, "1")
-    p = build_model(ds, ModelConfig(arch="p2n2", width=2, skip="none", anchor=False))
-    pa = build_model(ds, ModelConfig(arch="p2n2", width=2, skip="none", anchor=True))
+    p = build_model(ds, ModelConfig(arch="p2n2", width=2, skip="none", anchor=False,
+                                    depth_rule="partition"))
+    pa = build_model(ds, ModelConfig(arch="p2n2", width=2, skip="none", anchor=True,
+                                     depth_rule="partition"))
+    pn = build_model(ds, ModelConfig(arch="p2n2", width=2, skip="none", anchor=True))
     w = build_model(ds, ModelConfig(arch="pawnn", width=2, skip="none"))
     assert p.n_params() < 0.88 * w.n_params()
     assert p.n_params() < pa.n_params() < 0.92 * w.n_params()
     assert p.n_active[-1] == 103 and w.n_active[-1] == 247
+    # the node rule keeps only the partitions' peripheries to the last layer
+    assert pn.n_params() < 0.78 * w.n_params()
+    assert pn.n_active[-1] < 30
 
 
 def test_splits():
