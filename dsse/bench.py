@@ -34,18 +34,6 @@ def bench(name: str, opt_in: bool = False) -> Callable[[BenchFn], BenchFn]:
     return deco
 
 
-def median_ms(fn: Callable[[], Any], repeats: int, warmup: int = 3) -> float:
-    """Median wall time of ``fn`` in milliseconds."""
-    for _ in range(warmup):
-        fn()
-    times = []
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        fn()
-        times.append(time.perf_counter() - t0)
-    return statistics.median(times) * 1e3
-
-
 @bench("simulate")
 def bench_simulate(model_dir: Path) -> dict[str, Any]:
     """``simulate_overhead_ratio``: dsse simulate over a bare OpenDSS loop, same steps."""

@@ -17,7 +17,8 @@ from typing import Any
 
 import numpy as np
 
-from dsse.bench import bench, median_ms
+from dsse.bench import bench
+from grid.util import median_ms
 
 BATCH = 1024
 

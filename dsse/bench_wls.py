@@ -19,7 +19,8 @@ from typing import Any
 
 import numpy as np
 
-from dsse.bench import bench, median_ms
+from dsse.bench import bench
+from grid.util import median_ms
 
 REPEATS = 100
 ROUNDS = 5

@@ -13,7 +13,6 @@ outputs ``vm_pu`` and ``va_deg`` are ``(batch, nodes)`` in feeder node order.
 
 from __future__ import annotations
 
-import hashlib
 import json
 import time
 import weakref
@@ -37,6 +36,7 @@ from grid.measurements import (
     Scenario,
     make_plan,
 )
+from grid.util import file_sha256
 from service.batching import InferenceBatcher
 
 FORMAT = "dsse-p2n2/1"
@@ -79,15 +79,6 @@ class _Encoding:
     present_column: np.ndarray
     imputed: tuple[str, ...]
     ignored: tuple[str, ...]
-
-
-def file_sha256(path: Path) -> str:
-    """SHA-256 of a file's bytes."""
-    h = hashlib.sha256()
-    with path.open("rb") as fh:
-        for block in iter(lambda: fh.read(1 << 20), b""):
-            h.update(block)
-    return h.hexdigest()
 
 
 class P2N2Model:

@@ -18,7 +18,8 @@ import numpy as np
 from grid.features import InputLayout
 from grid.feeder import Feeder
 from grid.measurements import load_scenario, make_plan
-from service.p2n2 import FORMAT, MANIFEST, ONNX_FILE, file_sha256
+from grid.util import file_sha256
+from service.p2n2 import FORMAT, MANIFEST, ONNX_FILE
 
 
 def write_standin_model(model_dir: str | Path, scenario: str = "1", seed: int = 0,

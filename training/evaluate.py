@@ -28,6 +28,7 @@ from typing import Any
 import numpy as np
 
 from grid.errors import ConvergenceError, NotObservableError
+from grid.util import median_ms
 from training.baselines import MeanBaseline, RidgeBaseline
 from training.dataset import STREAM_TEST, STREAM_TRAIN, Dataset, Split
 from training.simulate import Truth, simulate
@@ -35,17 +36,6 @@ from training.train import TrainResult, metrics, predict, test_inputs
 
 UNOBSERVABLE_STOP = 50
 """WLS stops trying a test set whose first this many snapshots were all unobservable."""
-
-
-def _median_ms(fn: Any, repeats: int = 200, warmup: int = 10) -> float:
-    for _ in range(warmup):
-        fn()
-    t = []
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        fn()
-        t.append(time.perf_counter() - t0)
-    return statistics.median(t) * 1e3
 
 
 def test_measurements(ds: Dataset, rows: np.ndarray, seed: int) -> tuple[np.ndarray, np.ndarray]:
@@ -124,7 +114,7 @@ def _onnx_ms(res: TrainResult, x: np.ndarray) -> float:
         path = export_onnx(res.model, Path(tmp) / "m.onnx")
         sess = onnx_session(path, threads=1)
         one = np.asarray(x[:1], dtype=np.float32)
-        return _median_ms(lambda: sess.run(None, {INPUT_NAME: one}))
+        return median_ms(lambda: sess.run(None, {INPUT_NAME: one}), 200, 10)
 
 
 def evaluate_methods(ds: Dataset, split: Split, seed: int, nets: dict[str, TrainResult],
@@ -150,7 +140,7 @@ def evaluate_methods(ds: Dataset, split: Split, seed: int, nets: dict[str, Train
     vm, va = ridge.predict(xn)
     one = xn[:1]
     out["ridge"] = {**metrics(vm, vm_t, va, va_t),
-                    "ms_per_snapshot": _median_ms(lambda: ridge.predict(one)),
+                    "ms_per_snapshot": median_ms(lambda: ridge.predict(one), 200, 10),
                     "params": int(ridge.weight.size)}
     if wls:
         out["wls"] = evaluate_wls(ds, test, seed, wls_max)
@@ -311,7 +301,8 @@ def evaluate_shipped(model_dir: str | Path, wls_max: int | None = 500) -> dict[s
     out: dict[str, Any] = {"model": {"arch": man.get("arch"), "sha256": man["onnx"].get("sha256"),
                                      "split": kind, "seed": seed, "test_snapshots": int(test.size)}}
     out["p2n2"] = {**metrics(vm, vm_t, va, va_t),
-                   "ms_per_snapshot": _median_ms(lambda: sess.run(None, {INPUT_NAME: one})),
+                   "ms_per_snapshot": median_ms(lambda: sess.run(None, {INPUT_NAME: one}),
+                                                200, 10),
                    "params": man.get("params")}
     tr_vm, tr_va = ds.targets(split.train)
     vm, va = MeanBaseline.fit(tr_vm, tr_va).predict(x)

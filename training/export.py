@@ -18,7 +18,6 @@ from __future__ import annotations
 
 import copy
 import datetime as dt
-import hashlib
 import json
 from importlib.metadata import PackageNotFoundError, version
 from pathlib import Path
@@ -30,6 +29,7 @@ import torch.nn.functional as F  # noqa: N812
 from torch import nn
 
 from grid.errors import ModelError
+from grid.util import file_sha256
 from training.dataset import truth_sha256
 from training.models import MaskedLinear, PhysicsAwareNet
 from training.train import TrainResult
@@ -44,37 +44,46 @@ PARITY_ATOL = 1e-5
 class _BakedLinear(nn.Module):
     """A linear layer with a constant (already masked) weight."""
 
-    def __init__(self, lin: MaskedLinear) -> None:
+    def __init__(self, weight: torch.Tensor, bias: torch.Tensor | None) -> None:
         super().__init__()
-        self.register_buffer("weight", lin.effective_weight().detach().clone())
-        self.register_buffer("bias", None if lin.bias is None else lin.bias.detach().clone())
+        self.register_buffer("weight", weight.detach().clone())
+        self.register_buffer("bias", None if bias is None else bias.detach().clone())
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         return F.linear(x, self.weight, self.bias)
 
-    def forward_t(self, xt: torch.Tensor) -> torch.Tensor:
-        if self.bias is None:
-            return self.weight @ xt
-        return torch.addmm(self.bias[:, None], self.weight, xt)
+
+def _effective(lin: nn.Module) -> tuple[torch.Tensor, torch.Tensor | None]:
+    if isinstance(lin, MaskedLinear):
+        return lin.effective_weight(), lin.bias
+    return lin.weight, lin.bias  # type: ignore[return-value]
 
 
+@torch.no_grad()
 def baked(model: PhysicsAwareNet) -> nn.Module:
-    """A copy of the model whose masked layers are plain constants (what gets exported)."""
+    """A copy of the model whose layers are plain constants (what gets exported).
+
+    Masked weights are stored as their masked values, and the input scaling
+    ``(x - mean) / std`` is folded into the layers that read the scaled inputs (the input
+    layer, the linear path and the bridge's first half), which saves two passes over
+    every batch.
+    """
     out = copy.deepcopy(model).eval()
-    for name, mod in list(out.named_modules()):
+    mean, std = out.in_mean.double(), out.in_std.double()
+    readers = {id(m) for m in (out.inp, out.skip, out.bridge_in) if m is not None}
+    for mod in list(out.modules()):
         for child_name, child in list(mod.named_children()):
-            if isinstance(child, MaskedLinear):
-                setattr(mod, child_name, _BakedLinear(child))
-        del name
+            if not isinstance(child, MaskedLinear | nn.Linear):
+                continue
+            w, b = _effective(child)
+            if id(child) in readers:
+                w64 = w.double() / std
+                shift = -(w64 @ mean)
+                b = (shift if b is None else b.double() + shift).float()
+                w = w64.float()
+            setattr(mod, child_name, _BakedLinear(w, b))
+    out.scale_inputs = False
     return out
-
-
-def _sha256_file(path: Path) -> str:
-    h = hashlib.sha256()
-    with path.open("rb") as fh:
-        for chunk in iter(lambda: fh.read(1 << 20), b""):
-            h.update(chunk)
-    return h.hexdigest()
 
 
 def package_version() -> str:
@@ -156,7 +165,7 @@ def manifest(res: TrainResult, onnx_path: Path, extra: dict[str, Any] | None = N
         "inputs": ds.layout.to_manifest(ds.plan, ds.feature_mean[:nf], ds.feature_std[:nf]),
         "input_size": int(ds.layout.size),
         "outputs": {"nodes": list(ds.feeder.nodes)},
-        "onnx": {"file": onnx_path.name, "sha256": _sha256_file(onnx_path),
+        "onnx": {"file": onnx_path.name, "sha256": file_sha256(onnx_path),
                  "input": INPUT_NAME, "outputs": list(OUTPUT_NAMES), "opset": OPSET},
         "training_data_sha256": truth_sha256(ds.truth),
         "metrics": {k: v for k, v in res.metrics.items()},

@@ -16,8 +16,9 @@ Implementation choices:
   nodes still active in a layer are a contiguous window of those of the layer before,
   and every hidden layer is a few row chunks, each reading the contiguous window of
   neurons its rows connect to: about half the products of one dense layer here, and
-  pruning is a slice, not a gather. The hidden state runs node-major (neurons along the
-  first axis), so those windows are contiguous blocks of memory.
+  pruning is a slice, not a gather. The state stays batch-major, so a snapshot's
+  outputs do not depend on the batch it came in (onnxruntime's products are then
+  row-independent; node-major products are not).
 - Optional residual connection inside a node (``h_{l+1} = h_l + act(A h_l + b)``, the
   identity lies within the admittance mask) and an optional linear path from the inputs
   to the outputs (``skip``: ``"field"`` masks it to what the network itself can see,
@@ -52,6 +53,8 @@ ACTIVATIONS: dict[str, Callable[[torch.Tensor], torch.Tensor]] = {
     "gelu": F.gelu,
 }
 SKIPS = ("none", "field", "partition", "dense")
+_SLICE_COST = 4
+"""Products a column slice must save per element it copies to be worth taking."""
 
 
 class MaskedLinear(nn.Module):
@@ -98,11 +101,6 @@ class MaskedLinear(nn.Module):
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         """``x @ (W * mask).T + b``."""
         return F.linear(x, self.weight * self.mask, self.bias)
-
-    def forward_t(self, xt: torch.Tensor) -> torch.Tensor:
-        """The same map on transposed data: ``(in, batch) -> (out, batch)``."""
-        w = self.weight * self.mask
-        return w @ xt if self.bias is None else torch.addmm(self.bias[:, None], w, xt)
 
     def n_params(self) -> int:
         """Unmasked weights plus biases."""
@@ -236,9 +234,9 @@ def _window(mask: np.ndarray) -> tuple[int, int]:
     return (0, 1) if cols.size == 0 else (int(cols[0]), int(cols[-1]) + 1)
 
 
-def _rows(h: torch.Tensor, a: int, b: int, width: int) -> torch.Tensor:
-    """``h[a:b]``, or ``h`` itself when that is all of it (no slice in the graph)."""
-    return h if (a, b) == (0, width) else h[a:b]
+def _cols(h: torch.Tensor, a: int, b: int, width: int) -> torch.Tensor:
+    """``h[:, a:b]``, or ``h`` itself when that is all of it (no slice in the graph)."""
+    return h if (a, b) == (0, width) else h[:, a:b]
 
 
 class PhysicsAwareNet(nn.Module):
@@ -287,6 +285,9 @@ class PhysicsAwareNet(nn.Module):
             chunks, windows = nn.ModuleList(), []
             for r0, r1 in _runs_by_key(side[rows]):
                 c0, c1 = _window(m[r0:r1])
+                # a slice copies its window: worth it only where it saves many products
+                if (r1 - r0) * (cols.size - (c1 - c0)) <= _SLICE_COST * (c1 - c0):
+                    c0, c1 = 0, cols.size
                 chunks.append(MaskedLinear(_kron(m[r0:r1, c0:c1], k, k)))
                 windows.append((c0 * k, c1 * k))
             self.hidden.append(chunks)
@@ -298,24 +299,20 @@ class PhysicsAwareNet(nn.Module):
         # readout of the nodes whose depth is d, from layer d (deepest first)
         self.readout_layers: list[int] = []
         self.readout_nodes: list[np.ndarray] = []
-        self.readout_windows: list[tuple[int, int]] = []
         self.readout = nn.ModuleList()
         for d in range(L, 0, -1):
             rows = order[depth[order] == d]
             if rows.size == 0:
                 continue
             m = readout_masks[d][np.ix_(rows, layer_nodes[d - 1])]
-            c0, c1 = _window(m)
             self.readout_layers.append(d)
             self.readout_nodes.append(rows)
-            self.readout_windows.append((c0 * k, c1 * k))
-            self.readout.append(MaskedLinear(np.concatenate([_kron(m[:, c0:c1], 1, k)] * 2),
-                                             gain=0.0))
-        seq = np.concatenate(self.readout_nodes)
+            self.readout.append(MaskedLinear(np.concatenate([_kron(m, 1, k)] * 2), gain=0.0))
+        # the readouts' columns, concatenated: (quantity, node) of each, quantity 0 = vm
+        seq = np.concatenate([np.concatenate([rows, n + rows]) for rows in self.readout_nodes])
         inverse = np.argsort(seq)
-        self.register_buffer("out_inverse", torch.as_tensor(np.concatenate([inverse, n + inverse]),
-                                                            dtype=torch.long))
-        self._identity_order = bool((seq == np.arange(n)).all())
+        self.register_buffer("out_inverse", torch.as_tensor(inverse, dtype=torch.long))
+        self._identity_order = bool((seq == np.arange(2 * n)).all())
         self.skip: MaskedLinear | None = None
         if config.skip != "none":
             if config.skip == "dense":
@@ -342,53 +339,47 @@ class PhysicsAwareNet(nn.Module):
             self.anchor = MaskedLinear(np.kron(np.ones((2, 2)), am[:, src]), bias=False,
                                        gain=0.0)
         self.act = ACTIVATIONS[config.activation]
+        self.scale_inputs = True
         for name, arr in (("in_mean", norm.in_mean), ("in_std", norm.in_std),
                           ("out_mean", norm.out_mean), ("out_std", norm.out_std)):
             self.register_buffer(name, torch.as_tensor(np.asarray(arr, dtype=np.float32)))
 
     def forward_normalized(self, xn: torch.Tensor) -> torch.Tensor:
         """Normalized inputs (batch, inputs) to normalized outputs (batch, 2 * nodes)."""
-        # Neurons run along the first axis (node-major), so a window of a layer's neurons
-        # is a contiguous block of rows: cheap to slice and to concatenate.
-        xt = xn.t()
-        h = self.act(self.inp.forward_t(xt))
+        h = self.act(self.inp(xn))
         taps: dict[int, torch.Tensor] = {1: h}
         # python ints throughout, so the exported graph slices by constants (or not at all)
         for j, (chunks, windows) in enumerate(zip(self.hidden, self.hidden_windows,
                                                   strict=True)):
             width = self.hidden_widths[j]
-            parts = [self.act(lin.forward_t(_rows(h, a, b, width)))
+            parts = [self.act(lin(_cols(h, a, b, width)))
                      for lin, (a, b) in zip(chunks, windows, strict=True)]
-            z = parts[0] if len(parts) == 1 else torch.cat(parts, dim=0)
+            z = parts[0] if len(parts) == 1 else torch.cat(parts, dim=1)
             if self.config.residual:
-                res = [_rows(h, a, b, width) for a, b in self.residual_runs[j]]
-                h = z + (res[0] if len(res) == 1 else torch.cat(res, dim=0))
+                res = [_cols(h, a, b, width) for a, b in self.residual_runs[j]]
+                h = z + (res[0] if len(res) == 1 else torch.cat(res, dim=1))
             else:
                 h = z
             taps[j + 2] = h
-        vm_parts, va_parts = [], []
-        for d, rows, (a, b), lin in zip(self.readout_layers, self.readout_nodes,
-                                        self.readout_windows, self.readout, strict=True):
-            y = lin.forward_t(_rows(taps[d], a, b, self.hidden_widths[d - 1]))
-            vm_parts.append(y[: rows.size])
-            va_parts.append(y[rows.size:])
-        # stacked, the readouts follow ``readout_nodes``; out_inverse restores node order
-        out = torch.cat(vm_parts + va_parts, dim=0)
+        # each readout gives its nodes' magnitudes then angles; one gather orders them all
+        out = torch.cat([lin(taps[d]) for d, lin in zip(self.readout_layers, self.readout,
+                                                        strict=True)], dim=1)
         if not self._identity_order:
-            out = out[self.out_inverse]
+            out = out[:, self.out_inverse]
         if self.skip is not None:
-            out = out + self.skip.forward_t(xt)
+            out = out + self.skip(xn)
         if self.anchor is not None:
             # boundary readout: the PMU-bus nodes never read themselves, so one pass suffices
-            out = out + self.anchor.forward_t(out[self.anchor_cols])
+            out = out + self.anchor(out[:, self.anchor_cols])
         if self.bridge_in is not None and self.bridge_out is not None:
             # after the boundary readout, which reads the PMU-bus outputs without it
-            out = out + self.bridge_out.weight @ (self.bridge_in.weight @ xt)
-        return out.t()
+            out = out + self.bridge_out(self.bridge_in(xn))
+        return out
 
     def forward(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """Raw input vectors (batch, inputs) to (vm_pu, va_deg), each (batch, nodes)."""
-        xn = (x - self.in_mean) / self.in_std
+        # an exported model has the input scaling folded into its first layers
+        xn = (x - self.in_mean) / self.in_std if self.scale_inputs else x
         y = self.forward_normalized(xn) * self.out_std + self.out_mean
         return y[:, : self.n_nodes], y[:, self.n_nodes:]
 

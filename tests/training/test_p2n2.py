@@ -243,6 +243,12 @@ def test_onnx_export_matches_torch_and_manifest_shape(trained, tmp_path):
     assert vm_o.shape == (1000, 247)
     np.testing.assert_allclose(vm_o, vm_t, rtol=0, atol=1e-5)
     np.testing.assert_allclose(va_o, va_t, rtol=0, atol=1e-5)
+    # a snapshot's answer does not depend on the batch it came in, to the bit
+    for i in (0, 1, 517, 999):
+        vm_1, va_1 = sess.run(["vm_pu", "va_deg"], {"x": x[i:i + 1]})
+        assert np.array_equal(vm_1[0], vm_o[i]) and np.array_equal(va_1[0], va_o[i])
+    vm_3, va_3 = sess.run(["vm_pu", "va_deg"], {"x": x[5:8]})
+    assert np.array_equal(vm_3, vm_o[5:8]) and np.array_equal(va_3, va_o[5:8])
 
 
 def test_manifest_layout_serves_a_snapshot_like_training(trained, tmp_path):
