@@ -78,6 +78,9 @@ class Estimate:
         imputed: measurement ids the model expected but did not get.
         ignored: measurement ids the model does not use.
         elapsed_ms: time spent estimating.
+        polar: magnitudes and angles (degrees) as the method computed them, where it
+            computed those (the network does); ``vm_pu`` and ``va_deg`` are then these,
+            and ``v_pu`` their phasors.
     """
 
     feeder: Feeder
@@ -92,16 +95,17 @@ class Estimate:
     imputed: list[str] = field(default_factory=list)
     ignored: list[str] = field(default_factory=list)
     elapsed_ms: float = 0.0
+    polar: tuple[np.ndarray, np.ndarray] | None = field(default=None, repr=False)
 
     @property
     def vm_pu(self) -> np.ndarray:
         """Magnitudes in p.u."""
-        return np.abs(self.v_pu)
+        return self.polar[0] if self.polar is not None else np.abs(self.v_pu)
 
     @property
     def va_deg(self) -> np.ndarray:
         """Angles in degrees."""
-        return np.degrees(np.angle(self.v_pu))
+        return self.polar[1] if self.polar is not None else np.degrees(np.angle(self.v_pu))
 
     def to_json(self) -> dict[str, Any]:
         """The estimate JSON (see the module docstring)."""

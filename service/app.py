@@ -76,7 +76,8 @@ def create_app(settings: Settings | None = None) -> FastAPI:
 
         threadpool_limits(limits=1, user_api="blas")
         app.state.registry = await run_in_threadpool(
-            Registry.load, settings.models_dir, settings.max_measurements, settings.onnx_threads)
+            Registry.load, settings.models_dir, settings.max_measurements, settings.onnx_threads,
+            settings.onnx_batch_threads)
         # The feeders and models live as long as the process: keep the collector from
         # walking them on every full collection (shorter pauses on the hot path).
         gc.collect()

@@ -309,7 +309,8 @@ def columnar_answer(feeder: Feeder, estimates: Sequence[Estimate], elapsed_ms: f
     Each row holds what the single estimate's JSON holds, the numbers rounded the same
     way (:func:`grid.estimate.round_significant`, all rows at once).
     """
-    v = np.stack([e.v_pu for e in estimates])
+    vm = np.stack([e.vm_pu for e in estimates])
+    va = np.stack([e.va_deg for e in estimates])
     doc: dict[str, Any] = {
         "feeder": feeder.name,
         "nodes": [{"bus": b, "phase": p}
@@ -317,8 +318,8 @@ def columnar_answer(feeder: Feeder, estimates: Sequence[Estimate], elapsed_ms: f
         "method_used": [e.method for e in estimates],
         "observable": [e.observable for e in estimates],
         "reason": [e.reason for e in estimates],
-        "vm_pu": round_significant(np.abs(v)),
-        "va_deg": round_significant(np.degrees(np.angle(v))),
+        "vm_pu": round_significant(vm),
+        "va_deg": round_significant(va),
         "sigma_vm_pu": _rows([e.sigma_vm_pu for e in estimates]),
         "sigma_va_deg": _rows([e.sigma_va_deg for e in estimates]),
         "wls": [e.wls.to_json() if e.wls else None for e in estimates],

@@ -46,8 +46,11 @@ _F32_MAX = float(np.finfo(np.float32).max)
 
 
 # One inference slower than this (at batch size one) is worth stacking with those of
-# concurrent requests: a thread hand-off costs some tens of µs.
-BATCHING_MIN_US = 100.0
+# concurrent requests. Measured under load (8 connections, one worker), the hand-off to
+# the inference thread and back through the GIL cost more than a 0.2 ms inference.
+BATCHING_MIN_US = 1000.0
+# Batches of this many rows or more run on the session with ``batch_threads`` threads.
+BATCH_SESSION_MIN_ROWS = 64
 
 
 @dataclass
@@ -90,6 +93,8 @@ class P2N2Model:
         manifest_path: another manifest file (default ``model_dir/manifest.json``).
         onnx_path: another ONNX file (default: the manifest's ``onnx.file`` in ``model_dir``).
         intra_op_num_threads: onnxruntime threads for one inference.
+        batch_threads: onnxruntime threads for an inference of ``BATCH_SESSION_MIN_ROWS``
+            rows or more (a second session where it differs).
 
     Attributes:
         manifest: the manifest document.
@@ -107,7 +112,7 @@ class P2N2Model:
 
     def __init__(self, model_dir: str | Path, feeder: Feeder, *,
                  manifest_path: str | Path | None = None, onnx_path: str | Path | None = None,
-                 intra_op_num_threads: int = 1) -> None:
+                 intra_op_num_threads: int = 1, batch_threads: int = 1) -> None:
         self.feeder = feeder
         model_dir = Path(model_dir)
         mpath = Path(manifest_path) if manifest_path else model_dir / MANIFEST
@@ -127,6 +132,9 @@ class P2N2Model:
                              f"manifest's {onnx_doc.get('sha256')!r}; the file changed after "
                              "export")
         self.session = self._open_session(intra_op_num_threads)
+        # rows are computed alike whatever the threads: a batch answers as single calls do
+        self.batch_session = (self.session if batch_threads <= intra_op_num_threads
+                              else self._open_session(batch_threads))
         self.info: dict[str, Any] = {
             "arch": self.manifest.get("arch", "p2n2"),
             "version": self.manifest.get("version"),
@@ -446,7 +454,8 @@ class P2N2Model:
             x[b_idx, self.layout.n_features + i_idx] = 0.0
 
     def _run(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        vm, va = self.session.run(self.output_names, {self.input_name: x})
+        sess = self.batch_session if len(x) >= BATCH_SESSION_MIN_ROWS else self.session
+        vm, va = sess.run(self.output_names, {self.input_name: x})
         return np.asarray(vm), np.asarray(va)
 
     def estimate_many(self, batch: Sequence[Sequence[Measurement]]) -> list[
@@ -492,7 +501,8 @@ class P2N2Model:
             Estimate | DsseError]:
         out = prep.out
         finite = (np.isfinite(vm) & np.isfinite(va)).all(axis=1)
-        v = vm.astype(float) * np.exp(1j * np.radians(va.astype(float)))
+        vm, va = vm.astype(float), va.astype(float)
+        v = vm * np.exp(1j * np.radians(va))
         each_ms = (time.perf_counter() - prep.t0) * 1e3 / len(out)
         for row, b in enumerate(prep.ok):
             if not finite[row]:
@@ -501,7 +511,8 @@ class P2N2Model:
                 continue
             out[b] = Estimate(feeder=self.feeder, v_pu=v[row], method="p2n2",
                               model=dict(self.info), imputed=prep.imputed[b],
-                              ignored=prep.ignored[b], elapsed_ms=each_ms, reason="P2N2")
+                              ignored=prep.ignored[b], elapsed_ms=each_ms, reason="P2N2",
+                              polar=(vm[row], va[row]))
         return out
 
     def estimate_batch(self, batch: Sequence[Sequence[Measurement]]) -> list[Estimate]:

@@ -76,7 +76,8 @@ class Registry:
     entries: dict[str, FeederEntry] = field(default_factory=dict)
 
     @classmethod
-    def load(cls, models_dir: str | Path, max_measurements: int, onnx_threads: int = 1) -> Registry:
+    def load(cls, models_dir: str | Path, max_measurements: int, onnx_threads: int = 1,
+             onnx_batch_threads: int = 1) -> Registry:
         """Load every feeder folder; problems mark a feeder unavailable, never raise."""
         root = Path(models_dir)
         reg = cls(models_dir=root)
@@ -84,7 +85,7 @@ class Registry:
             log.error("models folder %s does not exist", root)
             return reg
         for d in sorted(p for p in root.iterdir() if p.is_dir() and not p.name.startswith(".")):
-            entry = load_entry(d, max_measurements, onnx_threads)
+            entry = load_entry(d, max_measurements, onnx_threads, onnx_batch_threads)
             reg.entries[entry.name] = entry
             if entry.available:
                 log.info("feeder %s: methods %s%s", entry.name, ", ".join(entry.methods),
@@ -106,7 +107,8 @@ class Registry:
         return out
 
 
-def load_entry(folder: Path, max_measurements: int, onnx_threads: int = 1) -> FeederEntry:
+def load_entry(folder: Path, max_measurements: int, onnx_threads: int = 1,
+               onnx_batch_threads: int = 1) -> FeederEntry:
     """One feeder folder as an entry (unavailable with the reason where it is unusable)."""
     entry = FeederEntry(name=folder.name, path=folder)
     try:
@@ -120,7 +122,8 @@ def load_entry(folder: Path, max_measurements: int, onnx_threads: int = 1) -> Fe
         if has_onnx or has_manifest:
             if not has_manifest:
                 raise DsseError(f"{folder / ONNX_FILE} has no {MANIFEST} beside it")
-            model = P2N2Model(folder, feeder, intra_op_num_threads=onnx_threads)
+            model = P2N2Model(folder, feeder, intra_op_num_threads=onnx_threads,
+                              batch_threads=onnx_batch_threads)
             plan = model.plan
         else:
             plan = make_plan(feeder, load_scenario("1"))

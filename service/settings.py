@@ -6,6 +6,8 @@ Built by :func:`load_settings` when an app is created, never at import, so tests
 
 from __future__ import annotations
 
+import os
+
 from pathlib import Path
 from typing import Literal
 
@@ -24,7 +26,11 @@ class Settings(BaseSettings):
         max_body_bytes: largest request body accepted (413 beyond).
         max_measurements: most measurements in one snapshot (422 beyond).
         max_batch: most snapshots in one batch request (422 beyond).
-        onnx_threads: onnxruntime intra-op threads per model session.
+        onnx_threads: onnxruntime intra-op threads of a model's session for single
+            snapshots and small batches.
+        onnx_batch_threads: intra-op threads of its session for batches of
+            ``service.p2n2.BATCH_SESSION_MIN_ROWS`` rows or more (the machine's cores,
+            at most four, by default).
         log_level: level of the service's logs.
         echo_endpoint: also serve ``POST /echo`` (parses the body, answers bytes); for
             benchmarks only.
@@ -38,6 +44,7 @@ class Settings(BaseSettings):
     max_measurements: int = Field(default=10_000, gt=0)
     max_batch: int = Field(default=1000, gt=0)
     onnx_threads: int = Field(default=1, ge=1)
+    onnx_batch_threads: int = Field(default_factory=lambda: min(os.cpu_count() or 1, 4), ge=1)
     log_level: LogLevel = "info"
     echo_endpoint: bool = False
 

@@ -14,7 +14,7 @@ from fastapi.testclient import TestClient
 from grid.errors import InvalidMeasurement, ModelError
 from grid.feeder import Feeder
 from grid.measurements import MeasurementBlock, parse_snapshot
-from service.p2n2 import BATCHING_MIN_US, P2N2Model
+from service.p2n2 import BATCH_SESSION_MIN_ROWS, BATCHING_MIN_US, P2N2Model
 
 URL = "/v1/feeders/ieee123/estimate"
 
@@ -72,6 +72,26 @@ def test_batch_names_the_snapshots_it_refuses(model: P2N2Model, ieee123: Feeder,
 def test_threads_are_configurable(standin_models: Path, ieee123: Feeder) -> None:
     m = P2N2Model(standin_models / "ieee123", ieee123, intra_op_num_threads=2)
     assert m.session.get_session_options().intra_op_num_threads == 2
+    assert m.batch_session is m.session
+
+
+@pytest.mark.parametrize("folder", ["standin", "shipped"])
+def test_big_batches_on_more_threads_equal_single_calls(
+        folder: str, standin_models: Path, ieee123: Feeder,
+        snapshot: Callable[..., dict[str, Any]]) -> None:
+    root = standin_models if folder == "standin" else Path(__file__).parents[2] / "models"
+    m = P2N2Model(root / "ieee123", ieee123, batch_threads=2)
+    assert m.batch_session is not m.session
+    assert m.batch_session.get_session_options().intra_op_num_threads == 2
+    batch = [parse_snapshot(ieee123, snapshot("1", 97 * k, seed=k), m.plan)
+             for k in range(BATCH_SESSION_MIN_ROWS + 6)]
+    many = m.estimate_batch(batch)
+    for k in (0, 1, 33, len(batch) - 1):
+        one = m.estimate(batch[k])
+        assert np.array_equal(one.vm_pu, many[k].vm_pu)
+        assert np.array_equal(one.va_deg, many[k].va_deg)
+        assert one.to_json_bytes().split(b',"elapsed_ms"')[0] == \
+            many[k].to_json_bytes().split(b',"elapsed_ms"')[0]
 
 
 def test_model_for_another_feeder_version_is_refused(standin_models: Path, ieee123: Feeder,
