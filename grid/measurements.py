@@ -726,9 +726,9 @@ def parse_snapshot(
                 problems.append(f"{where}: {c!r} must be a finite number, got {v!r}")
             else:
                 vals.append(float(v))
-        if kind in ("voltage_phasor", "voltage_magnitude", "current_phasor") and vals:
-            if vals[0] < 0:
-                problems.append(f"{where}: magnitude {CHANNELS[kind][0]!r} must not be negative")
+        if kind in ("voltage_phasor", "voltage_magnitude", "current_phasor") and vals \
+                and vals[0] < 0:
+            problems.append(f"{where}: magnitude {CHANNELS[kind][0]!r} must not be negative")
         sigmas: list[float | None] = []
         for sk in SIGMA_KEYS[kind]:
             s = item.get(sk)

@@ -7,7 +7,6 @@ Built by :func:`load_settings` when an app is created, never at import, so tests
 from __future__ import annotations
 
 import os
-
 from pathlib import Path
 from typing import Literal
 

@@ -118,7 +118,8 @@ def _original_names(files: dict[str, str]) -> dict[str, str]:
         for line in text.splitlines():
             m = _NEW.match(line)
             if m:
-                names[f"{m.group(1)}.{m.group(2)}".lower()] = f"{m.group(1).capitalize()}.{m.group(2)}"
+                key = f"{m.group(1)}.{m.group(2)}"
+                names[key.lower()] = f"{m.group(1).capitalize()}.{m.group(2)}"
     return names
 
 
@@ -172,7 +173,8 @@ def _read_nodes() -> tuple[_Parts, dict[str, int]]:
             phases.append(ph)
             nodes.append(f"{b}.{ph}")
             base.append(kv)
-        entry: dict[str, Any] = {"name": b, "phases": phases, "base_kv_ll": round(kv * np.sqrt(3), 6)}
+        entry: dict[str, Any] = {"name": b, "phases": phases,
+                                 "base_kv_ll": round(kv * np.sqrt(3), 6)}
         if dss.Bus.Coorddefined():
             entry["x"], entry["y"] = float(dss.Bus.X()), float(dss.Bus.Y())
         buses.append(entry)

@@ -114,7 +114,7 @@ def _snap(plan, feeder):
 def test_round_trip_snapshot(ieee123, plan1):
     body = _snap(plan1, ieee123)
     ms = parse_snapshot(ieee123, body, plan1)
-    vals, present = plan1.values_from(ms)
+    _, present = plan1.values_from(ms)
     assert present.all()
     assert len(ms) == len(plan1.measurements)
 

@@ -75,7 +75,7 @@ def test_stored_truth_equals_direct_solve(model_copy, profiles):
         pf.solve()
         np.testing.assert_allclose(stored.voltages_pu[k], pf.voltages_v() / feeder.v_base_v,
                                    rtol=0, atol=1e-9)
-        p, q = pf.load_powers()
+        p, _ = pf.load_powers()
         np.testing.assert_allclose(stored.load_p_kw[k], p, rtol=1e-9)
         np.testing.assert_allclose(stored.pmu_currents_a[k], pf.branch_currents_a(), rtol=1e-8,
                                    atol=1e-6)
