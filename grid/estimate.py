@@ -67,7 +67,8 @@ class Estimate:
 
     Attributes:
         feeder: the feeder.
-        v_pu: complex node voltages in feeder node order, per unit.
+        v_pu: complex node voltages in feeder node order, per unit (None with ``polar``:
+            then made from it when first read).
         method: ``wls`` or ``p2n2``.
         sigma_vm_pu: standard deviation of each magnitude, or None.
         sigma_va_deg: standard deviation of each angle (degrees), or None.
@@ -159,6 +160,26 @@ class Estimate:
             "elapsed_ms": round(float(self.elapsed_ms), 4),
         })
         return b"".join((head[:-1], b',"voltages":[', nodes, b"],", tail[1:]))
+
+
+def _get_v_pu(self: Estimate) -> np.ndarray:
+    v = self.__dict__.get("_v_pu")
+    if v is None:
+        if self.polar is None:
+            raise ValueError("an estimate needs v_pu or polar")
+        vm, va = self.polar
+        v = vm * np.exp(1j * np.radians(va))
+        self.__dict__["_v_pu"] = v
+    return v
+
+
+def _set_v_pu(self: Estimate, value: np.ndarray | None) -> None:
+    self.__dict__["_v_pu"] = value
+
+
+# The dataclass's __init__ assigns v_pu through this: a network's estimate, given polar,
+# only makes its phasors where something reads them (a batch's JSON never does).
+Estimate.v_pu = property(_get_v_pu, _set_v_pu, doc="Complex node voltages, per unit.")  # type: ignore[assignment]
 
 
 @dataclass(frozen=True)

@@ -502,14 +502,13 @@ class P2N2Model:
         out = prep.out
         finite = (np.isfinite(vm) & np.isfinite(va)).all(axis=1)
         vm, va = vm.astype(float), va.astype(float)
-        v = vm * np.exp(1j * np.radians(va))
         each_ms = (time.perf_counter() - prep.t0) * 1e3 / len(out)
         for row, b in enumerate(prep.ok):
             if not finite[row]:
                 out[b] = ModelError("the P2N2 model gave non-finite voltages; the snapshot is "
                                     "far outside what it was trained on")
                 continue
-            out[b] = Estimate(feeder=self.feeder, v_pu=v[row], method="p2n2",
+            out[b] = Estimate(feeder=self.feeder, v_pu=None, method="p2n2",  # type: ignore[arg-type]
                               model=dict(self.info), imputed=prep.imputed[b],
                               ignored=prep.ignored[b], elapsed_ms=each_ms, reason="P2N2",
                               polar=(vm[row], va[row]))

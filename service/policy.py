@@ -281,7 +281,8 @@ def _timed(outs: list[Outcome], t0: float) -> list[Outcome]:
     ms = (time.perf_counter() - t0) * 1e3 / max(len(outs), 1)
     for k, o in enumerate(outs):
         if isinstance(o, Estimate):
-            if not np.isfinite(o.v_pu).all():
+            # the network's estimates (polar) were checked where they were made
+            if o.polar is None and not np.isfinite(o.v_pu).all():
                 outs[k] = DsseError(f"{o.method} gave non-finite voltages for this snapshot")
                 continue
             o.elapsed_ms = ms
