@@ -316,3 +316,29 @@ def test_baselines_and_other_truth_use_the_same_inputs(trained):
     base = baseline_metrics(trained, rows)
     assert base["ridge"]["nu"] < 0.05 * base["mean"]["nu"]
     assert base["mean"]["snapshots"] == rows.size
+
+
+def test_train_parallel_gives_what_train_gives(small_dir, tmp_path):
+    from training.export import export
+    from training.train import TrainJob, default_config, train_parallel
+
+    design = default_config("p2n2").model  # node depth rule, partition path, bridge
+    assert design.skip == "partition" and design.bridge_rank > 0
+    jobs = [TrainJob(str(small_dir), "1", _tiny(epochs=2, max_seconds=None, model=design),
+                     "p2n2 scenario 1"),
+            TrainJob(str(small_dir), "2", _tiny("pawnn", epochs=2, max_seconds=None),
+                     "pawnn scenario 2")]
+    parallel = train_parallel(jobs, workers=2)
+    for job, res in zip(jobs, parallel, strict=True):
+        alone = train(Dataset.load(small_dir, job.scenario), job.config)
+        assert res.config == job.config and res.best_epoch == alone.best_epoch
+        assert res.metrics == alone.metrics
+        np.testing.assert_array_equal(res.dataset.feature_mean, alone.dataset.feature_mean)
+        np.testing.assert_array_equal(res.split.test, alone.split.test)
+        for k, v in alone.model.state_dict().items():
+            assert torch.equal(res.model.state_dict()[k], v), k
+        x = res.dataset.inputs(res.split.test[:20], seed=1)
+        np.testing.assert_array_equal(predict(res.model, x)[0], predict(alone.model, x)[0])
+    # the rebuilt design exports, and onnxruntime agrees with torch (export checks it)
+    onnx_path, _ = export(parallel[0], tmp_path)
+    assert onnx_path.is_file()
