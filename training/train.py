@@ -38,6 +38,7 @@ from typing import Any
 
 import numpy as np
 import torch
+from threadpoolctl import threadpool_limits
 
 from grid.topology import P2N2_DESIGN, Topology, layout_input_buses
 from training.baselines import solve_ridge
@@ -344,8 +345,11 @@ def train(ds: Dataset, config: TrainConfig, progress: bool = False,
         draws.append(ds.inputs(train_rows, seed=config.seed, stream=STREAM_TRAIN,
                                epoch=100_000 + j, missing=config.missing if config.skip_missing
                                else None, normalized=True))
-    init_linear_path(model, np.concatenate(draws), np.tile(y_tr, (len(draws), 1)),
-                     config.skip_alpha)
+    # BLAS on the run's threads: the fit (and so the network) is then the same to the bit
+    # whatever threads the process had been given (a worker, a server, a test session)
+    with threadpool_limits(limits=max(1, config.threads), user_api="blas"):
+        init_linear_path(model, np.concatenate(draws), np.tile(y_tr, (len(draws), 1)),
+                         config.skip_alpha)
     del draws
     val_rows = split.val
     # validation snapshots miss meters like the training ones, so early stopping weighs both
