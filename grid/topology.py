@@ -399,6 +399,24 @@ class Topology:
             count += int(self.anchor_mask(arch).sum()) * n_out * n_out
         return count + n * n_out
 
+    def linear_path_mask(self, arch: str, input_mask: np.ndarray, skip: str) -> np.ndarray:
+        """(nodes, inputs) bool: the inputs the linear input-to-output path reads per node.
+
+        Args:
+            arch: ``p2n2``, ``pawnn`` or ``dense``.
+            input_mask: the (nodes, inputs) input mask.
+            skip: ``none``, ``field`` (what the network itself sees), ``partition`` (P2N2:
+                that, inside the node's own partitions) or ``dense`` (every input).
+        """
+        if skip == "none":
+            return np.zeros(input_mask.shape, dtype=bool)
+        if skip == "dense" or arch == "dense":
+            return np.ones(input_mask.shape, dtype=bool)
+        field = self.receptive_field(arch, input_mask)
+        if skip == "partition" and arch == "p2n2":
+            field &= self.partition_field(input_mask)
+        return field
+
     def linear_path_count(self, arch: str, input_mask: np.ndarray, skip: str,
                           bridge_rank: int = 0, n_outputs_per_node: int = 2) -> int:
         """Weights of the linear input-to-output path of a network (and its bridge).
@@ -406,20 +424,12 @@ class Topology:
         Args:
             arch: ``p2n2``, ``pawnn`` or ``dense``.
             input_mask: the (nodes, inputs) input mask.
-            skip: ``none``, ``field``, ``partition`` (P2N2 only) or ``dense``.
+            skip: as :meth:`linear_path_mask`.
             bridge_rank: rank of the low-rank bridge beside the path.
             n_outputs_per_node: outputs of every node.
         """
         n, n_in = input_mask.shape
-        if skip == "none":
-            path = 0
-        elif skip == "dense" or arch == "dense":
-            path = n * n_in
-        else:
-            field = self.receptive_field(arch, input_mask)
-            if skip == "partition" and arch == "p2n2":
-                field = field & self.partition_field(input_mask)
-            path = int(field.sum())
+        path = int(self.linear_path_mask(arch, input_mask, skip).sum())
         return n_outputs_per_node * path + bridge_rank * (n_in + n_outputs_per_node * n)
 
     def describe(self) -> dict[str, Any]:

@@ -93,7 +93,6 @@ import math
 import threading
 import time
 import weakref
-from collections import OrderedDict
 from collections.abc import Sequence
 from dataclasses import dataclass
 from functools import lru_cache
@@ -110,6 +109,7 @@ from grid.errors import ConvergenceError, InvalidMeasurement, NotObservableError
 from grid.estimate import Estimate, WlsDiagnostics
 from grid.feeder import S_BASE_VA, Feeder
 from grid.measurements import CHANNELS, SIGMA_KEYS, MeasurementBlock
+from grid.util import OwnerCache
 
 KW_PER_PU = S_BASE_VA / 1e3  # 1 p.u. of power is 1000 kW
 LOAD_EXPONENTS: dict[int, tuple[int, int]] = {
@@ -264,7 +264,7 @@ class _Network:
 
 
 _NETWORKS: weakref.WeakKeyDictionary[Feeder, _Network] = weakref.WeakKeyDictionary()
-_LOCK = threading.RLock()  # the caches are shared by the service's worker threads
+_LOCK = threading.RLock()  # the network cache is shared by the service's worker threads
 
 
 def _network(feeder: Feeder) -> _Network:
@@ -996,8 +996,7 @@ def layout_key(measurements: Sequence[Any]) -> tuple[tuple[Any, ...], ...]:
     return tuple((m.id, m.kind, m.bus, m.phase, m.element) for m in measurements)
 
 
-_ESTIMATORS: weakref.WeakKeyDictionary[Feeder, OrderedDict[Any, WlsEstimator]] = \
-    weakref.WeakKeyDictionary()
+_ESTIMATORS = OwnerCache(_CACHE_SIZE)  # per feeder: the latest layouts' estimators
 
 
 def estimator_for(feeder: Feeder, measurements: Sequence[Any],
@@ -1008,22 +1007,8 @@ def estimator_for(feeder: Feeder, measurements: Sequence[Any],
         InvalidMeasurement: measurements the estimator cannot place on the feeder.
     """
     opts = options or WlsOptions()
-    key = (layout_key(measurements), opts)
-    with _LOCK:
-        cache = _ESTIMATORS.get(feeder)
-        if cache is None:
-            cache = OrderedDict()
-            _ESTIMATORS[feeder] = cache
-        est = cache.get(key)
-        if est is not None:
-            cache.move_to_end(key)
-            return est
-    est = WlsEstimator(feeder, measurements, opts)
-    with _LOCK:
-        cache[key] = est
-        if len(cache) > _CACHE_SIZE:
-            cache.popitem(last=False)
-    return est
+    return _ESTIMATORS.get(feeder, (layout_key(measurements), opts),
+                           lambda: WlsEstimator(feeder, measurements, opts))
 
 
 def estimate_wls(feeder: Feeder, measurements: Sequence[Any], start: np.ndarray | None = None,

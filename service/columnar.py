@@ -31,9 +31,6 @@ positive), naming row and measurement. The answer is columnar too::
 
 from __future__ import annotations
 
-import threading
-import weakref
-from collections import OrderedDict
 from collections.abc import Sequence
 from dataclasses import dataclass
 from itertools import chain
@@ -54,6 +51,7 @@ from grid.measurements import (
     default_sigma_rules,
     parse_snapshot,
 )
+from grid.util import OwnerCache
 from service.errors import ApiError
 from service.policy import METHODS
 from service.snapshot import SnapshotParser
@@ -141,12 +139,8 @@ def parse_columnar(parser: SnapshotParser, body: dict[str, Any], max_batch: int
                                                        sig_rows), method)
 
 
-_LAYOUTS_KEPT = 16  # per parser
 _Parsed = tuple[list[Measurement], list[tuple[bool, ...]]]
-_parsed_layouts: weakref.WeakKeyDictionary[SnapshotParser, OrderedDict[tuple[bytes, bool],
-                                                                      _Parsed]] = \
-    weakref.WeakKeyDictionary()
-_lock = threading.Lock()
+_parsed_layouts = OwnerCache(16)  # per parser: the latest layout texts' parses
 
 
 def _parse_layout(parser: SnapshotParser, layout_in: list[Any], sigma_rows: bool) -> _Parsed:
@@ -162,18 +156,8 @@ def _parse_layout(parser: SnapshotParser, layout_in: list[Any], sigma_rows: bool
         key = (orjson.dumps(layout_in), sigma_rows)
     except TypeError:  # not JSON-like (cannot come from a decoded body): not kept
         return _parse_layout_now(parser, layout_in, sigma_rows)
-    with _lock:
-        kept = _parsed_layouts.setdefault(parser, OrderedDict())
-        hit = kept.get(key)
-        if hit is not None:
-            kept.move_to_end(key)
-            return hit
-    parsed = _parse_layout_now(parser, layout_in, sigma_rows)
-    with _lock:
-        kept[key] = parsed
-        if len(kept) > _LAYOUTS_KEPT:
-            kept.popitem(last=False)
-    return parsed
+    return _parsed_layouts.get(parser, key,
+                               lambda: _parse_layout_now(parser, layout_in, sigma_rows))
 
 
 def _parse_layout_now(parser: SnapshotParser, layout_in: list[Any], sigma_rows: bool

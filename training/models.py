@@ -43,7 +43,7 @@ import torch
 import torch.nn.functional as F  # noqa: N812
 from torch import nn
 
-from grid.topology import DEPTH_RULES, Topology
+from grid.topology import ARCHS, DEPTH_RULES, Topology
 
 ACTIVATIONS: dict[str, Callable[[torch.Tensor], torch.Tensor]] = {
     "tanh": torch.tanh,
@@ -140,20 +140,17 @@ class ModelConfig:
     bridge_rank: int = 0
 
     def __post_init__(self) -> None:
-        if self.arch not in ("p2n2", "pawnn"):
-            raise ValueError(f"unknown arch {self.arch!r}; expected p2n2 or pawnn")
+        problems = [f"unknown {what} {value!r}; expected one of {', '.join(choices)}"
+                    for what, value, choices in (
+                        ("arch", self.arch, ARCHS), ("activation", self.activation, ACTIVATIONS),
+                        ("skip", self.skip, SKIPS), ("depth rule", self.depth_rule, DEPTH_RULES))
+                    if value not in choices]
         if self.width < 1:
-            raise ValueError("width must be at least 1")
-        if self.activation not in ACTIVATIONS:
-            raise ValueError(f"unknown activation {self.activation!r}; expected one of "
-                             f"{', '.join(ACTIVATIONS)}")
-        if self.skip not in SKIPS:
-            raise ValueError(f"unknown skip {self.skip!r}; expected one of {', '.join(SKIPS)}")
+            problems.append("width must be at least 1")
         if self.bridge_rank < 0:
-            raise ValueError("bridge_rank must be 0 or more")
-        if self.depth_rule not in DEPTH_RULES:
-            raise ValueError(f"unknown depth rule {self.depth_rule!r}; expected one of "
-                             f"{', '.join(DEPTH_RULES)}")
+            problems.append("bridge_rank must be 0 or more")
+        if problems:
+            raise ValueError("; ".join(problems))
 
     def to_json(self) -> dict[str, Any]:
         """JSON form."""
@@ -315,13 +312,7 @@ class PhysicsAwareNet(nn.Module):
         self._identity_order = bool((seq == np.arange(2 * n)).all())
         self.skip: MaskedLinear | None = None
         if config.skip != "none":
-            if config.skip == "dense":
-                sm = np.ones((n, n_in), dtype=bool)
-            elif config.skip == "partition" and config.arch == "p2n2":
-                sm = topo.partition_field(input_mask) & topo.receptive_field(
-                    config.arch, input_mask)
-            else:
-                sm = topo.receptive_field(config.arch, input_mask)
+            sm = topo.linear_path_mask(config.arch, input_mask, config.skip)
             self.skip = MaskedLinear(np.concatenate([sm, sm]), bias=False, gain=0.0)
         self.bridge_in: nn.Linear | None = None
         self.bridge_out: nn.Linear | None = None
