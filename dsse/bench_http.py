@@ -13,6 +13,8 @@ Figures (group ``http``)::
     http_p2n2_rps, http_p2n2_p50_ms, http_p2n2_p99_ms   P2N2, 8 concurrent connections
     http_echo_rps, http_p2n2_vs_echo                    the bare route, and the ratio
                                                         (medians of alternating rounds)
+    http_p2n2_mean_batch                                snapshots per inference the
+                                                        server's batcher ran (/metrics)
     http_wls_p50_ms, http_auto_p50_ms                   one connection, sequential
     http_batch_1000_ms                                  1,000 P2N2 snapshots in one request,
                                                         columnar (layout once, rows of values)
@@ -301,6 +303,16 @@ def columnar(snaps: list[dict[str, Any]], method: str | None = None,
     return doc
 
 
+def _mean_batch(metrics_text: str) -> float | None:
+    """Rows per P2N2 inference of the estimate route, from the server's ``/metrics``."""
+    found = {}
+    for name in ("dsse_p2n2_batched_inferences_total", "dsse_p2n2_batched_rows_total"):
+        m = re.search(rf'^{name}{{feeder="{FEEDER}"}} (\S+)$', metrics_text, re.MULTILINE)
+        found[name] = float(m.group(1)) if m else 0.0
+    calls = found["dsse_p2n2_batched_inferences_total"]
+    return round(found["dsse_p2n2_batched_rows_total"] / calls, 2) if calls else None
+
+
 @bench("http")
 def bench_http(model_dir: Path) -> dict[str, Any]:
     """The service's figures over HTTP (see the module docstring)."""
@@ -325,6 +337,7 @@ def bench_http(model_dir: Path) -> dict[str, Any]:
                 p2n2_runs.append(load(est + "?method=p2n2", body, ROUND_S))
                 echo_runs.append(load(echo_url, body, ROUND_S))
             p2n2, echo = _median_load(p2n2_runs), _median_load(echo_runs)
+            mean_batch = _mean_batch(httpx.get(base + "/metrics").text)
             wls_ms, wls_reason = sequential_p50_ms(est + "?method=wls", body.read_bytes(), 30)
             auto_ms, auto_reason = sequential_p50_ms(est + "?method=auto", body.read_bytes(), 30)
             batch = _compact(columnar(snaps, "p2n2"))
@@ -341,6 +354,7 @@ def bench_http(model_dir: Path) -> dict[str, Any]:
             "http_echo_rps": round(echo.rps, 1),
             "http_echo_errors": echo.errors,
             "http_p2n2_vs_echo": round(p2n2.rps / echo.rps, 3),
+            "http_p2n2_mean_batch": mean_batch,
             "http_request_bytes": body.stat().st_size,
             "http_answer_bytes": len(answer.content),
             "http_wls_p50_ms": None if wls_ms is None else round(wls_ms, 3),

@@ -100,6 +100,12 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         reg = app.state.registry
         return reg.entries if reg is not None else ()
 
+    def batchers() -> dict[str, Any]:
+        reg = app.state.registry
+        entries = reg.entries.values() if reg is not None else ()
+        return {e.name: e.model.batcher for e in entries if e.model is not None}
+
+    app.state.metrics.watch_batchers(batchers)
     app.add_middleware(RequestContextMiddleware, metrics=app.state.metrics, known_feeders=served)
     app.openapi = lambda: _openapi(app)  # type: ignore[method-assign]
     return app

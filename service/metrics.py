@@ -3,10 +3,11 @@
 from __future__ import annotations
 
 import collections
-from collections.abc import Sequence
+from collections.abc import Callable, Iterator, Mapping, Sequence
 from typing import Any
 
 from prometheus_client import CollectorRegistry, Counter, Histogram, generate_latest
+from prometheus_client.core import CounterMetricFamily, Metric
 
 from grid.estimate import Estimate
 from service.policy import fallback_kind
@@ -27,6 +28,9 @@ class Metrics:
         unobservable: snapshots that did not make the feeder observable.
         bad_data: measurements WLS removed as bad data.
         rejected: requests refused, by error code.
+
+    With :meth:`watch_batchers`, ``/metrics`` also reads the estimate route's P2N2
+    inferences and the snapshot rows they stacked, by feeder, when it is scraped.
     """
 
     def __init__(self) -> None:
@@ -94,6 +98,34 @@ class Metrics:
         if code == "not_observable":
             self.unobservable.labels(feeder).inc()
 
+    def watch_batchers(self, batchers: Callable[[], Mapping[str, Any]]) -> None:
+        """Expose the counts of the inference batchers ``batchers()`` gives by feeder.
+
+        Args:
+            batchers: feeder name to its :class:`~service.batching.InferenceBatcher`.
+        """
+        self.registry.register(_BatcherCollector(batchers))
+
     def exposition(self) -> bytes:
         """The Prometheus text format."""
         return generate_latest(self.registry)
+
+
+class _BatcherCollector:
+    """The batchers' inference and row counts, read at scrape time (nothing per request)."""
+
+    def __init__(self, batchers: Callable[[], Mapping[str, Any]]) -> None:
+        self._batchers = batchers
+
+    def collect(self) -> Iterator[Metric]:
+        calls = CounterMetricFamily(
+            "dsse_p2n2_batched_inferences", "P2N2 inferences run for the estimate route, each "
+            "stacking the rows of concurrent requests.", labels=["feeder"])
+        rows = CounterMetricFamily(
+            "dsse_p2n2_batched_rows", "Snapshots estimated by those inferences (rows / "
+            "inferences = the mean batch).", labels=["feeder"])
+        for feeder, batcher in sorted(self._batchers().items()):
+            calls.add_metric([feeder], batcher.calls)
+            rows.add_metric([feeder], batcher.rows)
+        yield calls
+        yield rows

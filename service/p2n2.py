@@ -45,10 +45,11 @@ ONNX_FILE = "p2n2.onnx"
 _F32_MAX = float(np.finfo(np.float32).max)
 
 
-# One inference slower than this (at batch size one) is worth stacking with those of
-# concurrent requests. Measured under load (8 connections, one worker), the hand-off to
-# the inference thread and back through the GIL cost more than a 0.2 ms inference.
-BATCHING_MIN_US = 1000.0
+# One inference slower than this (at batch size one) runs in the batcher's own thread,
+# so that the event loop parses other requests meanwhile. Measured under load (8
+# connections, one worker), the hand-off to that thread and back through the GIL costs
+# more than a 0.2 ms inference saves: faster models are batched on the loop.
+THREADED_MIN_US = 1000.0
 # Batches of this many rows or more run on the session with ``batch_threads`` threads.
 BATCH_SESSION_MIN_ROWS = 64
 
@@ -102,8 +103,9 @@ class P2N2Model:
         plan: the measurement plan of the model's scenario on the feeder.
         info: the model's identity as estimates report it (arch, version, sha256, scenario).
         inference_us: median time of one inference of one snapshot, measured at load.
-        batching: whether :meth:`estimate_many_async` stacks concurrent inferences (one
-            takes longer than ``BATCHING_MIN_US``).
+        batcher: stacks concurrent requests' inferences for :meth:`estimate_many_async`:
+            on the event loop, or in its own thread for a model whose one inference takes
+            longer than ``THREADED_MIN_US``.
 
     Raises:
         ModelError: a file is missing or unreadable, or the manifest disagrees with the
@@ -258,8 +260,8 @@ class P2N2Model:
             self._run(x)
             times.append(time.perf_counter() - t0)
         self.inference_us = float(np.median(times)) * 1e6
-        self.batching = self.inference_us > BATCHING_MIN_US
-        self._batcher = InferenceBatcher(self._run, name=f"p2n2-{self.feeder.name}")
+        self.batcher = InferenceBatcher(self._run, threaded=self.inference_us > THREADED_MIN_US,
+                                        name=f"p2n2-{self.feeder.name}")
 
     # --- estimating ----------------------------------------------------------------------
 
@@ -474,17 +476,13 @@ class P2N2Model:
             Estimate | DsseError]:
         """:meth:`estimate_many` for the event loop.
 
-        Where one inference is slow enough (:attr:`batching`), it is awaited from the
-        model's :class:`~service.batching.InferenceBatcher`, stacked with those of
-        concurrent requests; else it runs at once, on the loop.
+        The inference is awaited from the model's :attr:`batcher`, stacked with those of
+        concurrent requests.
         """
         prep = self._prepare(batch)
         if not prep.ok:
             return prep.out
-        if self.batching:
-            vm, va = await self._batcher.run(prep.x)
-        else:
-            vm, va = self._run(prep.x)
+        vm, va = await self.batcher.run(prep.x)
         return self._finish(prep, vm, va)
 
     def _prepare(self, batch: Sequence[Sequence[Measurement]]) -> _Prepared:

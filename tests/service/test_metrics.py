@@ -27,6 +27,8 @@ def test_metrics_of_estimates_and_rejections(make_client: Callable[..., TestClie
     assert 'dsse_rejected_requests_total{code="invalid_measurement"} 1.0' in text
     assert 'dsse_rejected_requests_total{code="feeder_not_found"} 1.0' in text
     assert 'feeder="unknown"' in text and "made-up" not in text  # no label per made-up name
+    assert 'dsse_p2n2_batched_inferences_total{feeder="ieee123"} 1.0' in text
+    assert 'dsse_p2n2_batched_rows_total{feeder="ieee123"} 1.0' in text
 
 
 def test_each_app_counts_alone(make_client: Callable[..., TestClient],

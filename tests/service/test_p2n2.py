@@ -14,7 +14,7 @@ from fastapi.testclient import TestClient
 from grid.errors import InvalidMeasurement, ModelError
 from grid.feeder import Feeder
 from grid.measurements import MeasurementBlock, parse_snapshot
-from service.p2n2 import BATCH_SESSION_MIN_ROWS, BATCHING_MIN_US, P2N2Model
+from service.p2n2 import BATCH_SESSION_MIN_ROWS, P2N2Model
 
 URL = "/v1/feeders/ieee123/estimate"
 
@@ -162,13 +162,17 @@ def test_async_estimates_equal_sync_ones_batched_or_not(
     async def concurrently() -> list[Any]:
         return await asyncio.gather(*(model.estimate_many_async([ms]) for ms in batch))
 
-    for batching in (False, True):
-        model.batching = batching
+    threaded = model.batcher.threaded
+    for in_thread in (False, True):
+        model.batcher.threaded = in_thread
+        calls = model.batcher.calls
         try:
             got = [timeless(out.to_json()) for (out,) in asyncio.run(concurrently())]
         finally:
-            model.batching = model.inference_us > BATCHING_MIN_US
+            model.batcher.threaded = threaded
         assert got == want
+        if not in_thread:  # on the loop, the four concurrent rows went in one inference
+            assert model.batcher.calls == calls + 1
 
 
 def test_batcher_stacks_what_arrives_while_it_runs() -> None:
@@ -187,7 +191,7 @@ def test_batcher_stacks_what_arrives_while_it_runs() -> None:
         time.sleep(0.05)  # the later requests arrive meanwhile
         return (x * 2, x + 1)
 
-    batcher = InferenceBatcher(run, max_rows=4)
+    batcher = InferenceBatcher(run, max_rows=4, threaded=True)
 
     async def main() -> list[tuple[np.ndarray, ...]]:
         first = asyncio.ensure_future(batcher.run(np.array([[0.0]])))
@@ -203,7 +207,68 @@ def test_batcher_stacks_what_arrives_while_it_runs() -> None:
         np.testing.assert_array_equal(plus, x + 1)
 
 
-def test_batcher_hands_each_caller_the_error() -> None:
+def test_loop_batcher_stacks_the_rows_of_one_burst() -> None:
+    import asyncio
+
+    from service.batching import InferenceBatcher
+
+    calls: list[int] = []
+
+    def run(x: np.ndarray) -> tuple[np.ndarray, ...]:
+        calls.append(len(x))
+        return (x * 2, x + 1)
+
+    batcher = InferenceBatcher(run, max_rows=4)
+
+    async def main() -> list[tuple[np.ndarray, ...]]:
+        xs = [np.array([[float(k)], [k + 0.5]]) for k in range(3)]
+        burst = await asyncio.gather(*(batcher.run(x) for x in xs))
+        alone = await batcher.run(np.array([[9.0]]))  # an idle batcher: a call of its own
+        return [*burst, alone]
+
+    outs = asyncio.run(main())
+    assert calls == [4, 2, 1]  # stacked up to max_rows, then the rest; then the lone row
+    assert (batcher.calls, batcher.rows) == (3, 7)
+    want = [np.array([[float(k)], [k + 0.5]]) for k in range(3)] + [np.array([[9.0]])]
+    for x, (double, plus) in zip(want, outs, strict=True):
+        np.testing.assert_array_equal(double, x * 2)
+        np.testing.assert_array_equal(plus, x + 1)
+
+
+def test_loop_batcher_waits_its_turns_only() -> None:
+    import asyncio
+
+    from service.batching import InferenceBatcher
+
+    ran_at: list[int] = []
+    turn = 0
+
+    def run(x: np.ndarray) -> tuple[np.ndarray, ...]:
+        ran_at.append(turn)
+        return (x,)
+
+    async def ticker() -> None:
+        nonlocal turn
+        for _ in range(10):
+            turn += 1
+            await asyncio.sleep(0)
+
+    async def main(turns: int) -> None:
+        nonlocal turn
+        turn = 0
+        tick = asyncio.ensure_future(ticker())
+        await InferenceBatcher(run, turns=turns).run(np.zeros((1, 1)))
+        await tick
+
+    for turns in (1, 2, 3):
+        asyncio.run(main(turns))
+    assert ran_at == [1, 2, 3]
+    with pytest.raises(ValueError, match="turns"):
+        InferenceBatcher(run, turns=0)
+
+
+@pytest.mark.parametrize("threaded", [False, True])
+def test_batcher_hands_each_caller_the_error(threaded: bool) -> None:
     import asyncio
 
     from service.batching import InferenceBatcher
@@ -211,10 +276,13 @@ def test_batcher_hands_each_caller_the_error() -> None:
     def run(x: np.ndarray) -> tuple[np.ndarray, ...]:
         raise RuntimeError("onnxruntime says no")
 
-    batcher = InferenceBatcher(run)
+    batcher = InferenceBatcher(run, threaded=threaded)
 
     async def main() -> None:
-        with pytest.raises(RuntimeError, match="says no"):
+        results = await asyncio.gather(batcher.run(np.zeros((1, 2))),
+                                       batcher.run(np.zeros((1, 2))), return_exceptions=True)
+        assert all(isinstance(r, RuntimeError) and "says no" in str(r) for r in results)
+        with pytest.raises(RuntimeError, match="says no"):  # and it still answers after
             await batcher.run(np.zeros((1, 2)))
 
     asyncio.run(main())
