@@ -26,6 +26,7 @@ from service.metrics import Metrics
 from service.middleware import RequestContextMiddleware
 from service.registry import Registry
 from service.routers import estimate, feeders, ops
+from service.routers.common import DirectRoutes, RequestOnlyRoute
 from service.schemas import BatchIn, ColumnarBatchIn, SnapshotIn
 from service.settings import Settings, load_settings
 
@@ -106,6 +107,10 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         return {e.name: e.model.batcher for e in entries if e.model is not None}
 
     app.state.metrics.watch_batchers(batchers)
+    # the last added is the outermost: request context around the direct routes
+    app.add_middleware(DirectRoutes, routes=[r for r in estimate.router.routes
+                                             if isinstance(r, RequestOnlyRoute)],
+                       handlers=app.exception_handlers)
     app.add_middleware(RequestContextMiddleware, metrics=app.state.metrics, known_feeders=served)
     app.openapi = lambda: _openapi(app)  # type: ignore[method-assign]
     return app

@@ -1,14 +1,20 @@
-"""What the routers share: documented error answers, body checks, the request-only route."""
+"""What the routers share: documented error answers, body checks, the request-only route.
+
+:class:`RequestOnlyRoute` routes (the estimate routes) skip FastAPI's dependency solving,
+and :class:`DirectRoutes` serves them without the router.
+"""
 
 from __future__ import annotations
 
 import inspect
-from collections.abc import Callable, Coroutine
+from collections.abc import Callable, Coroutine, Mapping, Sequence
 from typing import Annotated, Any
 
 from fastapi import Query, Request
 from fastapi.routing import APIRoute
 from starlette.responses import Response
+from starlette.routing import Match
+from starlette.types import Receive, Scope, Send
 
 from service.errors import ApiError
 from service.policy import METHODS
@@ -131,3 +137,58 @@ class RequestOnlyRoute(APIRoute):
             raise TypeError(f"{self.endpoint.__name__}: a RequestOnlyRoute endpoint is "
                             "'async def f(request: Request) -> Response'")
         return self.endpoint  # type: ignore[return-value]
+
+
+class DirectRoutes:
+    """ASGI middleware that serves :class:`RequestOnlyRoute` routes without the router.
+
+    A request that one of ``routes`` matches (path and method) goes straight to its
+    endpoint, as FastAPI's request-response wrapper would call it, and an exception it
+    raises is answered by the app's handler for it, found as Starlette finds it (the
+    first class of the exception's MRO with a handler). What it skips is the walk
+    through the router and the exception middlewares, a tenth of a P2N2 request. Every
+    other request goes on to the app. Put it inside the request-context middleware, so
+    request ids, access logs and latency cover these routes as any other.
+
+    Args:
+        app: the rest of the app.
+        routes: the routes to serve directly (``RequestOnlyRoute`` s).
+        handlers: the app's exception handlers, by exception class.
+    """
+
+    def __init__(self, app: Any, routes: Sequence[APIRoute],
+                 handlers: Mapping[Any, Callable[[Request, Exception], Any]]) -> None:
+        if any(not isinstance(r, RequestOnlyRoute) for r in routes):
+            raise TypeError("DirectRoutes serves RequestOnlyRoute routes only")
+        self.app = app
+        self.routes = tuple(routes)
+        self.methods = frozenset(m for r in routes for m in r.methods)
+        self.handlers = handlers
+
+    async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
+        """Handle one ASGI call."""
+        if scope["type"] == "http" and scope["method"] in self.methods:
+            for route in self.routes:
+                match, child = route.matches(scope)
+                if match is Match.FULL:
+                    scope.update(child)
+                    await self._serve(route, scope, receive, send)
+                    return
+        await self.app(scope, receive, send)
+
+    async def _serve(self, route: APIRoute, scope: Scope, receive: Receive, send: Send) -> None:
+        request = Request(scope, receive, send)
+        try:
+            response = await route.endpoint(request)
+        except Exception as exc:
+            handler = self._handler(exc)
+            if handler is None:
+                raise
+            response = await handler(request, exc)
+        await response(scope, receive, send)
+
+    def _handler(self, exc: Exception) -> Callable[[Request, Exception], Any] | None:
+        for cls in type(exc).__mro__:
+            if cls in self.handlers:
+                return self.handlers[cls]
+        return None
