@@ -26,7 +26,13 @@ from grid.errors import DsseError, InvalidMeasurement
 from grid.estimate import Estimate
 from grid.measurements import Measurement
 from service import policy
-from service.columnar import ColumnarBatch, columnar_answer, is_columnar, parse_columnar
+from service.columnar import (
+    ColumnarBatch,
+    columnar_answer,
+    decode_columnar,
+    is_columnar,
+    parse_columnar,
+)
 from service.deps import FeederName, authorize, feeder_entry, require_token
 from service.errors import ApiError, dsse_error_status
 from service.metrics import Metrics
@@ -119,7 +125,9 @@ async def estimate_batch(request: Request) -> Response:
 
 def _batch(request: Request, entry: FeederEntry, raw: bytes, method: str | None) -> Response:
     settings, metrics = request.app.state.settings, request.app.state.metrics
-    body = decode_json(raw)
+    body = decode_columnar(raw)  # the rows of numbers straight to matrices, where it can
+    if body is None:
+        body = decode_json(raw)
     if is_columnar(body):
         return _columnar(request, entry, body, method)
     if not isinstance(body, dict) or not isinstance(body.get("snapshots"), list):

@@ -6,6 +6,7 @@ import json
 from collections.abc import Callable
 from typing import Any
 
+import numpy as np
 import pytest
 from fastapi.testclient import TestClient
 
@@ -222,3 +223,83 @@ def test_unobservable_rows_are_named(client: TestClient,
     r = client.post(BATCH, json=columnar(rows, "auto"))
     assert r.status_code == 200, r.text
     assert r.json()["observable"] == [False, False]
+
+
+_LAYOUT = '[{"id":"pmu-149-va","type":"voltage_phasor","bus":"149","phase":"a"}]'
+
+
+def _body(rest: str) -> bytes:
+    """A columnar body of the one-measurement layout and ``rest``."""
+    return ('{"layout":' + _LAYOUT + "," + rest + "}").encode()
+
+
+@pytest.mark.parametrize("raw", [
+    b"not json",
+    b'[{"layout": []}]',
+    b'{"values": [[1.0, 2.0]]}',  # no layout: a list of snapshot objects, or wrong
+    _body('"values":[[1.0,2.0]],"values":[[3.0,4.0]]'),
+    _body('"values":[[1.0,"2"]]'),
+    _body('"values":[[1.0,true]]'),
+    _body('"values":[[1.0,null]]'),
+    _body('"values":[[1.0,1e999]]'),
+    _body('"values":[[1.0,123456789012345678901234567890]]'),
+    _body('"values":[[1.0,2.0],[3.0]]'),
+    _body('"values":[[1.0,[2.0]]]'),
+    _body('"values":[[1.0,{"v":2.0}]]'),
+    _body('"values":[1.0,2.0]'),
+    _body('"values":[]'),
+    _body('"values":3'),
+    _body('"values":[[1.0,2.0]],"sigmas":{}'),
+    _body('"values":[[1.0,2.0]],"sigmas":[[0.1,"x"]]'),
+])
+def test_anything_but_plain_rows_of_numbers_is_decoded_as_usual(raw: bytes) -> None:
+    from service.columnar import decode_columnar
+
+    assert decode_columnar(raw) is None
+
+
+def test_rows_of_numbers_decode_to_the_numbers_orjson_reads(
+        snaps: list[dict[str, Any]]) -> None:
+    import json
+
+    import orjson
+
+    from service.columnar import decode_columnar
+
+    doc = columnar(snaps, "p2n2")
+    doc["values"][0][0] = 1  # an integer among them, as JSON allows
+    raw = json.dumps(doc).encode()
+    fast = decode_columnar(raw)
+    slow = orjson.loads(raw)
+    assert fast is not None and set(fast) == set(slow)
+    for key in ("values", "sigmas"):
+        assert fast[key].dtype == np.float64
+        assert np.array_equal(fast[key], np.array(slow[key], dtype=float))
+    assert fast["layout"] == slow["layout"] and fast["method"] == "p2n2"
+
+
+def test_a_decoded_matrix_of_the_wrong_width_is_named_row_by_row(
+        client: TestClient, snaps: list[dict[str, Any]]) -> None:
+    doc = columnar(snaps[:2], "p2n2")
+    doc["values"] = [row[:-1] for row in doc["values"]]
+    r = client.post(BATCH, json=doc)
+    assert r.status_code == 422
+    details = r.json()["error"]["details"]
+    assert len(details) == 2 and all("must be a list of" in d for d in details)
+    assert details[0].startswith("values[0]") and details[1].startswith("values[1]")
+
+
+def test_escaped_strings_and_brackets_in_the_layout_keep_the_count_right(
+        snaps: list[dict[str, Any]]) -> None:
+    import json
+
+    from service.columnar import decode_columnar
+
+    doc = columnar(snaps[:2], "p2n2")
+    doc["layout"][0]["id"] = "odd [id], with [brackets]"
+    assert decode_columnar(json.dumps(doc).encode()) is not None
+    doc["values"][1][3] = [doc["values"][1][3]]  # one number nested: not a row of numbers
+    assert decode_columnar(json.dumps(doc).encode()) is None
+    doc["values"][1][3] = doc["values"][1][3][0]
+    doc["layout"][0]["id"] = 'with a \\"quote'
+    assert decode_columnar(json.dumps(doc).encode()) is None  # escaped: decoded as usual
