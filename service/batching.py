@@ -83,9 +83,15 @@ class InferenceBatcher:
                 loop.call_soon(self._flush, loop, self._turns - 1)
         return await fut
 
-    def _take(self) -> list[_Pending]:
-        """The next stack of pending rows, at most ``max_rows`` (at least one request)."""
+    def _next(self) -> list[_Pending] | None:
+        """The next stack of pending rows, at most ``max_rows`` (at least one request).
+
+        None, and the batcher idle, when nothing is pending.
+        """
         with self._lock:
+            if not self._pending:
+                self._busy = False
+                return None
             take = [self._pending.popleft()]
             rows = len(take[0][0])
             while self._pending and rows + len(self._pending[0][0]) <= self._max_rows:
@@ -99,9 +105,17 @@ class InferenceBatcher:
         self.rows += len(x)
         return x
 
+    def _run_safely(self, x: np.ndarray) -> tuple[tuple[np.ndarray, ...] | None,
+                                                   Exception | None]:
+        """``(run(x), None)``, or ``(None, the error)``: the callers' to handle, each."""
+        try:
+            return self._run(x), None
+        except Exception as exc:
+            return None, exc
+
     @staticmethod
     def _hand_out(take: list[_Pending], outs: tuple[np.ndarray, ...] | None,
-                  exc: BaseException | None) -> None:
+                  exc: Exception | None) -> None:
         """Each caller its rows of ``outs``, or the error (callers that gave up skipped)."""
         k = 0
         for xi, fut in take:
@@ -118,18 +132,8 @@ class InferenceBatcher:
         if turns_left > 0:
             loop.call_soon(self._flush, loop, turns_left - 1)
             return
-        while True:
-            with self._lock:
-                if not self._pending:
-                    self._busy = False
-                    return
-            take = self._take()
-            try:
-                outs = self._run(self._stack(take))
-            except Exception as exc:  # the callers' to handle, each
-                self._hand_out(take, None, exc)
-            else:
-                self._hand_out(take, outs, None)
+        while (take := self._next()) is not None:
+            self._hand_out(take, *self._run_safely(self._stack(take)))
 
     def _pool(self) -> ThreadPoolExecutor:
         if self._executor is None:
@@ -139,19 +143,9 @@ class InferenceBatcher:
     async def _drain(self, loop: asyncio.AbstractEventLoop) -> None:
         """In the thread: run what is pending, a stack at a time, until nothing is."""
         try:
-            while True:
-                with self._lock:
-                    if not self._pending:
-                        self._busy = False
-                        return
-                take = self._take()
-                try:
-                    outs = await loop.run_in_executor(self._pool(), self._run,
-                                                      self._stack(take))
-                except Exception as exc:  # the callers' to handle, each
-                    self._hand_out(take, None, exc)
-                else:
-                    self._hand_out(take, outs, None)
+            while (take := self._next()) is not None:
+                self._hand_out(take, *await loop.run_in_executor(
+                    self._pool(), self._run_safely, self._stack(take)))
         except BaseException:  # cancelled with the loop: the next call starts afresh
             with self._lock:
                 self._busy = False
