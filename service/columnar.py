@@ -79,6 +79,9 @@ def decode_columnar(raw: bytes) -> dict[str, Any] | None:
     Returns:
         The body, ``values`` and ``sigmas`` as (rows, columns) float arrays; or None.
     """
+    # a list of snapshot objects (or anything not columnar) is not parsed twice
+    if b'"snapshots"' in raw[:4096] or b'"layout"' not in raw:
+        return None
     if b"\\" in raw:  # an escape: then the text of a string may differ from its value
         return None
     parser = simdjson.Parser()

@@ -237,6 +237,7 @@ def _body(rest: str) -> bytes:
     b"not json",
     b'[{"layout": []}]',
     b'{"values": [[1.0, 2.0]]}',  # no layout: a list of snapshot objects, or wrong
+    b'{"snapshots": [{"measurements": [], "layout": [[1.0]]}]}',  # snapshot objects
     _body('"values":[[1.0,2.0]],"values":[[3.0,4.0]]'),
     _body('"values":[[1.0,"2"]]'),
     _body('"values":[[1.0,true]]'),
