@@ -154,8 +154,10 @@ async def _http_error(request: Request, exc: Exception) -> Response:
 async def _unexpected(request: Request, exc: Exception) -> Response:
     rid = getattr(request.state, "request_id", "-")
     log.error("unhandled error (request %s)", rid, exc_info=exc)
+    # the header too: Starlette answers a bug from outside the request-context middleware
     return error_response(500, "internal_error",
-                          f"internal error; quote request id {rid} when reporting it")
+                          f"internal error; quote request id {rid} when reporting it",
+                          headers={"X-Request-ID": rid} if rid != "-" else None)
 
 
 def install_handlers(app: FastAPI) -> None:

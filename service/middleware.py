@@ -52,8 +52,9 @@ class RequestContextMiddleware:
             nonlocal status
             if message["type"] == "http.response.start":
                 status = message["status"]
-                message = {**message, "headers": [*message.get("headers", ()),
-                                                  (REQUEST_ID_HEADER, rid)]}
+                headers = message.get("headers", ())
+                if not any(k == REQUEST_ID_HEADER for k, _ in headers):
+                    message = {**message, "headers": [*headers, (REQUEST_ID_HEADER, rid)]}
             await send(message)
 
         try:

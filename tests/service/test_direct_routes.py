@@ -110,4 +110,20 @@ def test_a_bug_in_the_estimate_route_is_a_500_with_the_request_id(
                headers={"X-Request-ID": "req-42"})
     assert r.status_code == 500
     assert r.json()["error"]["code"] == "internal_error"
-    assert "req-42" in r.json()["error"]["message"] and r.headers["x-request-id"] == "req-42"
+    assert "req-42" in r.json()["error"]["message"]
+    assert r.headers.get_list("x-request-id") == ["req-42"]
+
+
+def test_a_bug_in_any_route_is_a_500_with_the_request_id_once(
+        make_client: Callable[..., TestClient], standin_models: Path,
+        monkeypatch: pytest.MonkeyPatch) -> None:
+    from service.registry import Registry
+
+    def broken(self: Registry) -> list[str]:
+        raise RuntimeError("a bug")
+
+    c = make_client(models_dir=standin_models)
+    monkeypatch.setattr(Registry, "problems", broken)
+    r = c.get("/readyz", headers={"X-Request-ID": "req-43"})  # through the router
+    assert r.status_code == 500 and r.json()["error"]["code"] == "internal_error"
+    assert r.headers.get_list("x-request-id") == ["req-43"]
