@@ -41,6 +41,11 @@ class InferenceBatcher:
         threaded: run inferences in the batcher's own thread (else on the event loop).
         turns: on the loop, how many turns after the first row the inference runs.
         name: the thread's name prefix.
+
+    Attributes:
+        threaded: whether inferences run in the batcher's thread.
+        calls: inferences run so far.
+        rows: rows they held (``rows / calls`` is the mean batch).
     """
 
     def __init__(self, run: Run, max_rows: int = 64, threaded: bool = False, turns: int = 2,
@@ -66,14 +71,13 @@ class InferenceBatcher:
         loop = asyncio.get_running_loop()
         fut: asyncio.Future[tuple[np.ndarray, ...]] = loop.create_future()
         with self._lock:
-            if self._busy and loop is not self._loop:
-                fut = None  # type: ignore[assignment]  # another loop is batching
-            else:
+            alone = self._busy and loop is not self._loop  # another loop is batching
+            start = not self._busy
+            if not alone:
                 self._pending.append((x, fut))
-                start = not self._busy
                 self._busy = True
                 self._loop = loop
-        if fut is None:  # a second loop (another test client) runs unbatched
+        if alone:  # a second loop (another test client) runs unbatched
             return (await loop.run_in_executor(self._pool(), self._run, x) if self.threaded
                     else self._run(x))
         if start:
