@@ -17,7 +17,11 @@ Figures (group ``http``)::
                                                         server's batcher ran (/metrics)
     http_wls_p50_ms, http_auto_p50_ms                   one connection, sequential
     http_batch_1000_ms                                  1,000 P2N2 snapshots in one request,
-                                                        columnar (layout once, rows of values)
+                                                        columnar (layout once, rows of values):
+                                                        the median of wrk posting them on one
+                                                        connection for 4 s where installed
+    http_batch_1000_httpx_ms                            the same from httpx (the median of 6,
+                                                        the Python client's own time included)
     http_batch_1000_json_ms                             the same as 1,000 snapshot objects
 
 Group ``soak`` (opt-in): 100,000 P2N2 requests; errors, and the server's RSS at the start
@@ -53,6 +57,7 @@ ROUND_S = 5.0
 WARMUP_S = 2.0
 SOAK_REQUESTS = 100_000
 BATCH = 1000
+BATCH_ROUND_S = 4.0  # wrk posting the batch of 1,000 back to back: some 50 of them
 FEEDER = "ieee123"
 
 _WRK_SCRIPT = """
@@ -153,12 +158,12 @@ def _wrk_ms(text: str) -> float:
     return float(m[1]) * {"us": 1e-3, "ms": 1.0, "s": 1e3}[m[2]]
 
 
-def load_wrk(url: str, body: Path, duration_s: float) -> Load:
-    """Drive ``url`` with wrk (one thread, CONNECTIONS connections) for a duration."""
+def load_wrk(url: str, body: Path, duration_s: float, connections: int = CONNECTIONS) -> Load:
+    """Drive ``url`` with wrk (one thread, ``connections`` connections) for a duration."""
     script = body.with_suffix(".lua")
     script.write_text(_WRK_SCRIPT)
     env = {**os.environ, "DSSE_BENCH_BODY": str(body)}
-    cmd = ["wrk", "-t1", f"-c{CONNECTIONS}", f"-d{max(1, round(duration_s))}s", "--latency",
+    cmd = ["wrk", "-t1", f"-c{connections}", f"-d{max(1, round(duration_s))}s", "--latency",
            "-s", str(script), url]
     out = subprocess.run(cmd, env=env, capture_output=True, text=True, check=True).stdout
     lat = dict(re.findall(r"^\s+(50|99)\.000%\s+(\S+)", out, re.M) or
@@ -343,6 +348,14 @@ def bench_http(model_dir: Path) -> dict[str, Any]:
             batch = _compact(columnar(snaps, "p2n2"))
             batch_json = _compact({"snapshots": snaps, "method": "p2n2"})
             times, server_ms = _post_times(est + "/batch", batch, 6)
+            batch_ms = statistics.median(times) * 1e3
+            batch_by = "httpx"
+            if shutil.which("wrk"):  # one connection, one batch after another
+                (tmp / "batch.json").write_bytes(batch)
+                run = load_wrk(est + "/batch", tmp / "batch.json", BATCH_ROUND_S, connections=1)
+                if run.errors:
+                    raise RuntimeError(f"{run.errors} of {run.requests} batches failed")
+                batch_ms, batch_by = run.p50_ms, "wrk"
             json_times, json_server_ms = _post_times(est + "/batch", batch_json, 4)
         out.update({
             "http_load_generator": p2n2.generator,
@@ -361,7 +374,9 @@ def bench_http(model_dir: Path) -> dict[str, Any]:
             "http_wls_reason": wls_reason,
             "http_auto_p50_ms": None if auto_ms is None else round(auto_ms, 3),
             "http_auto_reason": auto_reason,
-            "http_batch_1000_ms": round(statistics.median(times) * 1e3, 1),
+            "http_batch_1000_ms": round(batch_ms, 1),
+            "http_batch_1000_load_generator": batch_by,
+            "http_batch_1000_httpx_ms": round(statistics.median(times) * 1e3, 1),
             "http_batch_1000_server_ms": round(statistics.median(server_ms), 1),
             "http_batch_1000_request_mb": round(len(batch) / 2**20, 1),
             "http_batch_1000_json_ms": round(statistics.median(json_times) * 1e3, 1),
