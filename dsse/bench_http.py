@@ -15,7 +15,8 @@ Figures (group ``http``)::
                                                         (medians of alternating rounds)
     http_p2n2_mean_batch                                snapshots per inference the
                                                         server's batcher ran (/metrics)
-    http_wls_p50_ms, http_auto_p50_ms                   one connection, sequential
+    http_wls_p50_ms, http_auto_p50_ms                   one connection, one request after
+                                                        another (wrk for 3 s where installed)
     http_batch_1000_ms                                  1,000 P2N2 snapshots in one request,
                                                         columnar (layout once, rows of values):
                                                         the median of wrk posting them on one
@@ -58,6 +59,7 @@ WARMUP_S = 2.0
 SOAK_REQUESTS = 100_000
 BATCH = 1000
 BATCH_ROUND_S = 4.0  # wrk posting the batch of 1,000 back to back: some 50 of them
+SEQUENTIAL_S = 3.0  # wrk posting WLS and auto requests one after another: some 400
 FEEDER = "ieee123"
 
 _WRK_SCRIPT = """
@@ -224,8 +226,27 @@ def _median_load(runs: list[Load]) -> Load:
                 statistics.median(r.p99_ms for r in runs), runs[0].generator)
 
 
-def sequential_p50_ms(url: str, body: bytes, n: int) -> tuple[float | None, str]:
-    """Median latency of n sequential requests on one connection (None if any fails)."""
+def sequential_p50_ms(url: str, body_path: Path, n: int) -> tuple[float | None, str]:
+    """Median latency of requests one after another on one connection, and the reason.
+
+    wrk (where installed) posts them for ``SEQUENTIAL_S``; else httpx posts ``n``. The
+    latency is None, with the error, if a request fails.
+    """
+    body = body_path.read_bytes()
+    with httpx.Client(timeout=60, headers={"content-type": "application/json"}) as c:
+        r = c.post(url, content=body)
+        if r.status_code != 200:
+            return None, f"{r.status_code}: {r.json()['error']['message'][:160]}"
+        reason = r.json()["reason"]
+    if shutil.which("wrk"):
+        run = load_wrk(url, body_path, SEQUENTIAL_S, connections=1)
+        if run.errors:
+            return None, f"{run.errors} of {run.requests} requests failed"
+        return run.p50_ms, reason
+    return _httpx_sequential_p50_ms(url, body, n)
+
+
+def _httpx_sequential_p50_ms(url: str, body: bytes, n: int) -> tuple[float | None, str]:
     times = []
     with httpx.Client(timeout=60, headers={"content-type": "application/json"}) as c:
         for k in range(n + 3):
@@ -343,8 +364,8 @@ def bench_http(model_dir: Path) -> dict[str, Any]:
                 echo_runs.append(load(echo_url, body, ROUND_S))
             p2n2, echo = _median_load(p2n2_runs), _median_load(echo_runs)
             mean_batch = _mean_batch(httpx.get(base + "/metrics").text)
-            wls_ms, wls_reason = sequential_p50_ms(est + "?method=wls", body.read_bytes(), 30)
-            auto_ms, auto_reason = sequential_p50_ms(est + "?method=auto", body.read_bytes(), 30)
+            wls_ms, wls_reason = sequential_p50_ms(est + "?method=wls", body, 30)
+            auto_ms, auto_reason = sequential_p50_ms(est + "?method=auto", body, 30)
             batch = _compact(columnar(snaps, "p2n2"))
             batch_json = _compact({"snapshots": snaps, "method": "p2n2"})
             times, server_ms = _post_times(est + "/batch", batch, 6)
