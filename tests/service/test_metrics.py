@@ -41,3 +41,15 @@ def test_each_app_counts_alone(make_client: Callable[..., TestClient],
            'status="200"}'
     assert f"{line} 3.0" in a.get("/metrics").text
     assert line not in b.get("/metrics").text
+
+
+def test_the_bench_reads_the_mean_batch_from_metrics(
+        make_client: Callable[..., TestClient], standin_models: Path,
+        snapshot: Callable[..., dict[str, Any]]) -> None:
+    from dsse.bench_http import _mean_batch
+
+    c = make_client(models_dir=standin_models)
+    for _ in range(3):
+        r = c.post("/v1/feeders/ieee123/estimate", params={"method": "p2n2"}, json=snapshot())
+        assert r.status_code == 200
+    assert _mean_batch(c.get("/metrics").text) == 1.0  # one after another: alone each time
