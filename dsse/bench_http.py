@@ -243,36 +243,30 @@ def sequential_p50_ms(url: str, body_path: Path, n: int) -> tuple[float | None, 
         if run.errors:
             return None, f"{run.errors} of {run.requests} requests failed"
         return run.p50_ms, reason
-    return _httpx_sequential_p50_ms(url, body, n)
-
-
-def _httpx_sequential_p50_ms(url: str, body: bytes, n: int) -> tuple[float | None, str]:
-    times = []
-    with httpx.Client(timeout=60, headers={"content-type": "application/json"}) as c:
-        for k in range(n + 3):
-            t0 = time.perf_counter()
-            r = c.post(url, content=body)
-            if r.status_code != 200:
-                return None, f"{r.status_code}: {r.json()['error']['message'][:160]}"
-            if k >= 3:
-                times.append(time.perf_counter() - t0)
-            reason = r.json()["reason"]
+    try:
+        times, _ = _post_times(url, body, n, warmup=3)
+    except httpx.HTTPStatusError as exc:
+        return None, f"{exc.response.status_code}: a later request failed"
     return statistics.median(times) * 1e3, reason
 
 
-def _post_times(url: str, body: bytes, n: int) -> tuple[list[float], list[float]]:
+def _post_times(url: str, body: bytes, n: int, warmup: int = 1
+                ) -> tuple[list[float], list[float]]:
     """Wall times (s) and the server's elapsed_ms of n POSTs on one connection.
 
-    One warm-up POST goes first and is not counted.
+    ``warmup`` POSTs go first and are not counted.
+
+    Raises:
+        httpx.HTTPStatusError: a POST was not answered with 200.
     """
     times, server_ms = [], []
     with httpx.Client(timeout=120, headers={"content-type": "application/json"}) as c:
-        for k in range(n + 1):
+        for k in range(n + warmup):
             t0 = time.perf_counter()
             r = c.post(url, content=body)
             dt = time.perf_counter() - t0
             r.raise_for_status()
-            if k:
+            if k >= warmup:
                 times.append(dt)
                 server_ms.append(r.json()["elapsed_ms"])
     return times, server_ms

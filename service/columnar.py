@@ -288,19 +288,19 @@ def _matrix(rows: list[Any] | np.ndarray, name: str, labels: Sequence[tuple[str,
             non-finite one.
     """
     width = len(labels)
-    if isinstance(rows, np.ndarray):
-        if rows.shape[1] != width:
-            raise InvalidMeasurement(_capped([
-                f"{name}[{r}] must be a list of {width} numbers (the layout's channels in "
-                f"order), got {rows.shape[1]} values" for r in range(len(rows))]))
-        out = rows.astype(float, copy=False)
-        _refuse(~np.isfinite(out), name, labels, "{c!r} must be a finite number")
-        return out
-    bad = [r for r, row in enumerate(rows) if type(row) is not list or len(row) != width]
+    decoded = isinstance(rows, np.ndarray)
+    if decoded:
+        bad = list(range(len(rows))) if rows.shape[1] != width else []
+    else:
+        bad = [r for r, row in enumerate(rows) if type(row) is not list or len(row) != width]
     if bad:
         raise InvalidMeasurement(_capped([
             f"{name}[{r}] must be a list of {width} numbers (the layout's channels in "
             f"order), got {_shape(rows[r])}" for r in bad]))
+    if decoded:
+        out = rows.astype(float, copy=False)  # type: ignore[union-attr]
+        _refuse(~np.isfinite(out), name, labels, "{c!r} must be a finite number")
+        return out
     try:
         out = np.array(rows)
     except (ValueError, TypeError, OverflowError):
@@ -342,7 +342,7 @@ def _capped(problems: list[str]) -> list[str]:
 
 
 def _shape(row: Any) -> str:
-    return f"{len(row)} values" if isinstance(row, list) else type(row).__name__
+    return f"{len(row)} values" if isinstance(row, list | np.ndarray) else type(row).__name__
 
 
 def _resolve_sigmas(parser: SnapshotParser, measurements: list[Measurement],
