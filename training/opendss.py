@@ -1,20 +1,34 @@
 """OpenDSS through OpenDSSDirect: compile a feeder, import it to ``feeder.json``, solve.
 
-This is the only module that talks to OpenDSS. The import reads every power-delivery
-element's primitive admittance and assembles the network admittance matrix from them
-(loads and source excluded), so that ``Y V = I`` holds with ``I`` the load and source
-injections of a solved point.
+This is the only module that talks to OpenDSS. The import reads every element as OpenDSS
+connects it: each terminal's nodes in the element's own node order (never parsed from bus
+strings), and each power-delivery element's primitive admittance. The network admittance
+matrix is assembled from them (loads, DERs and the source excluded), so that ``Y V = I``
+holds with ``I`` the load, DER and source injections of a solved point.
+
+What can change in the field is kept as *state*, not folded into the matrix: each
+regulated transformer winding (its tap range and step, and its admittance as a function
+of the tap), each capacitor (closed or open) and each switch (closed or open). The fixed
+part of the matrix is stored; :class:`grid.feeder.Feeder` adds the state's elements.
+
+Element kinds: lines (switches among them), transformers of any number of windings and
+connections (center-tapped split-phase units, delta/wye/open-delta banks, single-phase
+units banked between the same buses), reactors and capacitors (series or shunt), loads,
+PV systems, generators, storage, one voltage source. Controls and meters (RegControl,
+CapControl, fuses, energy meters, ...) are known and left to OpenDSS. Any other element
+kind is refused with its name.
 """
 
 from __future__ import annotations
 
 import hashlib
 import json
+import math
 import os
 import re
 import tempfile
 from collections.abc import Iterable, Sequence
-from dataclasses import dataclass
+from functools import cached_property
 from pathlib import Path
 from typing import Any
 
@@ -22,11 +36,26 @@ import networkx as nx
 import numpy as np
 
 from grid.errors import FeederCompileError, FeederError
-from grid.feeder import FORMAT, PHASES, Feeder
+from grid.feeder import FORMAT_V2, PHASES, Feeder
 
 _INCLUDE = re.compile(r"^\s*(redirect|compile|buscoords|set\s+buscoords\s*=)\s*\(?\s*([^\s)!]+)",
                       re.IGNORECASE)
+# files a property reads: mult=(file=x.csv), csvfile=x, sngfile=, dblfile=, ...
+_FILE_PROP = re.compile(
+    r"\b(?:file|csvfile|sngfile|dblfile|pqcsvfile)\s*=\s*['\"]?([^\s)'\"]+)", re.IGNORECASE)
 _NEW = re.compile(r"^\s*new\s+(?:object\s*=\s*)?([a-z]+)\.([^\s]+)", re.IGNORECASE)
+BRANCH_CLASSES = ("line", "transformer", "reactor", "capacitor")
+INJECTION_CLASSES = {"load": "load", "pvsystem": "pv", "generator": "generator",
+                     "storage": "storage"}
+CONTROL_CLASSES = ("regcontrol", "capcontrol", "swtcontrol", "fuse", "recloser", "relay",
+                   "energymeter", "monitor", "invcontrol", "expcontrol", "storagecontroller",
+                   "gencontrol", "sensor", "loadshape", "linecode", "wiredata", "linegeometry",
+                   "xfmrcode", "growthshape", "tcc_curve", "spectrum", "xycurve", "tshape",
+                   "priceshape", "cndata", "tsdata", "linespacing")
+# OpenDSS length-unit codes: none, mi, kft, km, m, ft, in, cm, mm
+_LENGTH_KM = {0: 1.0, 1: 1.609344, 2: 0.3048, 3: 1.0, 4: 1e-3, 5: 0.3048e-3, 6: 0.0254e-3,
+              7: 1e-5, 8: 1e-6}
+_TAP_CHECK_TOL = 1e-12  # the tap model must reproduce OpenDSS's admittance to this (relative)
 
 
 def _dss() -> Any:
@@ -43,34 +72,62 @@ def _command(cmd: str) -> None:
         raise FeederCompileError(f"OpenDSS rejected '{cmd}': {exc}") from exc
 
 
+def _find_file(base: Path, ref: str) -> Path:
+    """A referenced file, found as OpenDSS on Windows would (backslashes, any case)."""
+    p = (base / ref.replace("\\", "/")).resolve()
+    if p.exists() or not p.parent.is_dir():
+        return p
+    low = p.name.lower()
+    for q in p.parent.iterdir():
+        if q.name.lower() == low:
+            return q
+    return p
+
+
 def source_files(dss_file: Path) -> dict[str, str]:
-    """The DSS entry file and every file it redirects to, as {relative path: text}.
+    """The DSS entry file and every file it reads, as {relative path: text}.
+
+    Followed: ``Redirect``/``Compile``/``BusCoords`` and every file a property names
+    (``mult=(file=...)``, ``csvfile=``, ...), relative to the file that names them.
 
     Raises:
         FeederError: a referenced file does not exist.
     """
-    root = dss_file.parent
+    root = dss_file.resolve().parent
     out: dict[str, str] = {}
 
-    def visit(path: Path) -> None:
-        rel = path.relative_to(root).as_posix() if path.is_relative_to(root) else path.name
+    def rel_of(path: Path) -> str:
+        return path.relative_to(root).as_posix() if path.is_relative_to(root) else path.name
+
+    def visit(path: Path, dss_text: bool, where: str) -> None:
+        rel = rel_of(path)
         if rel in out:
             return
         if not path.is_file():
-            raise FeederError(f"{dss_file}: referenced file {path} does not exist")
+            raise FeederError(f"{where}: referenced file {path} does not exist")
         text = path.read_text(errors="replace")
         out[rel] = text
-        for line in text.splitlines():
-            m = _INCLUDE.match(line.split("!")[0].split("//")[0])
+        if not dss_text:
+            return
+        for raw in text.splitlines():
+            line = raw.split("!")[0].split("//")[0]
+            m = _INCLUDE.match(line)
             if m:
-                visit((path.parent / m.group(2)).resolve())
+                visit(_find_file(path.parent, m.group(2)), m.group(1).lower() != "buscoords"
+                      and not m.group(1).lower().startswith("set"), rel)
+            for fm in _FILE_PROP.finditer(line):
+                visit(_find_file(path.parent, fm.group(1)), False, rel)
 
-    visit(dss_file.resolve())
+    visit(dss_file.resolve(), True, str(dss_file))
     return out
 
 
 def compile_feeder(dss_file: str | Path) -> None:
     """Compile a DSS file into the OpenDSS engine and solve its base case.
+
+    The base case is solved with the feeder's own controls acting (regulators and
+    capacitors settle), then controls are turned off, so that later solves keep the
+    state the import recorded.
 
     Raises:
         FeederCompileError: the file is missing, does not compile, or does not solve.
@@ -87,6 +144,13 @@ def compile_feeder(dss_file: str | Path) -> None:
         os.chdir(cwd)  # OpenDSS's Compile changes the working directory
     if not dss.Circuit.Name():
         raise FeederCompileError(f"{path} defines no circuit")
+    dss.Text.Command("Set Mode=Snapshot")
+    dss.Text.Command("Set MaxIterations=100")
+    dss.Text.Command("Set MaxControlIter=100")
+    dss.Text.Command("Get ControlMode")
+    if (dss.Text.Result() or "").strip().lower() != "off":
+        dss.Text.Command("Set ControlMode=Static")
+        _command("Solve")
     dss.Text.Command("Set ControlMode=Off")
     _command("Solve")
     if not dss.Solution.Converged():
@@ -118,25 +182,29 @@ def _original_names(files: dict[str, str]) -> dict[str, str]:
         for line in text.splitlines():
             m = _NEW.match(line)
             if m:
-                key = f"{m.group(1)}.{m.group(2)}"
-                names[key.lower()] = f"{m.group(1).capitalize()}.{m.group(2)}"
+                names[f"{m.group(1)}.{m.group(2)}".lower()] = m.group(2)
     return names
 
 
-def _element_nodes(node_index: dict[str, int], where: str) -> tuple[list[int | None], list[str]]:
-    """Global node index of each conductor of the active element (None for ground)."""
+def _conductors(node_index: dict[str, int], where: str
+                ) -> tuple[list[int | None], list[int], list[str]]:
+    """The active element's conductors as OpenDSS connects them.
+
+    Returns:
+        The global node of each conductor (None: ground), each conductor's terminal
+        (0-based), and each terminal's bus.
+    """
     dss = _dss()
     order = dss.CktElement.NodeOrder()
     buses = [b.split(".")[0].lower() for b in dss.CktElement.BusNames()]
     ncond = dss.CktElement.NumConductors()
-    out: list[int | None] = []
+    nodes: list[int | None] = []
+    terms: list[int] = []
     for k, node in enumerate(order):
         bus = buses[k // ncond]
-        if node == 0:
-            out.append(None)
-        else:
-            out.append(node_index[f"{bus}.{_phase_of(node, where)}"])
-    return out, buses
+        terms.append(k // ncond)
+        nodes.append(None if node == 0 else node_index[f"{bus}.{_phase_of(node, where)}"])
+    return nodes, terms, buses
 
 
 def _yprim(n: int) -> np.ndarray:
@@ -144,20 +212,15 @@ def _yprim(n: int) -> np.ndarray:
     return (flat[0::2] + 1j * flat[1::2]).reshape(n, n)
 
 
-@dataclass
-class _Parts:
-    nodes: list[str]
-    node_base_kv: list[float]
-    buses: list[dict[str, Any]]
-
-
-def _read_nodes() -> tuple[_Parts, dict[str, int]]:
+def _read_nodes() -> tuple[list[str], list[float], list[dict[str, Any]], dict[str, int]]:
     dss = _dss()
     ynodes = [n.lower() for n in dss.Circuit.YNodeOrder()]
     bus_order: list[str] = []
+    seen: set[str] = set()
     for n in ynodes:
         b = n.split(".")[0]
-        if b not in bus_order:
+        if b not in seen:
+            seen.add(b)
             bus_order.append(b)
     nodes: list[str] = []
     base: list[float] = []
@@ -174,12 +237,364 @@ def _read_nodes() -> tuple[_Parts, dict[str, int]]:
             nodes.append(f"{b}.{ph}")
             base.append(kv)
         entry: dict[str, Any] = {"name": b, "phases": phases,
-                                 "base_kv_ll": round(kv * np.sqrt(3), 6)}
+                                 "base_kv_ll": round(kv * math.sqrt(3), 6)}
         if dss.Bus.Coorddefined():
             entry["x"], entry["y"] = float(dss.Bus.X()), float(dss.Bus.Y())
         buses.append(entry)
     index = {n: i for i, n in enumerate(nodes)}
-    return _Parts(nodes, base, buses), index
+    return nodes, base, buses, index
+
+
+def _complex_json(y: np.ndarray) -> dict[str, Any]:
+    return {"yprim_g": np.round(y.real, 12).tolist(), "yprim_b": np.round(y.imag, 12).tolist()}
+
+
+class _Importer:
+    """One import: walks OpenDSS's elements and writes the feeder document."""
+
+    def __init__(self, path: Path, files: dict[str, str]) -> None:
+        self.path = path
+        self.dss = _dss()
+        self.originals = _original_names(files)
+        self.nodes, self.node_base_kv, self.buses, self.index = _read_nodes()
+        self.problems: list[str] = []
+        self.branches: list[dict[str, Any]] = []
+        self.shunts: list[dict[str, Any]] = []
+        self.loads: list[dict[str, Any]] = []
+        self.ders: list[dict[str, Any]] = []
+        self.regulators: list[dict[str, Any]] = []
+        self.capacitors: list[dict[str, Any]] = []
+        self.switches: list[dict[str, Any]] = []
+        self.ignored: dict[str, int] = {}
+        self.source_bus = ""
+
+    def orig(self, full: str) -> str:
+        """OpenDSS's class name with the element name as the source spells it."""
+        cls, _, name = full.partition(".")
+        return f"{cls}.{self.originals.get(full.lower(), name)}"
+
+    def run(self) -> None:
+        dss = self.dss
+        reg_windings = self._regcontrols()
+        for el in dss.Circuit.AllElementNames():
+            cls = el.split(".", 1)[0].lower()
+            dss.Circuit.SetActiveElement(el)
+            if cls == "vsource":
+                if self.source_bus:
+                    self.problems.append(f"{el}: a second voltage source is not supported")
+                    continue
+                self.source_bus = dss.CktElement.BusNames()[0].split(".")[0].lower()
+            elif cls in BRANCH_CLASSES:
+                self._branch(el, cls, reg_windings.get(el.lower()))
+            elif cls in INJECTION_CLASSES:
+                if dss.CktElement.Enabled():
+                    self._injection(el, INJECTION_CLASSES[cls])
+                else:
+                    self.ignored[cls] = self.ignored.get(cls, 0) + 1
+            elif cls in CONTROL_CLASSES:
+                continue
+            else:
+                self.problems.append(f"{self.orig(el)}: element kind {cls!r} cannot be modelled")
+        if not self.source_bus:
+            self.problems.append("the circuit has no voltage source")
+        if self.problems:
+            raise FeederError("; ".join(self.problems))
+
+    def _regcontrols(self) -> dict[str, tuple[str, int]]:
+        """{transformer element (lower): (RegControl name, winding)} of enabled controls."""
+        dss = self.dss
+        out: dict[str, tuple[str, int]] = {}
+        i = dss.RegControls.First()
+        while i:
+            name = dss.RegControls.Name()
+            dss.Circuit.SetActiveElement(f"RegControl.{name}")
+            if dss.CktElement.Enabled():
+                key = f"transformer.{dss.RegControls.Transformer().lower()}"
+                out[key] = (self.orig(f"RegControl.{name}"), int(dss.RegControls.Winding()))
+            i = dss.RegControls.Next()
+        return out
+
+    def _branch(self, el: str, cls: str, reg: tuple[str, int] | None) -> None:
+        dss = self.dss
+        enabled = bool(dss.CktElement.Enabled())
+        is_switch = cls == "line" and self._is_switch(el)
+        if not enabled and not is_switch:
+            self.ignored[cls] = self.ignored.get(cls, 0) + 1
+            return
+        closed = enabled and not any(
+            dss.CktElement.IsOpen(t + 1, 0) for t in range(dss.CktElement.NumTerminals()))
+        if not enabled and not self._nodes_exist(el):
+            # a disabled switch to buses nothing else reaches: OpenDSS has no such nodes
+            self.ignored[cls] = self.ignored.get(cls, 0) + 1
+            return
+        if not closed:
+            self._close_for_reading(el)
+        restore_states = self._all_steps_on(el) if cls == "capacitor" else None
+        conds, terms, buses = _conductors(self.index, el)
+        y = _yprim(len(conds))
+        keep = [k for k, c in enumerate(conds) if c is not None]
+        live_terms = sorted({terms[k] for k in keep})
+        live_buses = []
+        for t in live_terms:
+            if buses[t] not in live_buses:
+                live_buses.append(buses[t])
+        name = self.orig(el)
+        if len(live_buses) == 1:  # a shunt: every other terminal is grounded
+            nodes = [conds[k] for k in keep]
+            entry = {"name": name, "bus": live_buses[0], "nodes": nodes,
+                     "kvar": self._capacitor_kvar(el) if cls == "capacitor" else 0.0,
+                     "conductors": nodes, **_complex_json(y[np.ix_(keep, keep)])}
+            if cls == "capacitor":
+                entry["state_element"] = "capacitor"
+                self.capacitors.append(self._capacitor(el, name, live_buses[0], nodes))
+            self.shunts.append(entry)
+            self._restore_states(el, restore_states)
+            if not closed:
+                self._restore_open(el, enabled)
+            return
+        first = live_buses[0]
+        t1 = [k for k in keep if buses[terms[k]] == first]
+        t2 = [k for k in keep if buses[terms[k]] != first]
+        order = t1 + t2
+        yk = y[np.ix_(order, order)]
+        entry: dict[str, Any] = {
+            "name": name,
+            "kind": "switch" if is_switch else ("transformer" if cls == "transformer" else
+                                                "reactor" if cls == "reactor" else
+                                                "capacitor" if cls == "capacitor" else "line"),
+            "bus1": first,
+            "bus2": live_buses[1],
+            "phases": [self.nodes[conds[k]].split(".")[1] for k in t1],  # type: ignore[index]
+            "nodes1": [conds[k] for k in t1],
+            "nodes2": [conds[k] for k in t2],
+            "terminals2": [terms[k] for k in t2],
+            **_complex_json(yk),
+        }
+        if len(live_buses) > 2:
+            entry["bus3"] = live_buses[2]
+        if cls == "line":
+            entry["length_km"] = round(float(dss.Lines.Length())
+                                       * _LENGTH_KM.get(int(dss.Lines.Units()), 1.0), 9)
+        if reg is not None:
+            entry.update(self._tap_model(el, reg, conds, terms, order))
+        if is_switch:
+            self.switches.append({"name": name, "bus1": first, "bus2": live_buses[1],
+                                  "normally_open": not closed})
+        self.branches.append(entry)
+        self._restore_states(el, restore_states)
+        if not closed:
+            self._restore_open(el, enabled)
+
+    def _nodes_exist(self, el: str) -> bool:
+        dss = self.dss
+        buses = [b.split(".")[0].lower() for b in dss.CktElement.BusNames()]
+        ncond = dss.CktElement.NumConductors()
+        bus_names = self._bus_names
+        if not all(b in bus_names for b in buses):
+            return False
+        self._close_for_reading(el)
+        order = dss.CktElement.NodeOrder()
+        ok = all(not node or (1 <= node <= 3 and f"{buses[k // ncond]}.{PHASES[node - 1]}"
+                 in self.index) for k, node in enumerate(order))
+        self._restore_open(el, False)
+        return ok
+
+    @cached_property
+    def _bus_names(self) -> set[str]:
+        return {b["name"] for b in self.buses}
+
+    def _all_steps_on(self, el: str) -> list[int] | None:
+        """Close every step of a capacitor to read its full admittance; the old states."""
+        dss = self.dss
+        dss.Capacitors.Name(el.split(".", 1)[1])
+        states = list(dss.Capacitors.States())
+        if all(states):
+            dss.Circuit.SetActiveElement(el)
+            return None
+        dss.Capacitors.States([1] * len(states))
+        dss.Solution.Solve()
+        dss.Circuit.SetActiveElement(el)
+        return states
+
+    def _restore_states(self, el: str, states: list[int] | None) -> None:
+        if states is None:
+            return
+        dss = self.dss
+        dss.Capacitors.Name(el.split(".", 1)[1])
+        dss.Capacitors.States(states)
+        dss.Solution.Solve()
+        self.capacitors[-1]["closed_steps"] = int(sum(1 for s in states if s)) \
+            if self.capacitors and self.capacitors[-1]["name"] == self.orig(el) else 0
+        dss.Circuit.SetActiveElement(el)
+
+    def _is_switch(self, el: str) -> bool:
+        dss = self.dss
+        dss.Lines.Name(el.split(".", 1)[1])
+        sw = bool(dss.Lines.IsSwitch())
+        dss.Circuit.SetActiveElement(el)
+        return sw
+
+    def _close_for_reading(self, el: str) -> None:
+        dss = self.dss
+        if not dss.CktElement.Enabled():
+            dss.Text.Command(f"{el}.enabled=yes")
+        dss.Text.Command(f"Close {el} 1")
+        dss.Text.Command(f"Close {el} 2")
+        dss.Solution.Solve()  # rebuilds the element's admittance
+        dss.Circuit.SetActiveElement(el)
+
+    def _restore_open(self, el: str, enabled: bool) -> None:
+        dss = self.dss
+        if enabled:
+            dss.Text.Command(f"Open {el} 1")
+        else:
+            dss.Text.Command(f"{el}.enabled=no")
+        dss.Solution.Solve()
+
+    def _tap_model(self, el: str, reg: tuple[str, int], conds: list[int | None],
+                   terms: list[int], order: list[int]) -> dict[str, Any]:
+        """The regulated winding's tap range and the admittance as a function of its tap.
+
+        OpenDSS scales the winding's coupling by ``1/tap``: with ``D`` = 1/tap on that
+        winding's conductors, ``Yprim(tap) = D (Y1 - S) D + S``, where ``Y1`` is the
+        admittance at the neutral tap and ``S`` a small diagonal part that does not scale
+        (the anti-float shunt). ``S`` is measured from two taps and the model checked at a
+        third against OpenDSS itself.
+        """
+        dss = self.dss
+        ctrl, winding = reg
+        tname = el.split(".", 1)[1]
+        dss.Transformers.Name(tname)
+        dss.Transformers.Wdg(winding)
+        tap0 = float(dss.Transformers.Tap())
+        lo, hi = float(dss.Transformers.MinTap()), float(dss.Transformers.MaxTap())
+        ntaps = int(dss.Transformers.NumTaps())
+        step = (hi - lo) / ntaps if ntaps else 0.00625
+        keep = [k for k in order]
+        on_w = np.array([terms[k] == winding - 1 for k in keep])
+
+        def yprim_at(tap: float) -> np.ndarray:
+            dss.Transformers.Name(tname)
+            dss.Transformers.Wdg(winding)
+            dss.Transformers.Tap(tap)
+            dss.Solution.Solve()
+            dss.Circuit.SetActiveElement(el)
+            return _yprim(len(conds))[np.ix_(keep, keep)]
+
+        y1 = yprim_at(1.0)
+        y2 = yprim_at(hi)
+        d2 = np.where(on_w, 1.0 / hi, 1.0)
+        resid = np.diagonal(y2 - d2[:, None] * y1 * d2[None, :])
+        s = np.where(on_w, resid / (1.0 - 1.0 / hi ** 2), 0.0)
+        t3 = lo if lo != 1.0 else 1.0 + step
+        y3 = yprim_at(t3)
+        d3 = np.where(on_w, 1.0 / t3, 1.0)
+        model = d3[:, None] * (y1 - np.diag(s)) * d3[None, :] + np.diag(s)
+        err = np.abs(model - y3).max() / np.abs(y3).max()
+        yprim_at(tap0)
+        if err > _TAP_CHECK_TOL:
+            raise FeederError(f"{self.orig(el)}: its admittance does not follow the tap model "
+                              f"(relative error {err:.2g}); this transformer cannot be modelled")
+        bus = self.dss.CktElement.BusNames()[winding - 1].split(".")[0].lower()
+        self.regulators.append({
+            "name": ctrl, "transformer": self.orig(el), "winding": winding, "bus": bus,
+            "tap_min_pu": lo, "tap_max_pu": hi, "num_taps": ntaps,
+            "tap_step_pu": round(step, 12), "tap": round((tap0 - 1.0) / step),
+        })
+        return {"tap_winding": winding, "tap_conductors": [bool(w) for w in on_w],
+                "tap_shunt_g": np.round(s.real, 15).tolist(),
+                "tap_shunt_b": np.round(s.imag, 15).tolist(),
+                **{k: v for k, v in _complex_json(y1).items()}}
+
+    def _capacitor_kvar(self, el: str) -> float:
+        dss = self.dss
+        dss.Capacitors.Name(el.split(".", 1)[1])
+        kvar = float(dss.Capacitors.kvar())
+        dss.Circuit.SetActiveElement(el)
+        return kvar
+
+    def _capacitor(self, el: str, name: str, bus: str, nodes: list[int | None]) -> dict[str, Any]:
+        dss = self.dss
+        dss.Capacitors.Name(el.split(".", 1)[1])
+        states = list(dss.Capacitors.States())
+        steps = int(dss.Capacitors.NumSteps())
+        controlled = False
+        i = dss.CapControls.First()
+        while i:
+            if dss.CapControls.Capacitor().lower() == el.split(".", 1)[1].lower():
+                controlled = True
+            i = dss.CapControls.Next()
+        dss.Circuit.SetActiveElement(el)
+        return {"name": name, "bus": bus, "nodes": nodes, "kvar": self._capacitor_kvar(el),
+                "num_steps": steps, "controlled": controlled,
+                "closed_steps": int(sum(1 for s in states if s))}
+
+    def _injection(self, el: str, kind: str) -> None:
+        """A load, PV system, generator or storage element: its elements and ratings."""
+        dss = self.dss
+        conds, _terms, buses = _conductors(self.index, el)
+        nph = int(dss.CktElement.NumPhases())
+        name = self.orig(el)
+        where = name
+        delta = self._is_delta(el, kind)
+        elements: list[list[int]] = []
+        if delta and nph == 3:
+            pairs = [(0, 1), (1, 2), (2, 0)]
+        elif delta and nph == 1:
+            pairs = [(0, 1)]
+        elif delta:
+            self.problems.append(f"{where}: a {nph}-phase delta connection cannot be modelled")
+            return
+        else:
+            pairs = [(k, nph) for k in range(nph)]
+        for a, b in pairs:
+            na, nb = conds[a], conds[b] if b < len(conds) else None
+            if na is None:
+                na, nb = nb, None
+            if na is None:
+                self.problems.append(f"{where}: an element between ground and ground")
+                return
+            elements.append([na, -1 if nb is None else nb])
+        nodes = sorted({n for pair in elements for n in pair if n >= 0})
+        if kind == "load":
+            dss.Loads.Name(el.split(".", 1)[1])
+            kw, kvar, kv = float(dss.Loads.kW()), float(dss.Loads.kvar()), float(dss.Loads.kV())
+            model = int(dss.Loads.Model())
+            vmin, vmax = float(dss.Loads.Vminpu()), float(dss.Loads.Vmaxpu())
+            lname = name.split(".", 1)[1]
+        else:
+            kw, kvar, kv = self._der_rating(el, kind)
+            model, vmin, vmax = 1, 0.0, 10.0
+            lname = name
+            self.ders.append({"name": name, "kind": kind, "bus": buses[0], "nodes": nodes,
+                              "kva": abs(complex(kw, kvar))})
+        vbase = kv * 1000.0 if (nph == 1 or delta) else kv * 1000.0 / math.sqrt(3.0)
+        self.loads.append({
+            "name": lname, "kind": kind, "bus": buses[0], "nodes": nodes,
+            "conn": "delta" if delta else "wye", "elements": elements,
+            "kw": kw, "kvar": kvar, "kv": kv, "v_base_v": vbase, "model": model,
+            "vminpu": vmin, "vmaxpu": vmax,
+        })
+
+    def _is_delta(self, el: str, kind: str) -> bool:
+        dss = self.dss
+        if kind == "load":
+            dss.Loads.Name(el.split(".", 1)[1])
+            out = bool(dss.Loads.IsDelta())
+        else:
+            dss.Text.Command(f"? {el}.conn")
+            out = dss.Text.Result().strip().lower().startswith("d")
+        dss.Circuit.SetActiveElement(el)
+        return out
+
+    def _der_rating(self, el: str, kind: str) -> tuple[float, float, float]:
+        """(kW, kvar, kV) of a DER at the solved point, generation negative."""
+        dss = self.dss
+        dss.Circuit.SetActiveElement(el)
+        s = np.asarray(dss.CktElement.Powers(), dtype=float)
+        dss.Text.Command(f"? {el}.kv")
+        kv = float(dss.Text.Result())
+        return float(s[0::2].sum()), float(s[1::2].sum()), kv
 
 
 def import_feeder(
@@ -187,7 +602,7 @@ def import_feeder(
     pmu_buses: Sequence[str],
     name: str | None = None,
 ) -> dict[str, Any]:
-    """Compile a radial OpenDSS feeder and return its ``feeder.json`` document.
+    """Compile an OpenDSS feeder and return its ``feeder.json`` document.
 
     Args:
         dss_file: the entry DSS file.
@@ -196,180 +611,104 @@ def import_feeder(
 
     Raises:
         FeederCompileError: the file does not compile or solve.
-        FeederError: a PMU bus does not exist, the feeder is meshed or not connected,
-            or an element cannot be modelled.
+        FeederError: a PMU bus does not exist, the feeder is not connected, or an element
+            cannot be modelled (named, with its kind).
     """
     path = Path(dss_file).resolve()
     files = source_files(path) if path.is_file() else {}
     compile_feeder(path)
     dss = _dss()
-    originals = _original_names(files)
-
-    def orig(full: str) -> str:
-        return originals.get(full.lower(), full)
-
-    parts, index = _read_nodes()
-    n = len(parts.nodes)
-    rows: list[int] = []
-    cols: list[int] = []
-    vals: list[complex] = []
-    branches: list[dict[str, Any]] = []
-    shunts: list[dict[str, Any]] = []
-    source_bus = dss.Vsources.Name() and None
-    dss.Vsources.First()
-    dss.Circuit.SetActiveElement(f"Vsource.{dss.Vsources.Name()}")
-    source_bus = dss.CktElement.BusNames()[0].split(".")[0].lower()
-
-    def stamp(conds: list[int | None], y: np.ndarray) -> None:
-        for a, ia in enumerate(conds):
-            if ia is None:
-                continue
-            for b, ib in enumerate(conds):
-                if ib is None or y[a, b] == 0:
-                    continue
-                rows.append(ia)
-                cols.append(ib)
-                vals.append(complex(y[a, b]))
-
-    for el in dss.PDElements.AllNames() if hasattr(dss.PDElements, "AllNames") else []:
-        dss.Circuit.SetActiveElement(el)
-        if not dss.CktElement.Enabled():
+    imp = _Importer(path, files)
+    imp.run()
+    nodes = imp.nodes
+    n = len(nodes)
+    # fixed part of the admittance matrix: every branch and shunt but the state elements
+    coo: dict[tuple[int, int], complex] = {}
+    for br in imp.branches:
+        if br["kind"] == "switch" or "tap_winding" in br:
             continue
-        cls = el.split(".")[0].lower()
-        conds, buses = _element_nodes(index, el)
-        y = _yprim(len(conds))
-        stamp(conds, y)
-        nterm = dss.CktElement.NumTerminals()
-        ncond = dss.CktElement.NumConductors()
-        keep = [k for k, c in enumerate(conds) if c is not None]
-        if cls == "capacitor" or (nterm == 2 and all(c is None for c in conds[ncond:])):
-            shunts.append({
-                "name": orig(el),
-                "bus": buses[0],
-                "nodes": [c for c in conds[:ncond] if c is not None],
-                "kvar": _capacitor_kvar(el) if cls == "capacitor" else 0.0,
-            })
+        _stamp(coo, br["nodes1"] + br["nodes2"], br)
+    for sh in imp.shunts:
+        if sh.get("state_element") == "capacitor":
             continue
-        if nterm != 2:
-            raise FeederError(f"{el}: elements with {nterm} terminals are not supported")
-        t1 = [k for k in keep if k < ncond]
-        t2 = [k for k in keep if k >= ncond]
-        yk = y[np.ix_(keep, keep)]
-        branches.append({
-            "name": orig(el),
-            "kind": "transformer" if cls == "transformer" else "line",
-            "bus1": buses[0],
-            "bus2": buses[1],
-            "phases": [parts.nodes[conds[k]].split(".")[1] for k in t1],  # type: ignore[index]
-            "nodes1": [conds[k] for k in t1],
-            "nodes2": [conds[k] for k in t2],
-            "yprim_g": np.round(yk.real, 12).tolist(),
-            "yprim_b": np.round(yk.imag, 12).tolist(),
-        })
-
-    loads = _read_loads(index, orig)
-    _check_radial(parts.buses, branches, source_bus)
-    load_buses = {ld["bus"] for ld in loads}
-    zero_injection = [b["name"] for b in parts.buses
-                      if b["name"] not in load_buses and b["name"] != source_bus]
-    bus_set = {b["name"] for b in parts.buses}
-    pmus = []
+        _stamp(coo, sh["conductors"], sh)
+    _check_connected(imp.buses, imp.branches, imp.switches, imp.source_bus)
+    injection_buses = {ld["bus"] for ld in imp.loads}
+    zero_injection = [b["name"] for b in imp.buses
+                      if b["name"] not in injection_buses and b["name"] != imp.source_bus]
+    bus_set = {b["name"] for b in imp.buses}
+    # "sourcebus" names the source's bus on every feeder, whatever the feeder calls it
+    pmu_buses = [imp.source_bus if p.lower() == "sourcebus" and p.lower() not in bus_set
+                 else p for p in pmu_buses]
     missing = [p for p in pmu_buses if p.lower() not in bus_set]
     if missing:
         raise FeederError(f"PMU bus {', '.join(missing)} does not exist in {path.name}")
+    pmus = []
     for p in pmu_buses:
         b = p.lower()
-        pmus.append({"bus": b, "branches": [br["name"] for br in branches
+        pmus.append({"bus": b, "branches": [br["name"] for br in imp.branches
                                              if b in (br["bus1"], br["bus2"])]})
-    # merge duplicate stamps
-    coo: dict[tuple[int, int], complex] = {}
-    for r, c, v in zip(rows, cols, vals, strict=True):
-        coo[(r, c)] = coo.get((r, c), 0j) + v
     keys = sorted(coo)
     doc: dict[str, Any] = {
-        "format": FORMAT,
+        "format": FORMAT_V2,
         "name": name or dss.Circuit.Name(),
         "frequency_hz": float(dss.Solution.Frequency()),
-        "source_bus": source_bus,
-        "nodes": parts.nodes,
-        "node_base_kv": parts.node_base_kv,
-        "buses": parts.buses,
+        "source_bus": imp.source_bus,
+        "nodes": nodes,
+        "node_base_kv": imp.node_base_kv,
+        "buses": imp.buses,
         "ybus": {
             "shape": [n, n],
+            "part": "fixed",
             "row": [k[0] for k in keys],
             "col": [k[1] for k in keys],
             "g_s": [round(coo[k].real, 12) for k in keys],
             "b_s": [round(coo[k].imag, 12) for k in keys],
         },
-        "branches": branches,
-        "shunts": shunts,
-        "loads": loads,
+        "branches": imp.branches,
+        "shunts": imp.shunts,
+        "loads": imp.loads,
+        "ders": imp.ders,
+        "regulators": imp.regulators,
+        "capacitors": imp.capacitors,
+        "switches": imp.switches,
         "zero_injection_buses": zero_injection,
         "pmus": pmus,
+        "ignored_disabled": imp.ignored,
         "opendss": {
             "entry": path.relative_to(path.parent).as_posix(),
             "files": files,
             "sha256": hashlib.sha256(
                 json.dumps(files, sort_keys=True).encode()).hexdigest(),
+            "ynode_count": len(dss.Circuit.YNodeOrder()),
         },
     }
     Feeder(doc)  # validates the document
     return doc
 
 
-def _capacitor_kvar(element: str) -> float:
-    dss = _dss()
-    dss.Capacitors.Name(element.split(".", 1)[1])
-    return float(dss.Capacitors.kvar())
+def _stamp(coo: dict[tuple[int, int], complex], conds: Sequence[int], el: dict[str, Any]
+           ) -> None:
+    y = np.asarray(el["yprim_g"], dtype=float) + 1j * np.asarray(el["yprim_b"], dtype=float)
+    for a, ia in enumerate(conds):
+        for b, ib in enumerate(conds):
+            if y[a, b] != 0:
+                coo[(ia, ib)] = coo.get((ia, ib), 0j) + complex(y[a, b])
 
 
-def _read_loads(index: dict[str, int], orig: Any) -> list[dict[str, Any]]:
-    dss = _dss()
-    loads: list[dict[str, Any]] = []
-    i = dss.Loads.First()
-    while i:
-        name = dss.Loads.Name()
-        el = f"Load.{name}"
-        dss.Circuit.SetActiveElement(el)
-        if dss.CktElement.Enabled():
-            conds, buses = _element_nodes(index, el)
-            nodes = [c for c in conds if c is not None]
-            delta = bool(dss.Loads.IsDelta())
-            if delta and dss.CktElement.NumPhases() == 1 and len(nodes) != 2:
-                raise FeederError(f"{el}: a single-phase delta load needs two phase nodes")
-            loads.append({
-                "name": orig(el).split(".", 1)[1],
-                "bus": buses[0],
-                "nodes": nodes[: max(2, dss.CktElement.NumPhases())] if delta else
-                nodes[: dss.CktElement.NumPhases()],
-                "conn": "delta" if delta else "wye",
-                "kw": float(dss.Loads.kW()),
-                "kvar": float(dss.Loads.kvar()),
-                "kv": float(dss.Loads.kV()),
-                "model": int(dss.Loads.Model()),
-                "vminpu": float(dss.Loads.Vminpu()),
-                "vmaxpu": float(dss.Loads.Vmaxpu()),
-            })
-        i = dss.Loads.Next()
-    return loads
-
-
-def _check_radial(buses: list[dict[str, Any]], branches: list[dict[str, Any]], source: str) -> None:
-    g = nx.MultiGraph()
+def _check_connected(buses: list[dict[str, Any]], branches: list[dict[str, Any]],
+                     switches: list[dict[str, Any]], source: str) -> None:
+    """Every bus must reach the source through branches (open switches included)."""
+    g = nx.Graph()
     g.add_nodes_from(b["name"] for b in buses)
     for br in branches:
-        g.add_edge(br["bus1"], br["bus2"], name=br["name"])
+        g.add_edge(br["bus1"], br["bus2"])
+        if "bus3" in br:
+            g.add_edge(br["bus1"], br["bus3"])
     if not nx.is_connected(g):
         islands = [c for c in nx.connected_components(g) if source not in c]
         shown = ", ".join(sorted(next(iter(islands)))[:5])
         raise FeederError(f"feeder is not connected: buses {shown} are not reached from {source}")
-    if g.number_of_edges() != g.number_of_nodes() - 1:
-        cycle = nx.cycle_basis(nx.Graph(g)) or [[e[0], e[1]] for e in g.edges() if
-                                                g.number_of_edges(e[0], e[1]) > 1]
-        raise FeederError(
-            f"feeder is meshed, a radial feeder is assumed: loop through buses "
-            f"{', '.join(cycle[0][:8])}"
-        )
 
 
 def write_feeder(doc: dict[str, Any], out_dir: str | Path) -> Path:
@@ -377,7 +716,7 @@ def write_feeder(doc: dict[str, Any], out_dir: str | Path) -> Path:
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     p = out / "feeder.json"
-    p.write_text(json.dumps(doc, indent=1))
+    p.write_text(json.dumps(doc, separators=(",", ":")))
     return p
 
 
@@ -403,7 +742,10 @@ class PowerFlow:
              (n.rsplit(".", 1) for n in feeder.nodes)], dtype=int)
         self.load_names = [ld.name for ld in feeder.loads]
         names = [x.lower() for x in dss.Loads.AllNames()]
-        self._load_idx = [names.index(ld.name.lower()) + 1 for ld in feeder.loads]
+        self._is_load = np.asarray([not ld.is_der for ld in feeder.loads], dtype=bool)
+        self._load_idx = [names.index(ld.name.lower()) + 1 for ld in feeder.loads
+                          if not ld.is_der]
+        self._der_names = [ld.name for ld in feeder.loads if ld.is_der]
         self._pmu_elements: list[tuple[str, str, int]] = []
         for pmu in feeder.pmus:
             for br in pmu.branches:
@@ -416,9 +758,17 @@ class PowerFlow:
         return self._pmu_elements
 
     def set_loads(self, p_kw: Iterable[float], q_kvar: Iterable[float]) -> None:
-        """Set every load's nominal kW and kvar, in the feeder's load order."""
+        """Set every load's nominal kW and kvar, in the feeder's load order.
+
+        Entries of DERs (PV systems, generators, storage, listed among the loads) are
+        skipped: their output is set by their own element.
+        """
         loads = _dss().Loads
-        for idx, p, q in zip(self._load_idx, p_kw, q_kvar, strict=True):
+        p_l = np.asarray(list(p_kw), dtype=float)
+        q_l = np.asarray(list(q_kvar), dtype=float)
+        if len(p_l) == len(self._is_load):
+            p_l, q_l = p_l[self._is_load], q_l[self._is_load]
+        for idx, p, q in zip(self._load_idx, p_l, q_l, strict=True):
             loads.Idx(idx)
             loads.kW(float(p))
             loads.kvar(float(q))
@@ -442,10 +792,11 @@ class PowerFlow:
     def load_powers(self) -> tuple[np.ndarray, np.ndarray]:
         """Every load's actual P (kW) and Q (kvar) at the solved point."""
         dss = _dss()
-        p = np.empty(len(self._load_idx))
-        q = np.empty(len(self._load_idx))
-        for k, idx in enumerate(self._load_idx):
-            dss.Loads.Idx(idx)
+        n = len(self.feeder.loads)
+        p = np.empty(n)
+        q = np.empty(n)
+        for k, ld in enumerate(self.feeder.loads):
+            dss.Circuit.SetActiveElement(ld.name if ld.is_der else f"Load.{ld.name}")
             s = dss.CktElement.Powers()
             p[k] = sum(s[0::2])
             q[k] = sum(s[1::2])
@@ -475,8 +826,10 @@ class PowerFlow:
         pos = {n: i for i, n in enumerate(self.feeder.nodes)}
         inj = np.zeros(self.feeder.n_nodes, dtype=complex)
         for el in [f"Load.{x}" for x in dss.Loads.AllNames()] + [
-                f"Vsource.{x}" for x in dss.Vsources.AllNames()]:
+                f"Vsource.{x}" for x in dss.Vsources.AllNames()] + self._der_names:
             dss.Circuit.SetActiveElement(el)
+            if not dss.CktElement.Enabled():
+                continue
             flat = np.asarray(dss.CktElement.Currents(), dtype=float)
             c = flat[0::2] + 1j * flat[1::2]
             order = dss.CktElement.NodeOrder()

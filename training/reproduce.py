@@ -112,7 +112,7 @@ def reproduce(
     doc = import_feeder(feeder_dss, ["149", "60"], name="ieee123")
     work = Path(model_dir)
     if quick or not (work / "feeder.json").is_file() or \
-            Feeder.load(work).sha256 != Feeder(doc).sha256:
+            not Feeder.load(work).same_network(Feeder(doc)):
         work = tmp / "ieee123"
         write_feeder(doc, work)
     truth = _truth_for(work, steps, ProfileConfig(seed=0), progress)

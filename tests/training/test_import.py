@@ -69,15 +69,23 @@ def test_feeder_json_round_trip(generated, tmp_path):
     assert json.loads(path.read_text())["opendss"]["entry"] == "gen.dss"
 
 
-@pytest.mark.parametrize(
-    ("kwargs", "message"),
-    [
-        ({"meshed": True}, "feeder is meshed"),
-    ],
-)
-def test_meshed_feeder_is_refused(tmp_path, kwargs, message):
-    path = write_generated_feeder(tmp_path, **kwargs)
-    with pytest.raises(FeederError, match=message):
+def test_meshed_feeder_imports(tmp_path):
+    path = write_generated_feeder(tmp_path, meshed=True)
+    f = Feeder(import_feeder(path, ["m3"]))
+    assert ("m2", "m5", "Line.tie") in f.bus_edges()
+    pf = PowerFlow(f)
+    dss.Text.Command("Set Tolerance=1e-12")
+    pf.solve()
+    v, inj = pf.voltages_v(), pf.injections_a()
+    assert np.linalg.norm(f.ybus_s @ v - inj) / np.linalg.norm(inj) <= 1e-8
+
+
+def test_unknown_element_kind_is_refused_by_name(tmp_path):
+    path = write_generated_feeder(tmp_path)
+    path.write_text(path.read_text().replace(
+        "Set VoltageBases", "New Isource.inj bus1=m2 amps=5\nSet VoltageBases"))
+    with pytest.raises(FeederError, match=r"Isource\.inj: element kind 'isource' cannot be "
+                                          "modelled"):
         import_feeder(path, ["m3"])
 
 

@@ -39,7 +39,10 @@ def test_feeder_matches_reference_base_case(reference_dss):
 
 def test_shipped_model_is_current():
     doc = import_feeder(FEEDER_DSS, ["149", "60"], name="ieee123")
-    assert Feeder(doc).sha256 == Feeder.load(MODEL_DIR).sha256
+    shipped = Feeder.load(MODEL_DIR)
+    assert Feeder(doc).same_network(shipped)
+    assert {b["name"]: b["nodes1"] for b in doc["branches"]} == {
+        b["name"]: b["nodes1"] for b in shipped.data["branches"]}
 
 
 def test_ybus_times_v_equals_injections(ieee123):
