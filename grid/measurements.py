@@ -13,6 +13,13 @@ Every measurement kind has a fixed set of *channels* (scalar values)::
     power              p_kw, q_kvar       load power (smart meter or pseudo)
     zero_injection     (none)             a bus with no load: every node injects 0
     voltage_magnitude  vm_pu              a voltmeter at a bus phase
+    tap_position       tap                a regulator's position, steps from neutral
+    capacitor_state    closed             a capacitor's closed steps (true/false for one)
+    switch_state       closed             a switch closed (true) or open (false)
+
+The last three are *discrete* measurements, as SCADA telemeters them: exact, no sigma.
+They say the feeder's state (:class:`grid.feeder.FeederState`), whose admittance the
+estimators use; an element the snapshot does not report is taken in its imported state.
 
 Errors follow the paper: maximum error = 3 sigma; PMU errors are relative in magnitude
 and absolute in angle; power errors are relative to the value. The sigma a snapshot
@@ -32,20 +39,27 @@ import numpy as np
 import yaml
 
 from grid.errors import InvalidMeasurement, InvalidScenario
-from grid.feeder import PHASES, Feeder
+from grid.feeder import PHASES, Feeder, FeederState
 
-KINDS = ("voltage_phasor", "current_phasor", "power", "zero_injection", "voltage_magnitude")
+DISCRETE_KINDS = ("tap_position", "capacitor_state", "switch_state")
+KINDS = ("voltage_phasor", "current_phasor", "power", "zero_injection", "voltage_magnitude",
+         *DISCRETE_KINDS)
 CHANNELS: dict[str, tuple[str, ...]] = {
     "voltage_phasor": ("vm_pu", "va_deg"),
     "current_phasor": ("i_a", "ia_deg"),
     "power": ("p_kw", "q_kvar"),
     "zero_injection": (),
     "voltage_magnitude": ("vm_pu",),
+    "tap_position": ("tap",),
+    "capacitor_state": ("closed",),
+    "switch_state": ("closed",),
 }
 SIGMA_KEYS: dict[str, tuple[str, ...]] = {
     **{k: tuple(f"sigma_{c}" for c in v) for k, v in CHANNELS.items()},
     "zero_injection": ("sigma_i_pu",),  # each node's real and imaginary injection
+    **{k: () for k in DISCRETE_KINDS},
 }
+_STATE_KIND = {"tap_position": "tap", "capacitor_state": "capacitor", "switch_state": "switch"}
 SOURCES = ("smart_meter", "pseudo")
 MAX_MEASUREMENTS = 10_000
 # floors keep weights finite where a value is (nearly) zero
@@ -279,6 +293,12 @@ class Measurement:
     def to_json(self) -> dict[str, Any]:
         """The measurement in snapshot JSON form."""
         d: dict[str, Any] = {"id": self.id, "type": self.kind}
+        if self.kind in DISCRETE_KINDS:
+            d["element"] = self.element
+            key = CHANNELS[self.kind][0]
+            v = self.values[0]
+            d[key] = int(v) if self.kind != "switch_state" else bool(v)
+            return d
         if self.kind == "power":
             d["load"] = self.element
         else:
@@ -465,6 +485,7 @@ class MeasurementPlan:
         load_p_kw: np.ndarray,
         load_q_kvar: np.ndarray,
         rng: np.random.Generator | None,
+        states: Mapping[str, np.ndarray | None] | None = None,
     ) -> tuple[np.ndarray, np.ndarray]:
         """Measured values and their sigmas for many steps at once.
 
@@ -474,6 +495,8 @@ class MeasurementPlan:
             load_p_kw: (steps, loads) load powers.
             load_q_kvar: (steps, loads).
             rng: noise generator; None draws no noise (noiseless values, same sigmas).
+            states: the truth's discrete states, ``{"taps", "capacitors", "switches"}``
+                each (steps, elements); missing ones are the feeder's imported state.
 
         Returns:
             (values, sigmas), both (steps, channels) in :attr:`channel_labels` order.
@@ -509,6 +532,18 @@ class MeasurementPlan:
                     measured = arr * (1.0 + noise(arr, m.rel_sigma))
                     cols.append(measured)
                     sig.append(np.maximum(np.abs(measured) * m.rel_sigma, _MIN_SIGMA_KW))
+            elif m.kind in DISCRETE_KINDS:
+                key = {"tap_position": "taps", "capacitor_state": "capacitors",
+                       "switch_state": "switches"}[m.kind]
+                arr = (states or {}).get(key)
+                if arr is None:
+                    default = self.feeder.default_state
+                    val = float({"taps": default.taps, "capacitors": default.capacitors,
+                                 "switches": default.switches}[key][m.truth_column])
+                    cols.append(np.full(steps, val))
+                else:
+                    cols.append(np.atleast_2d(arr)[:, m.truth_column].astype(float))
+                sig.append(np.zeros(steps))
         if not cols:
             return np.zeros((steps, 0)), np.zeros((steps, 0))
         return np.stack(cols, axis=1), np.stack(sig, axis=1)
@@ -526,6 +561,8 @@ class MeasurementPlan:
             sg: tuple[float, ...] = tuple(float(s) for s in sigmas[k:k + n])
             if m.kind == "zero_injection":
                 sg = (self.zero_injection_sigma_pu(),)
+            elif m.kind in DISCRETE_KINDS:
+                sg = ()
             out.append(Measurement(
                 id=m.id, kind=m.kind, bus=m.bus, phase=m.phase, element=m.element,
                 source=m.source, values=tuple(float(x) for x in values[k:k + n]),
@@ -654,6 +691,19 @@ def make_plan(feeder: Feeder, scenario: Scenario) -> MeasurementPlan:
         plan.append(PlannedMeasurement(
             id=f"vm-{b}-{ph}", kind="voltage_magnitude", bus=b, phase=ph,
             rel_sigma=scenario.voltage_magnitude / sig, nodes=(n,), truth_column=n))
+    # what SCADA telemeters of the feeder's state: every tap, capacitor and switch
+    for k, r in enumerate(feeder.regulators):
+        plan.append(PlannedMeasurement(id=f"tap-{r.name.split('.', 1)[-1]}",
+                                       kind="tap_position", bus=r.bus, element=r.name,
+                                       truth_column=k))
+    for k, c in enumerate(feeder.capacitors):
+        plan.append(PlannedMeasurement(id=f"cap-{c.name.split('.', 1)[-1]}",
+                                       kind="capacitor_state", bus=c.bus, element=c.name,
+                                       nodes=c.nodes, truth_column=k))
+    for k, sw in enumerate(feeder.switches):
+        plan.append(PlannedMeasurement(id=f"sw-{sw.name.split('.', 1)[-1]}",
+                                       kind="switch_state", bus=sw.bus1, element=sw.name,
+                                       truth_column=k))
     return MeasurementPlan(feeder=feeder, scenario=scenario, measurements=plan)
 
 
@@ -717,6 +767,11 @@ def parse_snapshot(
             problems.append(f"{where}: unknown type {kind!r}; expected one of {', '.join(KINDS)}")
             continue
         before = len(problems)
+        if kind in DISCRETE_KINDS:
+            m = _parse_discrete(feeder, item, mid, kind, where, problems)
+            if m is not None and len(problems) == before:
+                out.append(m)
+            continue
         vals: list[float] = []
         for c in CHANNELS[kind]:
             v = item.get(c)
@@ -801,6 +856,65 @@ def parse_snapshot(
     if problems:
         raise InvalidMeasurement(problems)
     return out
+
+
+def _parse_discrete(feeder: Feeder, item: Mapping[str, Any], mid: str, kind: str,
+                    where: str, problems: list[str]) -> Measurement | None:
+    """A tap position, capacitor state or switch state, checked against the feeder."""
+    ename = item.get("element")
+    hit = feeder.state_index.get(ename.lower()) if isinstance(ename, str) else None
+    want = _STATE_KIND[kind]
+    if hit is None or hit[0] != want:
+        what = {"tap": "regulator", "capacitor": "capacitor", "switch": "switch"}[want]
+        problems.append(f"{where}: unknown {what} {ename!r}")
+        return None
+    k = hit[1]
+    key = CHANNELS[kind][0]
+    v = item.get(key)
+    if kind == "switch_state":
+        ok = isinstance(v, bool) or (_is_number(v) and v in (0, 1))
+        if not ok:
+            problems.append(f"{where}: {key!r} must be true or false, got {v!r}")
+            return None
+        sw = feeder.switches[k]
+        return Measurement(id=mid, kind=kind, bus=sw.bus1, phase=None, element=sw.name,
+                           source=None, values=(float(bool(v)),), sigmas=())
+    if kind == "capacitor_state" and isinstance(v, bool):
+        v = feeder.capacitors[k].num_steps if v else 0
+    if not _is_number(v) or not math.isfinite(v) or v != int(v):
+        problems.append(f"{where}: {key!r} must be a whole number, got {v!r}")
+        return None
+    if kind == "tap_position":
+        r = feeder.regulators[k]
+        lo, hi = r.tap_range
+        if not lo <= v <= hi:
+            problems.append(f"{where}: tap {int(v)} outside {r.name}'s range {lo}..{hi}")
+            return None
+        return Measurement(id=mid, kind=kind, bus=r.bus, phase=None, element=r.name,
+                           source=None, values=(float(v),), sigmas=())
+    c = feeder.capacitors[k]
+    if not 0 <= v <= c.num_steps:
+        problems.append(f"{where}: {int(v)} closed steps outside {c.name}'s 0..{c.num_steps}")
+        return None
+    return Measurement(id=mid, kind=kind, bus=c.bus, phase=None, element=c.name, source=None,
+                       values=(float(v),), sigmas=(), nodes=c.nodes)
+
+
+def feeder_state(feeder: Feeder, measurements: Sequence[Any]) -> FeederState:
+    """The feeder state a snapshot reports: its discrete measurements over the default.
+
+    Raises:
+        FeederError: a value outside its element's range (parsed snapshots are checked
+            already).
+    """
+    if not (feeder.regulators or feeder.capacitors or feeder.switches):
+        return feeder.default_state
+    changes: dict[str, int | bool] = {}
+    for m in measurements:
+        if m.kind in DISCRETE_KINDS:
+            v = m.values[0]
+            changes[m.element] = bool(v) if m.kind == "switch_state" else round(v)
+    return feeder.state_with(changes) if changes else feeder.default_state
 
 
 def default_sigma_rules(kind: str, planned: PlannedMeasurement | None,

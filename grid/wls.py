@@ -95,7 +95,7 @@ import time
 import weakref
 from collections.abc import Sequence
 from dataclasses import dataclass
-from functools import lru_cache
+from functools import cached_property, lru_cache
 from itertools import chain, pairwise
 from typing import Any, Protocol
 
@@ -107,8 +107,14 @@ from scipy.stats import chi2
 
 from grid.errors import ConvergenceError, InvalidMeasurement, NotObservableError
 from grid.estimate import Estimate, WlsDiagnostics
-from grid.feeder import S_BASE_VA, Feeder
-from grid.measurements import CHANNELS, SIGMA_KEYS, MeasurementBlock
+from grid.feeder import S_BASE_VA, Feeder, FeederState
+from grid.measurements import (
+    CHANNELS,
+    DISCRETE_KINDS,
+    SIGMA_KEYS,
+    MeasurementBlock,
+    feeder_state,
+)
 from grid.util import OwnerCache
 
 KW_PER_PU = S_BASE_VA / 1e3  # 1 p.u. of power is 1000 kW
@@ -118,10 +124,18 @@ LOAD_EXPONENTS: dict[int, tuple[int, int]] = {
 voltage band (model 4 with OpenDSS's default CVR factors). Model 8 (ZIP) needs
 coefficients feeder.json does not keep: its elements get no phase-split rows."""
 FACTORIZATIONS = ("auto", "dense", "sparse")
+FORMULATIONS = ("auto", "reduced", "sparse")
 _PHASE_DEG = {"a": 0.0, "b": -120.0, "c": 120.0}
 _CACHE_SIZE = 64
 _RANK_TOL = 1e-9
 _DENSE_MAX = 4000  # "auto": reduced states up to this size are factorized densely
+# "auto": feeders up to this many nodes use the dense reduced state, larger ones the
+# sparse constrained formulation (SparseWlsEstimator): the reduction needs the dense
+# inverse of the admittance matrix, cubic in the node count
+_DENSE_NODES = 1500
+_STIFF_PU = 1e4  # "auto": a series element above this admittance (p.u.) asks for "sparse"
+_KIRCHHOFF_SIGMA = 3e-7  # relative weight of a Kirchhoff row in the augmented system
+_AUG_PIVOT_TOL = 1e-14  # a smaller pivot of the equilibrated augmented LU: examine it
 # Once the update is this small the gain is kept (chord steps). The gradient is still
 # recomputed every iteration, so the fixed point is the same; near the solution Gauss-
 # Newton's steps shrink about quadratically, so the kept gain (used for the covariances
@@ -156,7 +170,12 @@ class WlsOptions:
             residual: a gross error there barely shows in the residual.
         covariance: compute standard deviations and normalized residuals (without them
             there is no bad-data removal either).
-        factorization: ``dense`` (LAPACK Cholesky), ``sparse`` (SuperLU) or ``auto``.
+        factorization: ``dense`` (LAPACK Cholesky), ``sparse`` (SuperLU) or ``auto``
+            (of the reduced gain).
+        formulation: ``reduced`` (dense reduced state), ``sparse`` (full state with
+            Kirchhoff's law as constraints, :class:`SparseWlsEstimator`) or ``auto``
+            (reduced up to 1,500 nodes without regulators or stiff series elements,
+            sparse otherwise).
     """
 
     max_iterations: int = 30
@@ -170,10 +189,13 @@ class WlsOptions:
     omega_min: float = 1e-4
     covariance: bool = True
     factorization: str = "auto"
+    formulation: str = "auto"
 
     def __post_init__(self) -> None:
         if self.factorization not in FACTORIZATIONS:
             raise ValueError(f"factorization must be one of {', '.join(FACTORIZATIONS)}")
+        if self.formulation not in FORMULATIONS:
+            raise ValueError(f"formulation must be one of {', '.join(FORMULATIONS)}")
         if self.max_iterations < 1 or self.tolerance_pu <= 0:
             raise ValueError("max_iterations must be >= 1 and tolerance_pu > 0")
 
@@ -208,11 +230,12 @@ class _Network:
         v_flat: the no-load voltage profile, the flat start.
     """
 
-    def __init__(self, feeder: Feeder) -> None:
+    def __init__(self, feeder: Feeder, state: FeederState | None = None) -> None:
         self.feeder = feeder
+        self.state = state or feeder.default_state
         n = feeder.n_nodes
         self.n = n
-        y = feeder.ybus_pu.tocsr()
+        y = feeder.ybus_pu_at(self.state).tocsr()
         y.sum_duplicates()
         self.y = y
         el_from: list[int] = []
@@ -238,23 +261,63 @@ class _Network:
         is_src = np.zeros(n, dtype=bool)
         is_src[self.src] = True
         self.other = np.flatnonzero(~is_src)
-        self.z_oo, self.z_os, self.floating_nodes = self._impedance()
-        vs = np.array([np.exp(1j * math.radians(_PHASE_DEG[feeder.node_phase[i]]))
-                       for i in self.src])
-        flat = np.zeros(n, dtype=complex)
-        flat[self.src] = vs
-        flat[self.other] = self.z_os @ vs
-        self.v_flat = flat
+        self.v_source = np.array([np.exp(1j * math.radians(_PHASE_DEG[feeder.node_phase[i]]))
+                                  for i in self.src])
+
+    @cached_property
+    def _dense_impedance(self) -> tuple[np.ndarray, np.ndarray, list[int]]:
+        return self._impedance()
+
+    @property
+    def z_oo(self) -> np.ndarray:
+        """Pseudo-inverse of the admittance matrix without the source nodes (dense)."""
+        return self._dense_impedance[0]
+
+    @property
+    def z_os(self) -> np.ndarray:
+        """No-load response of the other nodes to the source voltages (dense)."""
+        return self._dense_impedance[1]
+
+    @property
+    def floating_nodes(self) -> list[int]:
+        """Nodes with an electrically floating component."""
+        return self._dense_impedance[2]
+
+    @cached_property
+    def y_oo_lu(self) -> Any:
+        """Sparse LU of the admittance matrix without the source nodes.
+
+        A tiny anti-float admittance to ground sits on its diagonal, as OpenDSS keeps a
+        floating part at zero.
+        """
+        o = self.other
+        y_oo = self.y[o][:, o].tocsc()
+        d = np.abs(y_oo.diagonal())
+        y_oo = (y_oo + sp.diags(1e-9 * np.maximum(d, d.max() * 1e-6))).tocsc()
+        return spla.splu(y_oo)
+
+    @cached_property
+    def v_flat(self) -> np.ndarray:
+        """The no-load voltage profile, the flat start."""
+        flat = np.zeros(self.n, dtype=complex)
+        flat[self.src] = self.v_source
+        if self.n <= _DENSE_NODES:
+            flat[self.other] = self.z_os @ self.v_source
+        else:
+            rhs = -(self.y[self.other][:, self.src] @ self.v_source)
+            flat[self.other] = self.y_oo_lu.solve(rhs)
+        return flat
 
     def _impedance(self) -> tuple[np.ndarray, np.ndarray, list[int]]:
         """Pseudo-inverse of the admittance matrix without the source, by a dense SVD.
 
-        Done once per feeder (cubic in the node count). A null space is an electrically
-        floating part; the pseudo-inverse gives it no voltage.
+        Done once per feeder and state (cubic in the node count). A null space is an
+        electrically floating part; the pseudo-inverse gives it no voltage.
         """
         yd = self.y.toarray()
         o, s_ = self.other, self.src
-        u, sv, vh = np.linalg.svd(yd[np.ix_(o, o)])
+        y_oo = yd[np.ix_(o, o)]
+        u, sv, vh = np.linalg.svd(y_oo)
         keep = sv > _RANK_TOL * sv[0]
         z_oo = (vh[keep].conj().T / sv[keep]) @ u[:, keep].conj().T
         z_os = -z_oo @ yd[np.ix_(o, s_)]
@@ -263,16 +326,22 @@ class _Network:
         return z_oo, z_os, floating
 
 
-_NETWORKS: weakref.WeakKeyDictionary[Feeder, _Network] = weakref.WeakKeyDictionary()
+_NETWORKS: weakref.WeakKeyDictionary[Feeder, dict[FeederState, _Network]] = \
+    weakref.WeakKeyDictionary()
 _LOCK = threading.RLock()  # the network cache is shared by the service's worker threads
+_NETWORKS_PER_FEEDER = 16
 
 
-def _network(feeder: Feeder) -> _Network:
+def _network(feeder: Feeder, state: FeederState | None = None) -> _Network:
+    st = state or feeder.default_state
     with _LOCK:
-        net = _NETWORKS.get(feeder)
+        nets = _NETWORKS.setdefault(feeder, {})
+        net = nets.get(st)
         if net is None:
-            net = _Network(feeder)
-            _NETWORKS[feeder] = net
+            net = _Network(feeder, st)
+            if len(nets) >= _NETWORKS_PER_FEEDER:
+                nets.pop(next(iter(nets)))
+            nets[st] = net
         return net
 
 
@@ -407,10 +476,11 @@ class WlsEstimator:
     """
 
     def __init__(self, feeder: Feeder, layout: Sequence[MeasurementLike],
-                 options: WlsOptions | None = None) -> None:
+                 options: WlsOptions | None = None, state: FeederState | None = None) -> None:
         self.feeder = feeder
         self.options = options or WlsOptions()
-        self.net = _network(feeder)
+        self.state = state or feeder.default_state
+        self.net = _network(feeder, self.state)
         self.key = layout_key(layout)
         self.ids = [m.id for m in layout]
         self.n_meas = len(layout)
@@ -470,6 +540,8 @@ class WlsEstimator:
                 else:
                     power_meas.append(k)
                     power_load.append(f.loads.index(ld))
+            elif m.kind in DISCRETE_KINDS:
+                continue  # the state: already in the admittance this estimator uses
             else:
                 problems.append(f"measurement {m.id!r}: WLS cannot use type {m.kind!r}")
         if problems:
@@ -568,8 +640,9 @@ class WlsEstimator:
             return None
         r = offset + pos[0]
         vb = f.v_base_v
-        return {nd: complex(br.yprim_s[r, c] * vb[nd]) for c, nd in enumerate(br.nodes)
-                if br.yprim_s[r, c] != 0}
+        yp = f.branch_yprim_s(br, self.state)
+        return {nd: complex(yp[r, c] * vb[nd]) for c, nd in enumerate(br.nodes)
+                if yp[r, c] != 0}
 
     # --- numbers of one snapshot ---------------------------------------------------------
 
@@ -982,6 +1055,534 @@ class WlsEstimator:
         return out
 
 
+# --- the sparse constrained formulation -----------------------------------------------------
+
+
+class SparseWlsEstimator(WlsEstimator):
+    """WLS in the full state ``x = [V, I]`` with Kirchhoff's law as linear constraints.
+
+    The reduced state of :class:`WlsEstimator` needs the dense inverse of the admittance
+    matrix, whose cost grows with the cube of the node count. Here nothing is reduced:
+    the state holds every node voltage and every load element current, the measurement
+    rows are sparse in it, and Kirchhoff's law at every node with a known injection
+    (``Y V - inc I = 0``; the source's and the free injections' nodes have no such row)
+    is kept exactly by Gauss-Newton on the equality-constrained problem. Each iteration
+    solves the sparse KKT system::
+
+        [ H^T H   C^T ] [dx]   [H^T r ]
+        [ C       0   ] [ l] = [ -C x ]
+
+    with SuperLU. The measurement rows, their whitening, the start and the chi-square
+    test are those of the reduced formulation, so both give the same estimate.
+
+    Statistics: ``Cov(x)`` is the upper-left block of the KKT inverse; node standard
+    deviations come from solves for the voltage columns (in chunks), normalized
+    residuals from solves for the largest residuals' rows only (the largest normalized
+    residual is among them in practice). Observability: a singular or numerically
+    singular KKT matrix; the nodes named are those a null direction (found by inverse
+    iteration) moves.
+
+    Args:
+        feeder: the feeder.
+        layout: the measurements (values not read).
+        options: estimator settings.
+        state: the feeder's discrete state (taps, capacitors, switches).
+    """
+
+    _LNR_ROWS = 24  # rows whose normalized residual is computed
+    _COV_CHUNK = 256
+
+    def _build(self, layout: Sequence[MeasurementLike]) -> None:
+        f = self.feeder
+        net = self.net
+        problems: list[str] = []
+        lin_rows: list[dict[int, complex]] = []
+        lin_meas: list[int] = []
+        zi_buses: set[str] = set()
+        power_meas: list[int] = []
+        power_load: list[int] = []
+        vm_meas: list[int] = []
+        vm_node: list[int] = []
+        for k, m in enumerate(layout):
+            if m.kind in ("voltage_phasor", "voltage_magnitude"):
+                node = f.node_index.get(f"{m.bus}.{m.phase}")
+                if node is None:
+                    problems.append(f"measurement {m.id!r}: no node {m.bus}.{m.phase}")
+                elif m.kind == "voltage_phasor":
+                    lin_rows.append({node: 1.0 + 0j})
+                    lin_meas.append(k)
+                else:
+                    vm_meas.append(k)
+                    vm_node.append(node)
+            elif m.kind == "current_phasor":
+                row = self._current_row(m, problems)
+                if row is not None:
+                    lin_rows.append(row)
+                    lin_meas.append(k)
+            elif m.kind == "zero_injection":
+                if str(m.bus) not in f.bus_nodes:
+                    problems.append(f"measurement {m.id!r}: unknown bus {m.bus!r}")
+                elif str(m.bus) == f.source_bus or any(ld.bus == m.bus for ld in f.loads):
+                    problems.append(f"measurement {m.id!r}: bus {m.bus} has a load or the "
+                                    "source, it cannot be a zero-injection bus")
+                else:
+                    zi_buses.add(str(m.bus))
+            elif m.kind == "power":
+                ld = f.load_by_name.get(str(m.element).lower())
+                if ld is None:
+                    problems.append(f"measurement {m.id!r}: unknown load {m.element!r}")
+                else:
+                    power_meas.append(k)
+                    power_load.append(f.loads.index(ld))
+            elif m.kind in DISCRETE_KINDS:
+                continue
+            else:
+                problems.append(f"measurement {m.id!r}: WLS cannot use type {m.kind!r}")
+        if problems:
+            raise InvalidMeasurement(problems)
+        n, ne = net.n, net.ne
+        self.nu = n + ne
+        self.n_state_full = 2 * self.nu
+        load_buses = {ld.bus for ld in f.loads}
+        free = {nd for b in f.bus_names if b not in zi_buses and b not in load_buses
+                and b != f.source_bus for nd in f.bus_nodes[b]}
+        self.free_nodes = np.asarray(sorted(free), dtype=int)
+        keep = np.ones(n, dtype=bool)
+        keep[net.src] = False
+        keep[self.free_nodes] = False
+        cons = np.flatnonzero(keep)
+        # constraints, complex rows over u = [V, I], each scaled to unit size
+        c_cplx = sp.hstack([net.y[cons], -net.inc[cons]]).tocsr()
+        scale = 1.0 / np.maximum(abs(c_cplx).max(axis=1).toarray().ravel(), 1e-30)
+        c_cplx = sp.diags(scale) @ c_cplx
+        self.c_real = _real_sparse(c_cplx)
+        self.n_cons = self.c_real.shape[0]
+        # reduced-formulation bookkeeping the shared code reads
+        self.n_state = self.n_state_full - self.n_cons
+        self.ns = len(net.src)
+        self.el_cols = n + np.arange(ne)
+
+        # phasor rows: complex-linear in V
+        self.lin_meas = np.asarray(lin_meas, dtype=int)
+        li, lj, lc = [], [], []
+        for i, row in enumerate(lin_rows):
+            for j, c in row.items():
+                li.append(i)
+                lj.append(j)
+                lc.append(c)
+        self.lin_i = np.asarray(li, dtype=int)
+        self.lin_j = np.asarray(lj, dtype=int)
+        self.lin_c = np.asarray(lc, dtype=complex)
+        self.n_lin_rows = 2 * len(lin_rows)
+
+        # power rows: the elements of each measured load
+        self.power_meas = np.asarray(power_meas, dtype=int)
+        groups = [net.load_elements[ld] for ld in power_load]
+        self.pw_el = np.asarray([e for g in groups for e in g], dtype=int)
+        self.pw_row_of_el = np.asarray([k for k, g in enumerate(groups) for _ in g], dtype=int)
+        self.pw_count = np.asarray([len(g) for g in groups], dtype=float)
+        self.vm_meas = np.asarray(vm_meas, dtype=int)
+        self.vm_node = np.asarray(vm_node, dtype=int)
+        split_a: list[int] = []
+        split_b: list[int] = []
+        split_k: list[tuple[int, int]] = []
+        for k, ld in enumerate(f.loads):
+            elems = net.load_elements[k]
+            if len(elems) > 1 and ld.model in LOAD_EXPONENTS:
+                for a, b in pairwise(elems):
+                    split_a.append(a)
+                    split_b.append(b)
+                    split_k.append(LOAD_EXPONENTS[ld.model])
+        self.split_a = np.asarray(split_a, dtype=int)
+        self.split_b = np.asarray(split_b, dtype=int)
+        self.split_k = np.asarray(split_k, dtype=float).reshape(-1, 2)
+        n_nl = 2 * len(power_meas) + len(vm_node) + 2 * len(split_a)
+        self.n_rows = self.n_lin_rows + n_nl
+        self.row_meas = np.concatenate([
+            np.repeat(self.lin_meas, 2), np.repeat(self.power_meas, 2), self.vm_meas,
+            np.full(2 * len(split_a), -1)]).astype(int)
+
+    # --- rows -------------------------------------------------------------------------------
+
+    def _element_dq(self, u: np.ndarray, els: np.ndarray
+                    ) -> tuple[np.ndarray, ...]:
+        """Per element: voltage U, current I, power S and the (row, col, dP, dQ) entries.
+
+        ``dS = conj(I) dU + U conj(dI)`` over the real state (Re, Im interleaved).
+        """
+        net = self.net
+        a = net.el_from[els]
+        b = net.el_to[els]
+        cur = u[self.el_cols[els]]
+        vol = u[a] - np.where(b >= 0, u[np.maximum(b, 0)], 0.0)
+        ir, ii = cur.real, cur.imag
+        ur, ui = vol.real, vol.imag
+        k = np.arange(len(els))
+        has_b = b >= 0
+        # columns: V_a (re, im), V_b (re, im) where b exists, I_e (re, im)
+        cols = [2 * a, 2 * a + 1, 2 * np.maximum(b, 0), 2 * np.maximum(b, 0) + 1,
+                2 * self.el_cols[els], 2 * self.el_cols[els] + 1]
+        dp = [ir, ii, -ir, -ii, ur, ui]
+        dq = [-ii, ir, ii, -ir, ui, -ur]
+        mask = [np.ones_like(has_b), np.ones_like(has_b), has_b, has_b,
+                np.ones_like(has_b), np.ones_like(has_b)]
+        return vol, cur, vol * np.conj(cur), k, cols, dp, dq, mask
+
+    def _rows(self, u: np.ndarray, snap: _Snapshot, weight: np.ndarray
+              ) -> tuple[sp.csr_matrix, np.ndarray]:
+        """Whitened Jacobian (sparse) and residual of every row at ``u``."""
+        rr: list[np.ndarray] = []
+        cc: list[np.ndarray] = []
+        vv: list[np.ndarray] = []
+        res = np.empty(self.n_rows)
+        nl0 = self.n_lin_rows
+        w_lin = weight[:nl0]
+        if nl0:
+            i, j = self.lin_i, self.lin_j
+            c = snap.beta[i] * self.lin_c
+            sa = (snap.s_along * w_lin[0::2])[i]
+            sx = (snap.s_across * w_lin[1::2])[i]
+            rr += [2 * i, 2 * i, 2 * i + 1, 2 * i + 1]
+            cc += [2 * j, 2 * j + 1, 2 * j, 2 * j + 1]
+            vv += [c.real * sa, -c.imag * sa, c.imag * sx, c.real * sx]
+            lin_val = np.zeros(len(self.lin_meas), dtype=complex)
+            np.add.at(lin_val, i, c * u[j])
+            res[0:nl0:2] = snap.z_along * w_lin[0::2] - lin_val.real * snap.s_along * w_lin[0::2]
+            res[1:nl0:2] = -lin_val.imag * snap.s_across * w_lin[1::2]
+        off = nl0
+        npw = len(self.power_meas)
+        if npw:
+            sc = snap.pq_scale * weight[off:off + 2 * npw].reshape(npw, 2)
+            _vol, _cur, s_el, _k, cols, dp, dq, mask = self._element_dq(u, self.pw_el)
+            row = self.pw_row_of_el
+            for col, p_, q_, m_ in zip(cols, dp, dq, mask, strict=True):
+                rr += [off + 2 * row[m_], off + 2 * row[m_] + 1]
+                cc += [col[m_], col[m_]]
+                vv += [p_[m_] * sc[row[m_], 0], q_[m_] * sc[row[m_], 1]]
+            s_m = np.zeros(npw, dtype=complex)
+            np.add.at(s_m, row, s_el)
+            rp = res[off:off + 2 * npw].reshape(npw, 2)
+            rp[:, 0] = (snap.pq_target[:, 0] - s_m.real) * sc[:, 0]
+            rp[:, 1] = (snap.pq_target[:, 1] - s_m.imag) * sc[:, 1]
+            off += 2 * npw
+        nv = len(self.vm_node)
+        if nv:
+            vn = u[self.vm_node]
+            va = np.maximum(np.abs(vn), 1e-12)
+            sc_v = snap.vm_scale * weight[off:off + nv]
+            rows_v = off + np.arange(nv)
+            rr += [rows_v, rows_v]
+            cc += [2 * self.vm_node, 2 * self.vm_node + 1]
+            vv += [vn.real / va * sc_v, vn.imag / va * sc_v]
+            res[off:off + nv] = (snap.vm_target - va) * sc_v
+            off += nv
+        k2 = len(self.split_a)
+        if k2:
+            self._split_sparse(u, weight[off:], off, rr, cc, vv, res)
+        h = sp.csr_matrix((np.concatenate(vv), (np.concatenate(rr), np.concatenate(cc))),
+                          shape=(self.n_rows, self.n_state_full))
+        return h, res
+
+    def _split_sparse(self, u: np.ndarray, weight: np.ndarray, off: int, rr: list,
+                      cc: list, vv: list, res: np.ndarray) -> None:
+        """Rows ``F = S_a g(|U_b|) - S_b g(|U_a|)`` (P and Q) of the phase splits."""
+        k2 = len(self.split_a)
+        sw = weight[:2 * k2].reshape(k2, 2) / self.options.structural_sigma_pu
+        kx = self.split_k
+        parts = []
+        for els in (self.split_a, self.split_b):
+            vol, _cur, s_el, _k, cols, dp, dq, mask = self._element_dq(u, els)
+            absu = np.maximum(np.abs(vol), 1e-12)
+            parts.append((vol, s_el, cols, dp, dq, mask, absu))
+        (va_, sa_, cols_a, dpa, dqa, ma, ua), (vb_, sb_, cols_b, dpb, dqb, mb, ub) = parts
+        pq_a = np.stack([sa_.real, sa_.imag], axis=1)
+        pq_b = np.stack([sb_.real, sb_.imag], axis=1)
+        ga, gb = ua[:, None] ** kx, ub[:, None] ** kx
+        dga, dgb = kx * ua[:, None] ** (kx - 1), kx * ub[:, None] ** (kx - 1)
+        rows = off + 2 * np.arange(k2)
+        for cols, dp, dq, m_, coef_s, other_abs_coef, vol, absu in (
+                (cols_a, dpa, dqa, ma, gb, -pq_b * dga, va_, ua),
+                (cols_b, dpb, dqb, mb, -ga, pq_a * dgb, vb_, ub)):
+            # dS part
+            for col, p_, q_, mk in zip(cols, dp, dq, m_, strict=True):
+                rr += [rows[mk], rows[mk] + 1]
+                cc += [col[mk], col[mk]]
+                vv += [p_[mk] * coef_s[mk, 0] * sw[mk, 0], q_[mk] * coef_s[mk, 1] * sw[mk, 1]]
+            # d|U| part: (Ur dUr + Ui dUi)/|U| on node a, minus on node b
+            dr, di = vol.real / absu, vol.imag / absu
+            for col, val, mk in ((cols[0], dr, m_[0]), (cols[1], di, m_[1]),
+                                 (cols[2], -dr, m_[2]), (cols[3], -di, m_[3])):
+                for q in (0, 1):
+                    rr.append(rows[mk] + q)
+                    cc.append(col[mk])
+                    vv.append(val[mk] * other_abs_coef[mk, q] * sw[mk, q])
+        fs = pq_a * gb - pq_b * ga
+        res[off:off + 2 * k2] = -(fs * sw).ravel()
+
+    # --- Gauss-Newton -----------------------------------------------------------------------
+
+    def _start(self, snap: _Snapshot, start: np.ndarray | None) -> np.ndarray:
+        """The start: voltages from ``start`` (the no-load profile if None).
+
+        Each measured load's element currents are its measured power at those voltages,
+        refined by sweeps of the sparse admittance solve.
+        """
+        net = self.net
+        if start is None:
+            v = net.v_flat.copy()
+        else:
+            v = np.asarray(start)
+            if v.shape != (net.n,) or not np.isfinite(v).all():
+                raise ValueError(f"start must hold {net.n} finite complex node voltages (p.u.)")
+            v = v.astype(complex)
+        u = np.zeros(self.nu, dtype=complex)
+        u[:net.n] = v
+        if len(self.pw_el):
+            s_meas = (snap.pq_target[:, 0] + 1j * snap.pq_target[:, 1])[self.pw_row_of_el]
+            share = s_meas / self.pw_count[self.pw_row_of_el]
+            cols = self.el_cols[self.pw_el]
+            a, b = net.el_from[self.pw_el], net.el_to[self.pw_el]
+            o = net.other
+            ys = net.y[o][:, net.src] @ u[net.src]
+            for _ in range(_START_SWEEPS):
+                u_el = u[a] - np.where(b >= 0, u[np.maximum(b, 0)], 0.0)
+                ok = np.abs(u_el) > 1e-6
+                u[cols[ok]] = np.conj(share[ok] / u_el[ok])
+                inj = net.inc @ u[net.n:net.n + net.ne]
+                u[o] = net.y_oo_lu.solve(inj[o] - ys)
+        return u.view(np.float64).copy()
+
+    def _solve(self, snap: _Snapshot, x0: np.ndarray, weight: np.ndarray) -> _Solution:
+        """Gauss-Newton on the constrained problem from ``x0``."""
+        opts = self.options
+        x = x0.copy()
+        step = prev_step = math.inf
+        n_fac = 0
+        lu = None
+        nv2 = 2 * self.net.n
+        for it in range(1, opts.max_iterations + 1):
+            h, r = self._rows(x.view(complex), snap, weight)
+            if lu is None or n_fac < 2 or step > _CHORD_STEP_PU or step > 0.05 * prev_step:
+                lu = self._factor_kkt(h, check=it == 1)
+                n_fac += 1
+            dx = lu.step(r, -(self.c_real @ x))
+            if not np.isfinite(dx).all():
+                raise ConvergenceError(f"WLS diverged at iteration {it}")
+            x += dx
+            prev_step, step = step, float(np.abs(dx[:nv2].view(complex)).max())
+            if step < opts.tolerance_pu:
+                break
+            if step > 10.0:
+                raise ConvergenceError(
+                    f"WLS diverged at iteration {it}: a node voltage moved {step:.3g} p.u.")
+        else:
+            raise ConvergenceError(
+                f"WLS did not converge in {opts.max_iterations} iterations (last update "
+                f"{step:.3g} p.u. > tolerance {opts.tolerance_pu:g} p.u.)")
+        r = r - h @ dx
+        dof = int((weight > 0).sum()) - self.n_state
+        return _Solution(u=x, iterations=it, objective=float(r @ r), dof=dof,
+                         factor=lu, h=h, r=r)  # type: ignore[arg-type]
+
+    def _augmented(self, h: sp.csr_matrix) -> sp.csc_matrix:
+        """Hachtel's augmented matrix ``[[I, H, 0], [H^T, 0, C^T], [0, C, -d^2 I]]``.
+
+        The normal equations ``H^T H`` square the conditioning: a PMU reading the current
+        of a switch of a tenth of a milliohm puts ``(y / sigma)^2`` of 1e15 beside entries
+        of 1e4, and no factorization of that is accurate. The augmented system holds
+        ``H`` itself, so its conditioning is that of the measurements. The constraint
+        block ``-d^2 I`` (``d`` = ``_KIRCHHOFF_SIGMA`` of each unit-scaled Kirchhoff row)
+        holds Kirchhoff's law to the precision the admittances are known to (OpenDSS's
+        own solution meets it to about 1e-9); exact, the stiffest directions would be
+        resolved from round-off instead of from the measurements.
+        """
+        m = h.shape[0]
+        reg = sp.identity(self.n_cons, format="csr") * -_KIRCHHOFF_SIGMA ** 2
+        return sp.bmat([[sp.identity(m, format="csr"), h, None],
+                        [h.T, None, self.c_real.T],
+                        [None, self.c_real, reg]], format="csc")
+
+    def _factor_kkt(self, h: sp.csr_matrix, check: bool) -> _ScaledLU:
+        """SuperLU of the augmented matrix, symmetrically equilibrated (Ruiz).
+
+        Rows and columns are scaled alike to unit size (a few sweeps), which makes the
+        pivots meaningful and leaves the solution the same.
+        """
+        kkt = self._augmented(h)
+        d = np.ones(kkt.shape[0])
+        a = kkt
+        for _ in range(4):
+            mx = np.sqrt(abs(a).max(axis=1).toarray().ravel())
+            mx[mx == 0] = 1.0
+            d /= mx
+            a = (sp.diags(1.0 / mx) @ a @ sp.diags(1.0 / mx)).tocsc()
+        try:
+            lu = spla.splu(a)
+        except RuntimeError:
+            raise NotObservableError(self._null_nodes(kkt)) from None
+        if check:
+            piv = np.abs(lu.U.diagonal())
+            if not piv.min() > _AUG_PIVOT_TOL * piv.max():
+                nodes = self._null_nodes(kkt)
+                if nodes:
+                    raise NotObservableError(nodes)
+        return _ScaledLU(lu, d, h.shape[0], self.n_state_full, a)
+
+    def _null_nodes(self, kkt: sp.csc_matrix) -> list[str]:
+        """Nodes a (near-)null direction of the augmented matrix moves (inverse iteration)."""
+        n = self.net.n
+        off = kkt.shape[0] - self.n_state_full - self.n_cons
+        d = np.abs(kkt.diagonal()).max() or 1.0
+        shifted = (kkt + sp.diags(np.full(kkt.shape[0], 1e-11 * d))).tocsc()
+        lu = spla.splu(shifted)
+        rng = np.random.default_rng(0)
+        z = rng.standard_normal((kkt.shape[0], 3))
+        for _ in range(3):
+            z = lu.solve(z)
+            z /= np.abs(z).max(axis=0)
+        resid = np.abs(kkt @ z).max(axis=0)
+        z = z[:, resid < 1e-6]
+        if not z.shape[1]:
+            return []
+        move = np.abs(z[off:off + 2 * n:2]) + np.abs(z[off + 1:off + 2 * n:2])
+        big = move.max(axis=1)
+        bad = np.flatnonzero(big > 1e-3 * big.max())
+        return [self.feeder.nodes[i] for i in bad]
+
+    # --- statistics -------------------------------------------------------------------------
+
+    def _statistics(self, sol: _Solution, weight: np.ndarray) -> dict[str, Any]:
+        n = self.net.n
+        v = sol.u.view(complex)[:n].copy()
+        thr = _chi2_threshold(sol.dof, self.options.chi2_confidence)
+        out: dict[str, Any] = {"v": v, "svm": None, "sva": None, "lnr": None, "lnr_meas": -1,
+                               "threshold": thr, "chi2_passed": bool(sol.objective <= thr)}
+        if not self.options.covariance:
+            return out
+        lu = sol.factor
+        crr = np.empty(n)
+        cii = np.empty(n)
+        cri = np.empty(n)
+        step = self._COV_CHUNK
+        for a in range(0, n, step):
+            nodes = np.arange(a, min(a + step, n))
+            cols = np.empty(2 * len(nodes), dtype=int)
+            cols[0::2], cols[1::2] = 2 * nodes, 2 * nodes + 1
+            z = lu.covariance_columns(cols)
+            k = np.arange(len(nodes))
+            crr[nodes] = z[2 * nodes, 2 * k]
+            cii[nodes] = z[2 * nodes + 1, 2 * k + 1]
+            cri[nodes] = z[2 * nodes, 2 * k + 1]
+        vabs = np.maximum(np.abs(v), 1e-12)
+        c, s = v.real / vabs, v.imag / vabs
+        out["svm"] = np.sqrt(np.maximum(c * c * crr + 2 * c * s * cri + s * s * cii, 0.0))
+        out["sva"] = np.degrees(np.sqrt(np.maximum(s * s * crr - 2 * c * s * cri
+                                                   + c * c * cii, 0.0)) / vabs)
+        ok_rows = np.flatnonzero((weight > 0) & (self.row_meas >= 0))
+        if len(ok_rows):
+            top = ok_rows[np.argsort(-np.abs(sol.r[ok_rows]))[:self._LNR_ROWS]]
+            omega = lu.residual_variance(top)
+            good = omega > self.options.omega_min
+            if good.any():
+                rn = np.where(good, np.abs(sol.r[top]) / np.sqrt(np.where(good, omega, 1.0)),
+                              -1.0)
+                i = int(np.argmax(rn))
+                out["lnr"] = float(rn[i])
+                out["lnr_meas"] = int(self.row_meas[top[i]])
+        return out
+
+    def _structural_verdict(self, snap: _Snapshot, x0: np.ndarray, weight: np.ndarray
+                            ) -> list[str]:
+        """Not cached for the sparse formulation: each snapshot is examined."""
+        return []
+
+
+class _ScaledLU:
+    """Solves with the augmented matrix ``M`` from the LU of ``D M D``.
+
+    ``M = [[I, H, 0], [H^T, 0, C^T], [0, C, 0]]`` over ``[e; dx; l]``: ``m`` residual
+    rows, ``nx`` state entries, then the constraints.
+    """
+
+    def __init__(self, lu: Any, d: np.ndarray, m: int, nx: int, a: sp.csc_matrix) -> None:
+        self.lu = lu
+        self.d = d
+        self.m = m
+        self.nx = nx
+        self.a = a
+
+    def solve(self, b: np.ndarray, refine: int = 2) -> np.ndarray:
+        """``M^-1 b`` (``b`` a vector or a matrix of columns), iteratively refined."""
+        d = self.d if b.ndim == 1 else self.d[:, None]
+        rhs = np.ascontiguousarray(d * b)
+        y = self.lu.solve(rhs)
+        for _ in range(refine):
+            y += self.lu.solve(np.ascontiguousarray(rhs - self.a @ y))
+        return d * y
+
+    def step(self, r: np.ndarray, c_rhs: np.ndarray) -> np.ndarray:
+        """The Gauss-Newton step: least squares ``H dx ~ r`` subject to ``C dx = c_rhs``."""
+        b = np.zeros(len(self.d))
+        b[:self.m] = r
+        b[self.m + self.nx:] = c_rhs
+        return self.solve(b)[self.m:self.m + self.nx]
+
+    def covariance_columns(self, cols: np.ndarray) -> np.ndarray:
+        """``Cov(x)[:, cols]`` (the state's covariance is minus M^-1's state block)."""
+        b = np.zeros((len(self.d), len(cols)))
+        b[self.m + cols, np.arange(len(cols))] = 1.0
+        return -self.solve(b)[self.m:self.m + self.nx]
+
+    def residual_variance(self, rows: np.ndarray) -> np.ndarray:
+        """Diagonal of ``Omega = I - H Cov H^T`` (whitened) at ``rows``: M^-1's e block."""
+        b = np.zeros((len(self.d), len(rows)))
+        b[rows, np.arange(len(rows))] = 1.0
+        return self.solve(b)[rows, np.arange(len(rows))]
+
+
+def _real_sparse(a: sp.spmatrix) -> sp.csr_matrix:
+    """Real-form rows of sparse complex-linear rows (see :func:`_real_rows`)."""
+    a = a.tocoo()
+    i, j, c = a.row, a.col, a.data
+    rows = np.concatenate([2 * i, 2 * i, 2 * i + 1, 2 * i + 1])
+    cols = np.concatenate([2 * j, 2 * j + 1, 2 * j, 2 * j + 1])
+    vals = np.concatenate([c.real, -c.imag, c.imag, c.real])
+    return sp.csr_matrix((vals, (rows, cols)), shape=(2 * a.shape[0], 2 * a.shape[1]))
+
+
+def _has_stiff_branch(feeder: Feeder) -> bool:
+    """Whether a series element's admittance exceeds ``_STIFF_PU`` p.u.
+
+    A switch of a milliohm or a regulator of 0.001 % reactance: the reduced state's
+    dense inverse loses its drop to round-off, the sparse augmented system does not.
+    """
+    vb, ib = feeder.v_base_v, feeder.i_base_a
+    for br in feeder.branches:
+        k = len(br.nodes1)
+        if k and len(br.nodes2) == k:
+            n1 = list(br.nodes1)
+            y_pu = np.abs(br.yprim_s[:k, :k]) * vb[n1][None, :] / ib[n1][:, None]
+            if y_pu.max() >= _STIFF_PU:
+                return True
+    return False
+
+
+def make_estimator(feeder: Feeder, layout: Sequence[MeasurementLike],
+                   options: WlsOptions | None = None, state: FeederState | None = None
+                   ) -> WlsEstimator:
+    """The estimator of a feeder and layout, in the formulation its size asks for.
+
+    The reduced dense state up to ``_DENSE_NODES`` nodes, the sparse constrained one
+    beyond (or as ``options.formulation`` says).
+    """
+    opts = options or WlsOptions()
+    sparse = opts.formulation == "sparse" or (
+        opts.formulation == "auto" and (feeder.n_nodes > _DENSE_NODES or bool(feeder.regulators)
+                                        or _has_stiff_branch(feeder)))
+    cls = SparseWlsEstimator if sparse else WlsEstimator
+    return cls(feeder, layout, opts, state)
+
+
 @lru_cache(maxsize=4096)
 def _chi2_threshold(dof: int, confidence: float) -> float:
     if dof <= 0:
@@ -1001,14 +1602,18 @@ _ESTIMATORS = OwnerCache(_CACHE_SIZE)  # per feeder: the latest layouts' estimat
 
 def estimator_for(feeder: Feeder, measurements: Sequence[Any],
                   options: WlsOptions | None = None) -> WlsEstimator:
-    """The cached :class:`WlsEstimator` of this feeder, measurement layout and options.
+    """The cached estimator of this feeder, measurement layout, options and state.
+
+    The state (taps, capacitors, switches) is what the snapshot's discrete measurements
+    report; a snapshot in a state seen before gets its estimator from the cache.
 
     Raises:
         InvalidMeasurement: measurements the estimator cannot place on the feeder.
     """
     opts = options or WlsOptions()
-    return _ESTIMATORS.get(feeder, (layout_key(measurements), opts),
-                           lambda: WlsEstimator(feeder, measurements, opts))
+    state = feeder_state(feeder, measurements)
+    return _ESTIMATORS.get(feeder, (layout_key(measurements), opts, state),
+                           lambda: make_estimator(feeder, measurements, opts, state))
 
 
 def estimate_wls(feeder: Feeder, measurements: Sequence[Any], start: np.ndarray | None = None,

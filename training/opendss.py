@@ -88,25 +88,22 @@ def source_files(dss_file: Path) -> dict[str, str]:
     """The DSS entry file and every file it reads, as {relative path: text}.
 
     Followed: ``Redirect``/``Compile``/``BusCoords`` and every file a property names
-    (``mult=(file=...)``, ``csvfile=``, ...), relative to the file that names them.
+    (``mult=(file=...)``, ``csvfile=``, ...), relative to the file that names them. Paths
+    are relative to the folder that holds them all (a feeder may read ``../codes.dss``);
+    :func:`source_entry` names the entry file among them.
 
     Raises:
         FeederError: a referenced file does not exist.
     """
-    root = dss_file.resolve().parent
-    out: dict[str, str] = {}
-
-    def rel_of(path: Path) -> str:
-        return path.relative_to(root).as_posix() if path.is_relative_to(root) else path.name
+    found: dict[Path, str] = {}
 
     def visit(path: Path, dss_text: bool, where: str) -> None:
-        rel = rel_of(path)
-        if rel in out:
+        if path in found:
             return
         if not path.is_file():
             raise FeederError(f"{where}: referenced file {path} does not exist")
         text = path.read_text(errors="replace")
-        out[rel] = text
+        found[path] = text
         if not dss_text:
             return
         for raw in text.splitlines():
@@ -114,12 +111,18 @@ def source_files(dss_file: Path) -> dict[str, str]:
             m = _INCLUDE.match(line)
             if m:
                 visit(_find_file(path.parent, m.group(2)), m.group(1).lower() != "buscoords"
-                      and not m.group(1).lower().startswith("set"), rel)
+                      and not m.group(1).lower().startswith("set"), str(path))
             for fm in _FILE_PROP.finditer(line):
-                visit(_find_file(path.parent, fm.group(1)), False, rel)
+                visit(_find_file(path.parent, fm.group(1)), False, str(path))
 
     visit(dss_file.resolve(), True, str(dss_file))
-    return out
+    root = Path(os.path.commonpath([p.parent for p in found]))
+    return {p.relative_to(root).as_posix(): text for p, text in found.items()}
+
+
+def source_entry(dss_file: Path, files: dict[str, str]) -> str:
+    """The entry file's key among :func:`source_files`' paths (it is the first)."""
+    return next(iter(files)) if files else dss_file.name
 
 
 def compile_feeder(dss_file: str | Path) -> None:
@@ -676,7 +679,7 @@ def import_feeder(
         "pmus": pmus,
         "ignored_disabled": imp.ignored,
         "opendss": {
-            "entry": path.relative_to(path.parent).as_posix(),
+            "entry": source_entry(path, files),
             "files": files,
             "sha256": hashlib.sha256(
                 json.dumps(files, sort_keys=True).encode()).hexdigest(),

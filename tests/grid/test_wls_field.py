@@ -1,0 +1,133 @@
+"""WLS on field feeders: taps, capacitors and switches as state, loops, DERs, and the
+sparse formulation, each checked against OpenDSS's solution (noiseless snapshots)."""
+
+from __future__ import annotations
+
+import numpy as np
+import opendssdirect as dss
+import pytest
+
+from grid.errors import InvalidMeasurement
+from grid.feeder import Feeder
+from grid.measurements import feeder_state, load_scenario, make_plan, parse_snapshot
+from grid.wls import SparseWlsEstimator, estimate_wls, estimator_for
+from tests.feeders import write_field_feeder
+from training.opendss import PowerFlow, import_feeder
+
+
+@pytest.fixture(scope="module")
+def field(tmp_path_factory):
+    path = write_field_feeder(tmp_path_factory.mktemp("wlsfield"))
+    return Feeder(import_feeder(path, ["sourcebus", "m1"]))
+
+
+def solved(f: Feeder, changes: dict) -> tuple[np.ndarray, list]:
+    """OpenDSS's solution at a state, and its noiseless scenario-1 snapshot."""
+    st = f.state_with(changes)
+    pf = PowerFlow(f)
+    dss.Text.Command("Set Tolerance=1e-12")
+    for r, t in zip(f.regulators, st.taps, strict=True):
+        dss.Transformers.Name(r.transformer.split(".", 1)[1])
+        dss.Transformers.Wdg(r.winding)
+        dss.Transformers.Tap(r.tap_pu(t))
+    dss.Capacitors.Name("c1")
+    dss.Capacitors.States([1 if st.capacitors[0] else 0])
+    for s, closed in zip(f.switches, st.switches, strict=True):
+        dss.Text.Command(f"{'Close' if closed else 'Open'} {s.name} 1")
+    pf.solve()
+    v = pf.voltages_v() / f.v_base_v
+    lp, lq = pf.load_powers()
+    plan = make_plan(f, load_scenario("1"))
+    vals, sig = plan.sample(v[None], pf.branch_currents_a()[None], lp[None], lq[None], None,
+                            states={"taps": np.array([st.taps]),
+                                    "capacitors": np.array([st.capacitors]),
+                                    "switches": np.array([st.switches])})
+    return v, plan.to_measurements(vals[0], sig[0])
+
+
+def errors(est_v: np.ndarray, v: np.ndarray) -> tuple[float, float]:
+    return (float(np.abs(np.abs(est_v) - np.abs(v)).max()),
+            float(np.abs(np.degrees(np.angle(est_v * np.conj(v)))).max()))
+
+
+@pytest.mark.parametrize("changes", [
+    {},
+    {"ltc": -4, "crega": 9, "cregb": -3, "cregc": 12},
+    {"c1": 0, "swring": False, "cregb": 6},
+    {"swopen": True, "ltc": 7},
+])
+def test_wls_is_exact_at_each_state(field, changes):
+    v, ms = solved(field, changes)
+    est = estimate_wls(field, ms)
+    dvm, dva = errors(est.v_pu, v)
+    assert dvm < 1e-6 and dva < 1e-4
+    assert est.wls.chi2_passed
+    assert feeder_state(field, ms) == field.state_with(changes)
+
+
+def test_the_reported_state_is_what_makes_it_exact(field):
+    v, ms = solved(field, {"crega": 10, "ltc": -5})
+    stale = [m for m in ms if m.kind != "tap_position"]  # taps not reported: imported ones
+    dvm, _ = errors(estimate_wls(field, stale).v_pu, v)
+    assert dvm > 1e-3
+
+
+def test_estimators_are_cached_by_state(field):
+    _, a = solved(field, {"crega": 2})
+    _, b = solved(field, {"crega": 3})
+    assert estimator_for(field, a) is estimator_for(field, a)
+    assert estimator_for(field, a) is not estimator_for(field, b)
+    assert isinstance(estimator_for(field, a), SparseWlsEstimator)  # regulators: sparse
+
+
+def test_sparse_and_reduced_agree_on_a_feeder_both_take(field):
+    import tempfile
+    from pathlib import Path
+
+    from tests.feeders import write_generated_feeder
+
+    path = write_generated_feeder(Path(tempfile.mkdtemp()))
+    f = Feeder(import_feeder(path, ["src", "m3"]))
+    pf = PowerFlow(f)
+    dss.Text.Command("Set Tolerance=1e-12")
+    pf.solve()
+    v = pf.voltages_v() / f.v_base_v
+    lp, lq = pf.load_powers()
+    plan = make_plan(f, load_scenario("1"))
+    rng = np.random.default_rng(3)
+    vals, sig = plan.sample(v[None], pf.branch_currents_a()[None], lp[None], lq[None], rng)
+    ms = plan.to_measurements(vals[0], sig[0])
+    red = estimate_wls(f, ms, formulation="reduced")
+    spa = estimate_wls(f, ms, formulation="sparse")
+    # the sparse system holds Kirchhoff's law to a relative 3e-7 (not exactly): against
+    # noisy measurements that leaves a few 1e-6 p.u., far below the noise (~1e-3)
+    np.testing.assert_allclose(spa.v_pu, red.v_pu, atol=1e-5)
+    np.testing.assert_allclose(spa.sigma_vm_pu, red.sigma_vm_pu, rtol=1e-3)
+    assert spa.wls.objective == pytest.approx(red.wls.objective, rel=2e-2)
+    assert spa.wls.degrees_of_freedom == red.wls.degrees_of_freedom
+
+
+def test_discrete_measurements_are_checked(field):
+    body = {"measurements": [
+        {"id": "t1", "type": "tap_position", "element": "RegControl.crega", "tap": 40},
+        {"id": "t2", "type": "tap_position", "element": "nosuch", "tap": 1},
+        {"id": "c1", "type": "capacitor_state", "element": "Capacitor.c1", "closed": 2},
+        {"id": "s1", "type": "switch_state", "element": "Line.swopen", "closed": "yes"},
+        {"id": "s2", "type": "switch_state", "element": "Capacitor.c1", "closed": True},
+        {"id": "t3", "type": "tap_position", "element": "crega", "tap": 1.5},
+    ]}
+    with pytest.raises(InvalidMeasurement) as exc:
+        parse_snapshot(field, body)
+    text = str(exc.value)
+    for part in ("tap 40 outside RegControl.crega's range -16..16", "unknown regulator 'nosuch'",
+                 "2 closed steps outside Capacitor.c1's 0..1", "'closed' must be true or false",
+                 "unknown switch 'Capacitor.c1'", "'tap' must be a whole number"):
+        assert part in text
+    ok = parse_snapshot(field, {"measurements": [
+        {"id": "t1", "type": "tap_position", "element": "Transformer.rega", "tap": -3},
+        {"id": "c1", "type": "capacitor_state", "element": "c1", "closed": False},
+        {"id": "s1", "type": "switch_state", "element": "swring", "closed": False}]})
+    st = feeder_state(field, ok)
+    assert st.taps[1] == -3 and st.capacitors == (0,) and st.switches == (False, False)
+    assert ok[2].to_json() == {"id": "s1", "type": "switch_state", "element": "Line.swring",
+                               "closed": False}
