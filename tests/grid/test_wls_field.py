@@ -118,7 +118,7 @@ def test_discrete_measurements_are_checked(field):
     ]}
     with pytest.raises(InvalidMeasurement) as exc:
         parse_snapshot(field, body)
-    text = str(exc.value)
+    text = "\n".join(exc.value.problems)
     for part in ("tap 40 outside RegControl.crega's range -16..16", "unknown regulator 'nosuch'",
                  "2 closed steps outside Capacitor.c1's 0..1", "'closed' must be true or false",
                  "unknown switch 'Capacitor.c1'", "'tap' must be a whole number"):
