@@ -977,6 +977,36 @@ components:
       - snapshots
       title: BatchIn
       type: object
+    CapacitorStateIn:
+      additionalProperties: true
+      description: 'A capacitor bank''s state: closed (true/false) or its number of closed steps.'
+      properties:
+        id:
+          description: Unique in the snapshot.
+          minLength: 1
+          title: Id
+          type: string
+        type:
+          const: capacitor_state
+          title: Type
+          type: string
+        element:
+          description: Capacitor.x; class optional.
+          title: Element
+          type: string
+        closed:
+          anyOf:
+          - type: boolean
+          - type: integer
+          description: true/false, or closed steps 0..num_steps.
+          title: Closed
+      required:
+      - id
+      - type
+      - element
+      - closed
+      title: CapacitorStateIn
+      type: object
     ColumnarBatchIn:
       additionalProperties: false
       description: 'Many snapshots of one measurement layout: the measurements once, numbers as rows.
@@ -1116,6 +1146,9 @@ components:
           - power
           - zero_injection
           - voltage_magnitude
+          - tap_position
+          - capacitor_state
+          - switch_state
           title: Type
           type: string
         bus:
@@ -1141,7 +1174,7 @@ components:
           - type: string
           - type: 'null'
           default: null
-          description: 'Current phasors: the branch.'
+          description: 'Current phasors: the branch; tap, capacitor and switch states: the element.'
           title: Element
         load:
           anyOf:
@@ -1227,8 +1260,11 @@ components:
           items:
             discriminator:
               mapping:
+                capacitor_state: '#/components/schemas/CapacitorStateIn'
                 current_phasor: '#/components/schemas/CurrentPhasorIn'
                 power: '#/components/schemas/PowerIn'
+                switch_state: '#/components/schemas/SwitchStateIn'
+                tap_position: '#/components/schemas/TapPositionIn'
                 voltage_magnitude: '#/components/schemas/VoltageMagnitudeIn'
                 voltage_phasor: '#/components/schemas/VoltagePhasorIn'
                 zero_injection: '#/components/schemas/ZeroInjectionIn'
@@ -1239,6 +1275,9 @@ components:
             - $ref: '#/components/schemas/PowerIn'
             - $ref: '#/components/schemas/ZeroInjectionIn'
             - $ref: '#/components/schemas/VoltageMagnitudeIn'
+            - $ref: '#/components/schemas/TapPositionIn'
+            - $ref: '#/components/schemas/CapacitorStateIn'
+            - $ref: '#/components/schemas/SwitchStateIn'
           minItems: 1
           title: Measurements
           type: array
@@ -1286,6 +1325,61 @@ components:
       required:
       - measurements
       title: SnapshotIn
+      type: object
+    SwitchStateIn:
+      additionalProperties: true
+      description: A switch's position.
+      properties:
+        id:
+          description: Unique in the snapshot.
+          minLength: 1
+          title: Id
+          type: string
+        type:
+          const: switch_state
+          title: Type
+          type: string
+        element:
+          description: The switch line, Line.x; class optional.
+          title: Element
+          type: string
+        closed:
+          title: Closed
+          type: boolean
+      required:
+      - id
+      - type
+      - element
+      - closed
+      title: SwitchStateIn
+      type: object
+    TapPositionIn:
+      additionalProperties: true
+      description: 'A regulator''s (or tap changer''s) position as SCADA telemeters it: exact, no sigma.'
+      properties:
+        id:
+          description: Unique in the snapshot.
+          minLength: 1
+          title: Id
+          type: string
+        type:
+          const: tap_position
+          title: Type
+          type: string
+        element:
+          description: The regulator (RegControl.x) or its transformer (Transformer.x); class optional.
+          title: Element
+          type: string
+        tap:
+          description: Steps from neutral, within the regulator's range.
+          title: Tap
+          type: integer
+      required:
+      - id
+      - type
+      - element
+      - tap
+      title: TapPositionIn
       type: object
     VoltageMagnitudeIn:
       additionalProperties: true

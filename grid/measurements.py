@@ -38,7 +38,7 @@ from typing import Any
 import numpy as np
 import yaml
 
-from grid.errors import InvalidMeasurement, InvalidScenario
+from grid.errors import FeederError, InvalidMeasurement, InvalidScenario
 from grid.feeder import PHASES, Feeder, FeederState
 
 DISCRETE_KINDS = ("tap_position", "capacitor_state", "switch_state")
@@ -904,17 +904,27 @@ def feeder_state(feeder: Feeder, measurements: Sequence[Any]) -> FeederState:
     """The feeder state a snapshot reports: its discrete measurements over the default.
 
     Raises:
-        FeederError: a value outside its element's range (parsed snapshots are checked
-            already).
+        InvalidMeasurement: a value that is not a whole number in its element's range
+            (columnar rows reach here unchecked; parsed snapshots are checked already).
     """
     if not (feeder.regulators or feeder.capacitors or feeder.switches):
         return feeder.default_state
     changes: dict[str, int | bool] = {}
+    problems: list[str] = []
     for m in measurements:
         if m.kind in DISCRETE_KINDS:
             v = m.values[0]
+            if not math.isfinite(v) or v != round(v):
+                problems.append(f"measurement {m.id!r}: {CHANNELS[m.kind][0]!r} must be a "
+                                f"whole number, got {v!r}")
+                continue
             changes[m.element] = bool(v) if m.kind == "switch_state" else round(v)
-    return feeder.state_with(changes) if changes else feeder.default_state
+    if problems:
+        raise InvalidMeasurement(problems)
+    try:
+        return feeder.state_with(changes) if changes else feeder.default_state
+    except FeederError as exc:
+        raise InvalidMeasurement([str(exc)]) from exc
 
 
 def default_sigma_rules(kind: str, planned: PlannedMeasurement | None,

@@ -80,8 +80,35 @@ class VoltageMagnitudeIn(_Measurement):
     sigma_vm_pu: Sigma = None
 
 
+class TapPositionIn(_Measurement):
+    """A regulator's (or tap changer's) position as SCADA telemeters it: exact, no sigma."""
+
+    type: Literal["tap_position"]
+    element: Annotated[str, Field(description="The regulator (RegControl.x) or its "
+                                  "transformer (Transformer.x); class optional.")]
+    tap: Annotated[int, Field(description="Steps from neutral, within the regulator's range.")]
+
+
+class CapacitorStateIn(_Measurement):
+    """A capacitor bank's state: closed (true/false) or its number of closed steps."""
+
+    type: Literal["capacitor_state"]
+    element: Annotated[str, Field(description="Capacitor.x; class optional.")]
+    closed: Annotated[bool | int, Field(description="true/false, or closed steps "
+                                        "0..num_steps.")]
+
+
+class SwitchStateIn(_Measurement):
+    """A switch's position."""
+
+    type: Literal["switch_state"]
+    element: Annotated[str, Field(description="The switch line, Line.x; class optional.")]
+    closed: bool
+
+
 MeasurementIn = Annotated[
-    VoltagePhasorIn | CurrentPhasorIn | PowerIn | ZeroInjectionIn | VoltageMagnitudeIn,
+    VoltagePhasorIn | CurrentPhasorIn | PowerIn | ZeroInjectionIn | VoltageMagnitudeIn
+    | TapPositionIn | CapacitorStateIn | SwitchStateIn,
     Field(discriminator="type")]
 
 
@@ -123,10 +150,11 @@ class LayoutEntryIn(BaseModel):
 
     id: Annotated[str, Field(min_length=1, description="Unique in the layout.")]
     type: Literal["voltage_phasor", "current_phasor", "power", "zero_injection",
-                  "voltage_magnitude"]
+                  "voltage_magnitude", "tap_position", "capacitor_state", "switch_state"]
     bus: str | None = Field(default=None, description="All but power measurements.")
     phase: Phase | None = Field(default=None, description="Phasors and magnitudes.")
-    element: str | None = Field(default=None, description="Current phasors: the branch.")
+    element: str | None = Field(default=None, description="Current phasors: the branch; "
+                                "tap, capacitor and switch states: the element.")
     load: str | None = Field(default=None, description="Power measurements: the load.")
     source: Literal["smart_meter", "pseudo"] | None = Field(
         default=None, description="Power measurements; pseudo when left out.")
