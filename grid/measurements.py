@@ -912,7 +912,7 @@ def feeder_state(feeder: Feeder, measurements: Sequence[Any]) -> FeederState:
     changes: dict[str, int | bool] = {}
     problems: list[str] = []
     for m in measurements:
-        if m.kind in DISCRETE_KINDS:
+        if m.kind in DISCRETE_KINDS and getattr(m, "values", None):  # a plan has no values
             v = m.values[0]
             if not math.isfinite(v) or v != round(v):
                 problems.append(f"measurement {m.id!r}: {CHANNELS[m.kind][0]!r} must be a "
