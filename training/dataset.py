@@ -239,12 +239,15 @@ class Dataset:
         Returns:
             (len(rows), layout.size) float32.
         """
+        from training.snapshots import truth_states
+
         rng = np.random.default_rng([int(seed), int(stream), int(epoch)])
         t = self.truth
         vals, _ = self.plan.sample(np.asarray(t.voltages_pu[rows]),
                                    np.asarray(t.pmu_currents_a[rows]),
                                    np.asarray(t.load_p_kw[rows]),
-                                   np.asarray(t.load_q_kvar[rows]), rng)
+                                   np.asarray(t.load_q_kvar[rows]), rng,
+                                   states=truth_states(t, rows))
         present = None
         if missing is not None and not missing.none:
             present = self.missing_mask(len(rows), missing, rng)

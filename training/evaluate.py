@@ -40,10 +40,13 @@ UNOBSERVABLE_STOP = 50
 
 def test_measurements(ds: Dataset, rows: np.ndarray, seed: int) -> tuple[np.ndarray, np.ndarray]:
     """Channel values and sigmas of the test snapshots, the same draw the networks see."""
+    from training.snapshots import truth_states
+
     rng = np.random.default_rng([int(seed), STREAM_TEST, 0])
     t = ds.truth
     return ds.plan.sample(np.asarray(t.voltages_pu[rows]), np.asarray(t.pmu_currents_a[rows]),
-                          np.asarray(t.load_p_kw[rows]), np.asarray(t.load_q_kvar[rows]), rng)
+                          np.asarray(t.load_p_kw[rows]), np.asarray(t.load_q_kvar[rows]), rng,
+                          states=truth_states(t, rows))
 
 
 def evaluate_wls(ds: Dataset, rows: np.ndarray, seed: int, max_snapshots: int | None = None,

@@ -18,6 +18,18 @@ from grid.measurements import MeasurementPlan, load_scenario, make_plan, truth_j
 from training.profiles import STEPS_PER_YEAR, ProfileConfig
 from training.simulate import Truth, solve_steps
 
+STATE_ARRAYS = ("taps", "capacitors", "switches")
+
+
+def truth_states(truth: Truth, rows: slice) -> dict[str, np.ndarray]:
+    """The discrete states a truth holds for some rows (those it has)."""
+    out: dict[str, np.ndarray] = {}
+    for key in STATE_ARRAYS:
+        arr = getattr(truth, key, None)
+        if arr is not None:
+            out[key] = np.asarray(arr[rows])
+    return out
+
 
 def noise_rng(seed: int, index: int) -> np.random.Generator:
     """The noise generator of snapshot ``index`` under noise seed ``seed``."""
@@ -36,13 +48,18 @@ def step_truth(model_dir: str | Path, index: int, profile_seed: int = 0,
         if (meta.get("feeder_sha256") == feeder.sha256 and meta.get("seed") == profile_seed
                 and abs(meta.get("sigma", -1) - sigma) < 1e-12 and index < truth.steps):
             sl = slice(index, index + 1)
-            return feeder, Truth(
+            one = Truth(
                 voltages_pu=np.asarray(truth.voltages_pu[sl]),
                 pmu_currents_a=np.asarray(truth.pmu_currents_a[sl]),
                 load_p_kw=np.asarray(truth.load_p_kw[sl]),
                 load_q_kvar=np.asarray(truth.load_q_kvar[sl]),
                 metadata=meta,
             )
+            for key in STATE_ARRAYS:  # the step's taps, capacitors and switches
+                arr = getattr(truth, key, None)
+                if arr is not None:
+                    setattr(one, key, np.asarray(arr[sl]))
+            return feeder, one
     except DsseError:
         pass
     return feeder, solve_steps(feeder, [index], ProfileConfig(seed=profile_seed, sigma=sigma))
@@ -79,7 +96,7 @@ def snapshot_from_truth(plan: MeasurementPlan, truth: Truth, row: int, index: in
     rng = None if noiseless else noise_rng(seed, index)
     sl = slice(row, row + 1)
     vals, sig = plan.sample(truth.voltages_pu[sl], truth.pmu_currents_a[sl], truth.load_p_kw[sl],
-                            truth.load_q_kvar[sl], rng)
+                            truth.load_q_kvar[sl], rng, states=truth_states(truth, sl))
     body: dict[str, Any] = {
         "feeder": plan.feeder.name,
         "scenario": plan.scenario.name,
@@ -88,4 +105,14 @@ def snapshot_from_truth(plan: MeasurementPlan, truth: Truth, row: int, index: in
     }
     if with_truth:
         body["truth"] = truth_json(plan.feeder, truth.voltages_pu[row])
+        states = truth_states(truth, sl)
+        f = plan.feeder
+        if states:
+            body["truth"]["states"] = {
+                **{r.name: int(states["taps"][0, k]) for k, r in enumerate(f.regulators)
+                   if "taps" in states},
+                **{c.name: int(states["capacitors"][0, k]) for k, c in enumerate(f.capacitors)
+                   if "capacitors" in states},
+                **{s.name: bool(states["switches"][0, k]) for k, s in enumerate(f.switches)
+                   if "switches" in states}}
     return body
