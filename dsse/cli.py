@@ -26,6 +26,10 @@ app = typer.Typer(
 )
 
 F = TypeVar("F", bound=Callable[..., Any])
+# what the training extra installs: a command missing one of these runs on a serve-only
+# install, and says so in one line
+TRAINING_MODULES = frozenset({"torch", "onnx", "onnxscript", "opendssdirect", "demandlib",
+                              "pandas", "dask", "distributed", "matplotlib", "pvlib"})
 
 
 def fail(message: str, code: int = 1) -> None:
@@ -45,6 +49,13 @@ def friendly(fn: F) -> F:
             fail(str(exc))
         except FileNotFoundError as exc:
             fail(f"file not found: {exc.filename}")
+        except ModuleNotFoundError as exc:
+            top = (exc.name or "").split(".")[0]
+            if top not in TRAINING_MODULES:
+                raise
+            fail(f"'dsse {fn.__name__.removesuffix('_cmd').replace('_', '-')}' needs the "
+                 f"training tools ({top} is not installed): run 'make install' (or pip "
+                 "install -e '.[train]')")
         return None
 
     return wrapper  # type: ignore[return-value]

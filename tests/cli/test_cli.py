@@ -68,3 +68,29 @@ def test_snapshot_bad_index_is_one_line(tmp_path):
     result = runner.invoke(app, ["snapshot", str(tmp_path), "--scenario", "1", "--index", "99999"])
     assert result.exit_code == 1
     assert "--index must be in 0..35039" in result.output
+
+
+def test_training_command_on_a_serve_only_install_says_so(tmp_path):
+    """A serve-only install has no pandas or OpenDSS: the command says so in one line."""
+    import subprocess
+    import sys
+
+    # a Python whose imports of the training tools fail, as on a serve-only install
+    (tmp_path / "sitecustomize.py").write_text(
+        "import sys\n"
+        "class _Block:\n"
+        "    def find_spec(self, name, path=None, target=None):\n"
+        "        if name.split('.')[0] in ('pandas', 'opendssdirect', 'demandlib', 'torch'):\n"
+        "            raise ModuleNotFoundError(f\"No module named '{name}'\", name=name)\n"
+        "sys.meta_path.insert(0, _Block())\n")
+    import os
+
+    env = {**os.environ, "PYTHONPATH": f"{tmp_path}{os.pathsep}{os.environ.get('PYTHONPATH', '')}"}
+    r = subprocess.run([sys.executable, "-m", "dsse.cli", "snapshot", "models/ieee123",
+                        "--scenario", "1", "--index", "4"], capture_output=True, text=True,
+                       env=env, cwd=os.path.dirname(os.path.dirname(os.path.dirname(__file__))))
+    assert r.returncode == 1
+    lines = r.stderr.strip().splitlines()
+    assert len(lines) == 1, r.stderr
+    assert "'dsse snapshot' needs the training tools" in lines[0]
+    assert "make install" in lines[0]
