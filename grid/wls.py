@@ -301,7 +301,7 @@ class _Network:
         """The no-load voltage profile, the flat start."""
         flat = np.zeros(self.n, dtype=complex)
         flat[self.src] = self.v_source
-        if self.n <= _DENSE_NODES:
+        if "_dense_impedance" in self.__dict__:  # the reduced state's inverse is at hand
             flat[self.other] = self.z_os @ self.v_source
         else:
             rhs = -(self.y[self.other][:, self.src] @ self.v_source)
@@ -1409,13 +1409,16 @@ class SparseWlsEstimator(WlsEstimator):
         pivots meaningful and leaves the solution the same.
         """
         kkt = self._augmented(h)
+        coo = kkt.tocoo()
         d = np.ones(kkt.shape[0])
-        a = kkt
+        absval = np.abs(coo.data)
         for _ in range(4):
-            mx = np.sqrt(abs(a).max(axis=1).toarray().ravel())
+            mx = np.zeros(len(d))
+            np.maximum.at(mx, coo.row, absval * d[coo.row] * d[coo.col])
             mx[mx == 0] = 1.0
-            d /= mx
-            a = (sp.diags(1.0 / mx) @ a @ sp.diags(1.0 / mx)).tocsc()
+            d /= np.sqrt(mx)
+        a = sp.csc_matrix((coo.data * d[coo.row] * d[coo.col], (coo.row, coo.col)),
+                          shape=kkt.shape)
         try:
             lu = spla.splu(a)
         except RuntimeError:
