@@ -1,0 +1,78 @@
+"""``dsse bench --only feeders``: WLS on the public test feeders against a power flow.
+
+For each feeder folder under ``DSSE_BENCH_FEEDERS`` (default ``data/feeders``, written by
+``dsse feeder-table``; IEEE 123 reference, EPRI ckt5 and IEEE 8500 among them): the
+median time of one WLS estimate of a noisy scenario-1 snapshot (covariance included up
+to 3,000 nodes; the sparse formulation's standard deviations cost a solve per voltage
+column, so larger feeders are timed without and with them once) beside the median of
+one OpenDSS power flow of the same feeder at the same point, and WLS milliseconds
+against the node count.
+"""
+
+from __future__ import annotations
+
+import os
+import statistics
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from dsse.bench import bench
+
+REPEATS = 5
+_COV_MAX_NODES = 3000
+
+
+def _one(folder: Path) -> dict[str, Any]:
+    import opendssdirect as dss
+    from threadpoolctl import threadpool_limits
+
+    from grid.feeder import Feeder
+    from grid.measurements import load_scenario, make_plan
+    from grid.wls import estimator_for
+    from training.opendss import PowerFlow
+
+    f = Feeder.load(folder)
+    pf = PowerFlow(f)
+    pf.solve()
+    v = pf.voltages_v() / f.v_base_v
+    lp, lq = pf.load_powers()
+    plan = make_plan(f, load_scenario("1"))
+    vals, sig = plan.sample(v[None], pf.branch_currents_a()[None], lp[None], lq[None],
+                            np.random.default_rng(7))
+    ms = plan.to_measurements(vals[0], sig[0])
+    pf_ms = []
+    for _ in range(REPEATS):
+        t0 = time.perf_counter()
+        dss.Solution.Solve()
+        pf_ms.append((time.perf_counter() - t0) * 1e3)
+    cov = f.n_nodes <= _COV_MAX_NODES
+    from grid.wls import WlsOptions
+
+    with threadpool_limits(1):
+        est = estimator_for(f, ms, WlsOptions(covariance=cov))
+        est.estimate(ms)
+        wls = []
+        for _ in range(REPEATS):
+            t0 = time.perf_counter()
+            est.estimate(ms)
+            wls.append((time.perf_counter() - t0) * 1e3)
+    w, p = statistics.median(wls), statistics.median(pf_ms)
+    return {"nodes": f.n_nodes, "formulation": type(est).__name__, "covariance": cov,
+            "wls_ms_median": round(w, 2), "powerflow_ms_median": round(p, 3),
+            "wls_vs_powerflow_ratio": round(w / p, 1)}
+
+
+@bench("feeders", opt_in=True)
+def bench_feeders(model_dir: Path) -> dict[str, Any]:
+    """WLS ms and the ratio to one power flow, per imported test feeder, by node count."""
+    root = Path(os.environ.get("DSSE_BENCH_FEEDERS", "data/feeders"))
+    rows = {}
+    for folder in sorted(p for p in root.iterdir() if (p / "feeder.json").is_file()) \
+            if root.is_dir() else []:
+        rows[folder.name] = _one(folder)
+    table = sorted(rows.items(), key=lambda kv: kv[1]["nodes"])
+    return {"feeders_wls": dict(table),
+            "feeders_wls_ms_by_nodes": [[r["nodes"], r["wls_ms_median"]] for _, r in table]}
