@@ -134,7 +134,10 @@ _DENSE_MAX = 4000  # "auto": reduced states up to this size are factorized dense
 # inverse of the admittance matrix, cubic in the node count
 _DENSE_NODES = 1500
 _STIFF_PU = 1e4  # "auto": a series element above this admittance (p.u.) asks for "sparse"
-_KIRCHHOFF_SIGMA = 3e-7  # relative weight of a Kirchhoff row in the augmented system
+_KIRCHHOFF_SIGMA = 3e-7
+# the sparse formulation's node standard deviations cost a solve per voltage column; above
+# this many nodes they are left out (the normalized residuals and chi-square test stay)
+_SPARSE_SIGMA_MAX_NODES = 3000  # relative weight of a Kirchhoff row in the augmented system
 _AUG_PIVOT_TOL = 1e-14  # a smaller pivot of the equilibrated augmented LU: examine it
 # Once the update is this small the gain is kept (chord steps). The gradient is still
 # recomputed every iteration, so the fixed point is the same; near the solution Gauss-
@@ -1463,6 +1466,24 @@ class SparseWlsEstimator(WlsEstimator):
         if not self.options.covariance:
             return out
         lu = sol.factor
+        if n <= _SPARSE_SIGMA_MAX_NODES:
+            out["svm"], out["sva"] = self._node_sigmas(lu, v)
+        ok_rows = np.flatnonzero((weight > 0) & (self.row_meas >= 0))
+        if len(ok_rows):
+            top = ok_rows[np.argsort(-np.abs(sol.r[ok_rows]))[:self._LNR_ROWS]]
+            omega = lu.residual_variance(top)
+            good = omega > self.options.omega_min
+            if good.any():
+                rn = np.where(good, np.abs(sol.r[top]) / np.sqrt(np.where(good, omega, 1.0)),
+                              -1.0)
+                i = int(np.argmax(rn))
+                out["lnr"] = float(rn[i])
+                out["lnr_meas"] = int(self.row_meas[top[i]])
+        return out
+
+    def _node_sigmas(self, lu: _ScaledLU, v: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Every node's magnitude and angle standard deviation: solves for its columns."""
+        n = self.net.n
         crr = np.empty(n)
         cii = np.empty(n)
         cri = np.empty(n)
@@ -1478,21 +1499,10 @@ class SparseWlsEstimator(WlsEstimator):
             cri[nodes] = z[2 * nodes, 2 * k + 1]
         vabs = np.maximum(np.abs(v), 1e-12)
         c, s = v.real / vabs, v.imag / vabs
-        out["svm"] = np.sqrt(np.maximum(c * c * crr + 2 * c * s * cri + s * s * cii, 0.0))
-        out["sva"] = np.degrees(np.sqrt(np.maximum(s * s * crr - 2 * c * s * cri
-                                                   + c * c * cii, 0.0)) / vabs)
-        ok_rows = np.flatnonzero((weight > 0) & (self.row_meas >= 0))
-        if len(ok_rows):
-            top = ok_rows[np.argsort(-np.abs(sol.r[ok_rows]))[:self._LNR_ROWS]]
-            omega = lu.residual_variance(top)
-            good = omega > self.options.omega_min
-            if good.any():
-                rn = np.where(good, np.abs(sol.r[top]) / np.sqrt(np.where(good, omega, 1.0)),
-                              -1.0)
-                i = int(np.argmax(rn))
-                out["lnr"] = float(rn[i])
-                out["lnr_meas"] = int(self.row_meas[top[i]])
-        return out
+        svm = np.sqrt(np.maximum(c * c * crr + 2 * c * s * cri + s * s * cii, 0.0))
+        sva = np.degrees(np.sqrt(np.maximum(s * s * crr - 2 * c * s * cri + c * c * cii,
+                                            0.0)) / vabs)
+        return svm, sva
 
     def _structural_verdict(self, snap: _Snapshot, x0: np.ndarray, weight: np.ndarray
                             ) -> list[str]:
