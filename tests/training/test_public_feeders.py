@@ -1,0 +1,65 @@
+"""The public OpenDSS test feeders (from ../shared/feeders where present).
+
+Each imports with exactly OpenDSS's nodes and ``Y V = I`` at its solved point with taps
+off neutral; on IEEE 13, 37, the IEEE 123 reference, the European LV feeder and IEEE 8500
+a noiseless scenario-1 snapshot is estimated by WLS at the power-flow truth.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import opendssdirect as dss
+import pytest
+
+from grid.feeder import Feeder
+from grid.measurements import load_scenario, make_plan
+from grid.wls import estimate_wls
+from tests.conftest import ROOT
+from training.feeder_table import KNOWN_FEEDERS, middle_bus
+from training.opendss import PowerFlow, import_feeder
+
+SHARED = ROOT.parent / "shared" / "feeders"
+EXACT = {"ieee13", "ieee37", "ieee123", "lv", "ieee8500"}
+
+
+@pytest.fixture(scope="module", params=[k for k in KNOWN_FEEDERS if k[0] != "ckt24"],
+                ids=lambda k: k[0])
+def public(request):
+    name, entry, mid = request.param
+    path = SHARED / entry
+    if not path.is_file():
+        pytest.skip(f"{path} not found (../shared is absent)")
+    doc = import_feeder(path, ["sourcebus"], name=name)
+    if mid is None:
+        mid = middle_bus(Feeder(doc))
+    return name, Feeder(import_feeder(path, ["sourcebus", mid], name=name))
+
+
+def test_nodes_and_ybus_are_opendss_own(public):
+    name, f = public
+    assert f.n_nodes == f.data["opendss"]["ynode_count"]
+    pf = PowerFlow(f)
+    dss.Text.Command("Set Tolerance=1e-10")
+    pf.solve()
+    v, inj = pf.voltages_v(), pf.injections_a()
+    y = f.ybus_s
+    backward = (np.abs(y @ v - inj) / (abs(y) @ np.abs(v) + np.abs(inj))).max()
+    assert backward < 1e-9
+    if f.regulators:
+        assert any(r.tap != 0 for r in f.regulators)  # a point with taps off neutral
+
+
+def test_wls_is_the_power_flow_truth(public):
+    name, f = public
+    if name not in EXACT:
+        pytest.skip(f"{name}: exactness is checked on {', '.join(sorted(EXACT))}")
+    pf = PowerFlow(f)
+    dss.Text.Command("Set Tolerance=1e-10")
+    pf.solve()
+    v = pf.voltages_v() / f.v_base_v
+    lp, lq = pf.load_powers()
+    plan = make_plan(f, load_scenario("1"))
+    vals, sig = plan.sample(v[None], pf.branch_currents_a()[None], lp[None], lq[None], None)
+    est = estimate_wls(f, plan.to_measurements(vals[0], sig[0]), covariance=False)
+    assert np.abs(np.abs(est.v_pu) - np.abs(v)).max() < 1e-6
+    assert np.abs(np.degrees(np.angle(est.v_pu * np.conj(v)))).max() < 1e-4
