@@ -140,7 +140,8 @@ def _register_optional() -> None:
     """Attach the commands of the other areas (estimation, training, serving)."""
     import importlib
 
-    for mod in ("dsse.cmd_estimate", "dsse.cmd_train", "dsse.cmd_reproduce", "dsse.cmd_serve"):
+    for mod in ("dsse.cmd_estimate", "dsse.cmd_train", "dsse.cmd_reproduce", "dsse.cmd_serve",
+                "dsse.cmd_screenshot"):
         try:
             importlib.import_module(mod)
         except ModuleNotFoundError as exc:

@@ -22,10 +22,11 @@ from starlette.concurrency import run_in_threadpool
 from threadpoolctl import threadpool_limits
 
 from service.errors import install_handlers
+from service.latest import LatestEstimates
 from service.metrics import Metrics
 from service.middleware import RequestContextMiddleware
 from service.registry import Registry
-from service.routers import estimate, feeders, ops
+from service.routers import estimate, feeders, ops, ui
 from service.routers.common import DirectRoutes, RequestOnlyRoute
 from service.schemas import BatchIn, ColumnarBatchIn, SnapshotIn
 from service.settings import Settings, load_settings
@@ -89,11 +90,13 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     app = FastAPI(title="dsse", version=_version(), description=DESCRIPTION, lifespan=lifespan)
     app.state.settings = settings
     app.state.metrics = Metrics()
+    app.state.latest = LatestEstimates()
     app.state.registry = None
     install_handlers(app)
     app.include_router(estimate.router)
     app.include_router(feeders.router)
     app.include_router(ops.router)
+    ui.install(app)
     if settings.echo_endpoint:
         app.include_router(ops.echo_router)
 

@@ -10,7 +10,7 @@ import os
 from pathlib import Path
 from typing import Literal
 
-from pydantic import Field, SecretStr
+from pydantic import Field, SecretStr, model_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
 LogLevel = Literal["critical", "error", "warning", "info", "debug"]
@@ -33,6 +33,9 @@ class Settings(BaseSettings):
         log_level: level of the service's logs.
         echo_endpoint: also serve ``POST /echo`` (parses the body, answers bytes); for
             benchmarks only.
+        ui_vmin_pu: the operator's page's lower voltage limit by default (ANSI C84.1
+            Range A); the page can change it.
+        ui_vmax_pu: its upper limit by default.
     """
 
     model_config = SettingsConfigDict(env_prefix="DSSE_", extra="ignore")
@@ -46,6 +49,15 @@ class Settings(BaseSettings):
     onnx_batch_threads: int = Field(default_factory=lambda: min(os.cpu_count() or 1, 4), ge=1)
     log_level: LogLevel = "info"
     echo_endpoint: bool = False
+    ui_vmin_pu: float = Field(default=0.95, gt=0)
+    ui_vmax_pu: float = Field(default=1.05, gt=0)
+
+    @model_validator(mode="after")
+    def _limits_in_order(self) -> Settings:
+        if self.ui_vmin_pu >= self.ui_vmax_pu:
+            raise ValueError(f"DSSE_UI_VMIN_PU ({self.ui_vmin_pu}) must be below "
+                             f"DSSE_UI_VMAX_PU ({self.ui_vmax_pu})")
+        return self
 
 
 def load_settings(**overrides: object) -> Settings:

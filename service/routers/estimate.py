@@ -96,6 +96,7 @@ async def estimate(request: Request) -> Response:
                                time.perf_counter() - t0)
         raise
     metrics.record_estimate(entry.name, chosen, est)
+    request.app.state.latest.record(entry.name, est)
     return Response(est.to_json_bytes(), media_type=_JSON)
 
 
@@ -149,10 +150,11 @@ def _batch(request: Request, entry: FeederEntry, raw: bytes, method: str | None)
         raise ApiError(422, "invalid_request", problems[0], problems)
     chosen = pick_method(method, named)
     request.state.estimate_method = chosen
-    return _run_batch(entry, snaps, chosen, metrics)
+    return _run_batch(request, entry, snaps, chosen, metrics)
 
 
-def _run_batch(entry: FeederEntry, snaps: Sequence[Any], method: str, metrics: Metrics) -> Response:
+def _run_batch(request: Request, entry: FeederEntry, snaps: Sequence[Any], method: str,
+               metrics: Metrics) -> Response:
     t0 = time.perf_counter()
     batch: list[Sequence[Measurement]] = []
     problems: list[str] = []
@@ -168,6 +170,7 @@ def _run_batch(entry: FeederEntry, snaps: Sequence[Any], method: str, metrics: M
     if problems:
         raise InvalidMeasurement(problems)
     ests = _estimate_all(entry, batch, method, metrics, t0, "snapshots")
+    request.app.state.latest.record(entry.name, ests[-1])
     # {"feeder", "estimates", "elapsed_ms"} with each estimate's own bytes spliced in
     head = orjson.dumps({"feeder": entry.name})[:-1] + b',"estimates":['
     tail = b"]," + orjson.dumps({"elapsed_ms": round((time.perf_counter() - t0) * 1e3, 4)})[1:]
@@ -187,6 +190,7 @@ def _columnar(request: Request, entry: FeederEntry, body: dict[str, Any],
     blocks = batch.blocks()
     _check_layout(entry, blocks[0], chosen)
     ests = _estimate_all(entry, blocks, chosen, metrics, t0, "values")
+    request.app.state.latest.record(entry.name, ests[-1])
     return Response(columnar_answer(entry.feeder, ests, (time.perf_counter() - t0) * 1e3),  # type: ignore[arg-type]
                     media_type=_JSON)
 
