@@ -8,6 +8,7 @@ shows is read from its SVG and table and compared with the API's own answer.
 
 from __future__ import annotations
 
+import json
 import time
 from collections.abc import Iterator
 from pathlib import Path
@@ -182,5 +183,44 @@ def test_with_a_token_the_page_asks_for_it(browser: Any, real_models: Path) -> N
         assert r.status_code == 200
         wait_for_estimate(page, before, timeout_ms=5000)
         assert {b: float(v) for b, v in markers(page).items()} == lowest_by_bus(r.json())
+        assert errors == []
+        page.close()
+
+
+def test_a_feeder_of_5000_buses_renders(browser: Any, real_models: Path,
+                                        tmp_path_factory: pytest.TempPathFactory) -> None:
+    """Every marker of a feeder as large as IEEE 8500 shows its value.
+
+    The time to the first estimate on screen is printed (``-s``), not asserted: it is a
+    figure of a shared machine (the README gives it), not a property of the code.
+    """
+    from grid.feeder import Feeder
+    from service.registry import FeederEntry
+    from service.ui.layout import feeder_view
+    from tests.service.ui_feeders import synthetic_estimate, write_synthetic_feeder
+
+    folder = tmp_path_factory.mktemp("big") / "synthetic"
+    write_synthetic_feeder(folder, n=5000)
+    feeder = Feeder.load(folder)
+    assert len(feeder.bus_names) == 5000 and 8000 < feeder.n_nodes < 9000
+    feeder_view(feeder)  # drawn once per feeder, as the first page's call would
+    with serve_in_thread(Settings(models_dir=real_models)) as (base, app):
+        # Served for the page's two calls (view, latest). Its snapshot parser (built for
+        # posting, and slow for 5,000 buses) is not: this entry borrows ieee123's.
+        app.state.registry.entries["synthetic"] = FeederEntry(
+            name="synthetic", path=folder, feeder=feeder,
+            parser=app.state.registry.entries["ieee123"].parser)
+        est = synthetic_estimate(feeder)
+        app.state.latest.record("synthetic", est)
+        page = browser.new_page(viewport={"width": 1400, "height": 900})
+        errors: list[str] = []
+        page.on("console", lambda m: errors.append(m.text) if m.type == "error" else None)
+        page.goto(f"{base}/ui/?feeder=synthetic")
+        page.wait_for_function("document.body.dataset.renderedMs", timeout=20_000)
+        rendered_ms = float(page.evaluate("document.body.dataset.renderedMs"))
+        print(f"5,000 buses, {feeder.n_nodes} nodes: rendered in {rendered_ms:.0f} ms")
+        answer = json.loads(est.to_json_bytes())
+        assert {b: float(v) for b, v in markers(page).items()} == lowest_by_bus(answer)
+        assert len(table_rows(page)) == len(outside(answer, 0.95, 1.05))
         assert errors == []
         page.close()

@@ -20,7 +20,7 @@ const state = {
   feeder: null, view: null, est: null, meta: null, seq: 0, gen: 0,
   vmin: CONFIG.vmin_pu, vmax: CONFIG.vmax_pu,
   token: sessionStorage.getItem("dsse-token") || "",
-  circles: [], byBus: new Map(), lowest: [], highest: [], box: null, home: null, r: 1,
+  circles: [], classes: [], profileSize: null, byBus: new Map(), lowest: [], highest: [], box: null, home: null, r: 1,
   sort: {key: "vm", dir: 1}, selected: -1,
 };
 
@@ -121,30 +121,36 @@ async function loadFeeder(name) {
   url.searchParams.set("feeder", name);
   history.replaceState(null, "", url);
   setStatus(`loading ${name}…`);
+  const first = api(`/ui/api/feeders/${encodeURIComponent(name)}/latest?after=0`);
+  first.catch(() => null);  // its failure is the poll's to report
   const response = await api(`/ui/api/feeders/${encodeURIComponent(name)}/view`);
   if (!response.ok) { setStatus("feeder: " + await errorText(response), "error"); return; }
   const view = await response.json();
   if (gen !== state.gen) return;
+  performance.mark("dsse-view-fetched");
   state.view = view;
   drawMap();
+  performance.mark("dsse-map-drawn");
   drawFacts();
   drawViolations();
   drawProfile();
   document.body.dataset.feeder = name;
-  poll(gen);
+  poll(gen, first);
 }
 
 const sleep = (ms) => new Promise((r) => setTimeout(r, ms));
 
-async function poll(gen) {
+async function poll(gen, first) {
   while (gen === state.gen) {
     try {
-      const response = await api(
+      const response = first ? await first : await api(
         `/ui/api/feeders/${encodeURIComponent(state.feeder)}/latest?after=${state.seq}`);
+      first = null;
       if (gen !== state.gen) return;
       if (response.status === 200) {
         const doc = await response.json();
         if (gen !== state.gen) return;
+        performance.mark("dsse-estimate-fetched");
         state.seq = doc.seq;
         show(doc.estimate, {source: "live", seq: doc.seq, received: doc.received_unix_s * 1000});
       } else if (response.status !== 204) {
@@ -208,6 +214,12 @@ function wireControls() {
     if (e.key === "ArrowDown" && tr.nextElementSibling) { e.preventDefault(); tr.nextElementSibling.focus(); }
     if (e.key === "ArrowUp" && tr.previousElementSibling) { e.preventDefault(); tr.previousElementSibling.focus(); }
   });
+  $("bus-search").addEventListener("focus", () => {
+    const list = $("bus-list");
+    if (state.view && !list.children.length) {
+      list.innerHTML = state.view.buses.map((b) => `<option value="${esc(b)}">`).join("");
+    }
+  });
   $("bus-search").addEventListener("keydown", (e) => {
     if (e.key === "Enter") { e.preventDefault(); selectBus(e.target.value.trim(), true); }
   });
@@ -265,11 +277,15 @@ function show(est, meta) {
   drawViolations();
   drawProfile();
   document.body.dataset.seq = String(meta.seq || 0);
+  performance.mark("dsse-estimate-shown");
+  if (!document.body.dataset.renderedMs) {  // the first estimate on screen: after its paint
+    requestAnimationFrame(() => requestAnimationFrame(() => {
+      document.body.dataset.renderedMs = performance.now().toFixed(0);
+    }));
+  }
 }
 
-function colour(vm) {
-  if (vm === null || vm === undefined) return NO_VALUE;
-  let t = (vm - state.vmin) / (state.vmax - state.vmin);
+function colourAt(t) {
   t = Math.max(0, Math.min(1, t)) * (CIVIDIS.length - 1);
   const k = Math.min(Math.floor(t), CIVIDIS.length - 2), f = t - k;
   const a = hex(CIVIDIS[k]), b = hex(CIVIDIS[k + 1]);
@@ -283,12 +299,31 @@ function busOutside(i) {
   return low !== null && (low < state.vmin || high > state.vmax);
 }
 
+// the scale in LEVELS classes (q0 .. q{LEVELS-1}): elements of one class share their style,
+// which keeps a recolouring of thousands of buses cheap
+const LEVELS = 48;
+(function colourClasses() {
+  const rules = [];
+  for (let k = 0; k < LEVELS; k++) {
+    rules.push(`#map circle.q${k}{fill:${colourAt(k / (LEVELS - 1))}}`);
+  }
+  const style = document.createElement("style");
+  style.textContent = rules.join("\n");
+  document.head.appendChild(style);
+})();
+
+function level(vm) {
+  const t = (vm - state.vmin) / (state.vmax - state.vmin);
+  return Math.round(Math.max(0, Math.min(1, t)) * (LEVELS - 1));
+}
+
 function recolour() {
-  const shown = !!state.est;
-  state.circles.forEach((c, i) => {
-    c.style.fill = colour(shown ? state.lowest[i] : null);
-    c.classList.toggle("out", shown && busOutside(i));
-  });
+  const shown = !!state.est, circles = state.circles, was = state.classes;
+  for (let i = 0; i < circles.length; i++) {
+    const low = shown ? state.lowest[i] : null;
+    const cls = low === null ? "bus" : busOutside(i) ? `bus q${level(low)} out` : `bus q${level(low)}`;
+    if (was[i] !== cls) { circles[i].setAttribute("class", cls); was[i] = cls; }
+  }
 }
 
 // ---- map ----------------------------------------------------------------------------
@@ -354,14 +389,15 @@ function drawMap() {
     parts.push(`<g class="labels">${labels.join("")}</g>`);
   }
   const svg = $("map");
+  svg.style.setProperty("--ring", `${r * 0.16}px`);  // in the map's units: rings scale with zoom
   svg.innerHTML = parts.join("");
   state.circles = Array.from(svg.querySelectorAll("circle.bus"));
+  state.classes = new Array(n).fill("bus");
   setBox();
   const placed = {coordinates: "bus coordinates from the feeder", computed: "layout computed (no bus coordinates)",
                   mixed: "bus coordinates, missing ones placed beside their neighbours"}[v.placed] || "";
   $("map-note").textContent = `${n.toLocaleString()} buses · ${placed}`;
-  $("bus-list").innerHTML = n <= 20000 ? v.buses.map((b) => `<option value="${esc(b)}">`).join("") : "";
-  recolour();
+  $("bus-list").innerHTML = "";  // filled when the search box is first used
   drawLegend();
 }
 
@@ -451,6 +487,7 @@ function selectBus(name, centre) {
   state.selected = i;
   const c = state.circles[i];
   c.classList.add("sel");
+  state.classes[i] = null;  // the next recolouring rewrites its class (and drops "sel")
   if (centre) {
     const b = state.box;
     const inside = state.X[i] > b.x && state.X[i] < b.x + b.w && state.Y[i] > b.y && state.Y[i] < b.y + b.h;
@@ -605,7 +642,8 @@ function niceTicks(lo, hi, count) {
 function drawProfile() {
   const svg = $("profile"), v = state.view;
   if (!v) return;
-  const W = svg.clientWidth || 600, H = svg.clientHeight || 260;
+  if (!state.profileSize) state.profileSize = {w: svg.clientWidth || 600, h: svg.clientHeight || 260};
+  const W = state.profileSize.w, H = state.profileSize.h;
   const L = 58, R = 16, T = 12, B = 40;
   const e = state.est;
   const dist = v.distance;
@@ -648,18 +686,20 @@ function drawProfile() {
   parts.push(`<text class="title" x="${(L + W - R) / 2}" y="${H - 6}" text-anchor="middle">${xlabel}</text>`,
              `<text class="title" transform="translate(14 ${(T + H - B) / 2}) rotate(-90)" text-anchor="middle">vm (p.u.)</text>`);
   if (e) {
-    const at = new Map(nodes.map((n) => [n.i + "." + n.phase, n]));
+    const r1 = (z) => Math.round(z * 10) / 10;
+    const nb = v.buses.length;
     for (const ph of PHASES) {
       const st = PHASE_STYLE[ph];
+      const mine = nodes.filter((n) => n.phase === ph);
+      const vmAt = new Float64Array(nb).fill(NaN);
+      for (const n of mine) vmAt[n.i] = n.vm;
       const trace = [], dots = [], band = [];
-      for (const n of nodes) {
-        if (n.phase !== ph) continue;
-        const px = x(dist[n.i]), py = y(n.vm);
-        dots.push(`M${px.toFixed(1)} ${py.toFixed(1)}h0`);
-        if (n.band > 0) band.push(`M${px.toFixed(1)} ${y(n.vm + n.band).toFixed(1)}V${y(n.vm - n.band).toFixed(1)}`);
+      for (const n of mine) {
+        const px = r1(x(dist[n.i])), py = r1(y(n.vm));
+        dots.push("M" + px + " " + py + "h0");
+        if (n.band > 0) band.push("M" + px + " " + r1(y(n.vm + n.band)) + "V" + r1(y(n.vm - n.band)));
         const p = v.parent[n.i];
-        const up = p >= 0 ? at.get(p + "." + ph) : undefined;
-        if (up) trace.push(`M${x(dist[p]).toFixed(1)} ${y(up.vm).toFixed(1)}L${px.toFixed(1)} ${py.toFixed(1)}`);
+        if (p >= 0 && !isNaN(vmAt[p])) trace.push("M" + r1(x(dist[p])) + " " + r1(y(vmAt[p])) + "L" + px + " " + py);
       }
       parts.push(`<path class="band" stroke="${st.color}" d="${band.join("")}"/>`,
                  `<path class="trace" stroke="${st.color}" stroke-dasharray="${st.dash}" d="${trace.join("")}"/>`,
@@ -682,10 +722,12 @@ function drawProfile() {
     `<span><svg width="30" height="10"><path d="M2 5h26" stroke="#c92a2a" stroke-width="1.4" stroke-dasharray="7 4"/></svg> limits</span>`;
 }
 
-let resizeTimer = null;
-window.addEventListener("resize", () => {
-  clearTimeout(resizeTimer);
-  resizeTimer = setTimeout(drawProfile, 100);
-});
+new ResizeObserver((entries) => {
+  const box = entries[entries.length - 1].contentRect;
+  const size = {w: Math.round(box.width) || 600, h: Math.round(box.height) || 260};
+  const old = state.profileSize;
+  state.profileSize = size;
+  if (old && (old.w !== size.w || old.h !== size.h)) drawProfile();
+}).observe($("profile"));
 
 start().catch((err) => setStatus("error: " + err.message, "error"));
