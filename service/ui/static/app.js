@@ -524,8 +524,11 @@ function showTooltip(i, x, y) {
 function placeTooltip(x, y) {
   const t = $("tooltip");
   const w = t.offsetWidth, h = t.offsetHeight;
-  t.style.left = Math.min(x + 14, window.innerWidth - w - 6) + "px";
-  t.style.top = Math.min(y + 14, window.innerHeight - h - 6) + "px";
+  // beside the pointer, on the side with room (above and to the left in the lower right)
+  const left = x + 14 + w > window.innerWidth - 6 || x > window.innerWidth * 0.55 ? x - w - 14 : x + 14;
+  const top = y + 14 + h > window.innerHeight - 6 || y > window.innerHeight * 0.5 ? y - h - 14 : y + 14;
+  t.style.left = Math.max(6, left) + "px";
+  t.style.top = Math.max(6, top) + "px";
 }
 
 function hideTooltip() { $("tooltip").hidden = true; }
