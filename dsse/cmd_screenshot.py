@@ -1,10 +1,10 @@
 """``dsse screenshot``: the operator's page of a feeder, as headless Chromium draws it.
 
-Serves the models with ``dsse serve`` on a free loopback port, opens ``/ui/`` in the
-system's Chromium (driven by Playwright; no browser is downloaded), posts a snapshot
-through the API, waits for the page to show its estimate and writes a PNG. The browser
-test of the page (tests/service/test_ui_browser.py) starts the server and the browser
-with the same helpers.
+Serves the models (the app under uvicorn, in a thread) on a free loopback port, opens
+``/ui/`` in the system's Chromium (driven by Playwright; no browser is downloaded), posts
+a snapshot through the API, waits for the page to show its estimate and writes a PNG.
+The browser test of the page (tests/service/test_ui_browser.py) starts the server and
+the browser with the same helpers.
 """
 
 from __future__ import annotations
@@ -12,9 +12,6 @@ from __future__ import annotations
 import os
 import shutil
 import socket
-import subprocess
-import sys
-import tempfile
 import time
 from collections.abc import Iterator
 from contextlib import contextmanager
@@ -45,51 +42,6 @@ def free_port() -> int:
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
         return int(s.getsockname()[1])
-
-
-@contextmanager
-def serve(models: Path, env: dict[str, str] | None = None,
-          log: Path | None = None) -> Iterator[str]:
-    """``dsse serve --models MODELS`` in a subprocess on a free port; yields its base URL.
-
-    Args:
-        models: the models folder.
-        env: extra ``DSSE_*`` settings (the caller's own ``DSSE_*`` are not passed on).
-        log: file for the server's output (a temporary one when None).
-    """
-    port = free_port()
-    child_env = {k: v for k, v in os.environ.items() if not k.startswith("DSSE_")}
-    child_env.update(env or {})
-    child_env.setdefault("DSSE_LOG_LEVEL", "warning")
-    cmd = [sys.executable, "-c", "from dsse.cli import main; main()", "serve",
-           "--models", str(models), "--host", "127.0.0.1", "--port", str(port)]
-    with tempfile.TemporaryDirectory() as tmp:
-        log_path = log or Path(tmp) / "serve.log"
-        with log_path.open("wb") as out:
-            proc = subprocess.Popen(cmd, env=child_env, stdout=out, stderr=subprocess.STDOUT)
-        base = f"http://127.0.0.1:{port}"
-        try:
-            deadline = time.monotonic() + 120
-            while True:
-                if proc.poll() is not None:
-                    raise RuntimeError(f"dsse serve exited with {proc.returncode}: "
-                                       f"{log_path.read_text()[-2000:]}")
-                try:
-                    if httpx.get(base + "/healthz", timeout=1).status_code == 200:
-                        break
-                except httpx.HTTPError:
-                    pass
-                if time.monotonic() > deadline:
-                    raise RuntimeError(f"dsse serve did not start: {log_path.read_text()[-2000:]}")
-                time.sleep(0.1)
-            yield base
-        finally:
-            proc.terminate()
-            try:
-                proc.wait(10)
-            except subprocess.TimeoutExpired:
-                proc.kill()
-                proc.wait()
 
 
 @contextmanager
@@ -169,8 +121,11 @@ def screenshot(
         fail(f"no feeder folder {models / feeder}")
     if chromium_path() is None:
         fail(f"no Chromium at {CHROMIUM} (Debian: apt-get install chromium)")
+    from service.settings import Settings
+
     body = snapshot.read_bytes()
-    with serve(models) as base, sync_playwright() as pw:
+    settings = Settings(models_dir=models, log_level="warning", api_token=None)
+    with serve_in_thread(settings) as (base, _), sync_playwright() as pw:
         browser = launch(pw)
         try:
             page = browser.new_page(viewport={"width": width, "height": height},
