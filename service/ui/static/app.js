@@ -20,7 +20,7 @@ const state = {
   feeder: null, view: null, est: null, meta: null, seq: 0, gen: 0,
   vmin: CONFIG.vmin_pu, vmax: CONFIG.vmax_pu,
   token: sessionStorage.getItem("dsse-token") || "",
-  circles: [], classes: [], profileSize: null, byBus: new Map(), lowest: [], highest: [], box: null, home: null, r: 1,
+  circles: [], classes: [], index: new Map(), profileSize: null, byBus: new Map(), lowest: [], highest: [], box: null, home: null, r: 1,
   sort: {key: "vm", dir: 1}, selected: -1,
 };
 
@@ -142,6 +142,7 @@ const sleep = (ms) => new Promise((r) => setTimeout(r, ms));
 
 async function poll(gen, first) {
   while (gen === state.gen) {
+    if (document.hidden && !first) { await sleep(1000); continue; }  // a background tab rests
     try {
       const response = first ? await first : await api(
         `/ui/api/feeders/${encodeURIComponent(state.feeder)}/latest?after=${state.seq}`);
@@ -351,6 +352,7 @@ function drawMap() {
     paths[key].push(`M${X[i]} ${Y[i]}L${X[j]} ${Y[j]}`);
   }
   const index = new Map(v.buses.map((b, i) => [b, i]));
+  state.index = index;
   const parts = [
     `<path class="edges" d="${paths.line.join("")}"/>`,
     `<path class="edges-xfmr" d="${paths.transformer.join("")}"/>`,
@@ -363,7 +365,7 @@ function drawMap() {
   parts.push(`<path class="open-switch" d="${open.join("")}"/>`);
   const circles = new Array(n);
   for (let i = 0; i < n; i++) {
-    circles[i] = `<circle class="bus" data-bus="${esc(v.buses[i])}" data-i="${i}" cx="${X[i]}" cy="${Y[i]}" r="${r}"/>`;
+    circles[i] = `<circle class="bus" data-bus="${esc(v.buses[i])}" cx="${X[i]}" cy="${Y[i]}" r="${r}"/>`;
   }
   parts.push(`<g class="buses">${circles.join("")}</g>`);
   const marks = [];
@@ -390,6 +392,7 @@ function drawMap() {
   }
   const svg = $("map");
   svg.style.setProperty("--ring", `${r * 0.16}px`);  // in the map's units: rings scale with zoom
+  svg.classList.toggle("big", n > 2000);  // thousands of shapes: paint them without anti-aliasing
   svg.innerHTML = parts.join("");
   state.circles = Array.from(svg.querySelectorAll("circle.bus"));
   state.classes = new Array(n).fill("bus");
@@ -464,7 +467,7 @@ function wireMapNavigation() {
   $("zoom-reset").addEventListener("click", () => { state.box = Object.assign({}, state.home); setBox(); });
   svg.addEventListener("mouseover", (e) => {
     const c = e.target.closest("circle.bus");
-    if (c) showTooltip(+c.dataset.i, e.clientX, e.clientY);
+    if (c) showTooltip(state.index.get(c.dataset.bus), e.clientX, e.clientY);
   });
   svg.addEventListener("mousemove", (e) => {
     if (!$("tooltip").hidden && e.target.closest("circle.bus")) placeTooltip(e.clientX, e.clientY);
@@ -481,7 +484,7 @@ function wireMapNavigation() {
 function selectBus(name, centre) {
   const v = state.view;
   if (!v) return;
-  const i = v.buses.indexOf(name);
+  const i = state.index.has(name) ? state.index.get(name) : -1;
   if (i < 0) { setStatus(`no bus ${name} on ${state.feeder}`, "error"); return; }
   if (state.selected >= 0 && state.circles[state.selected]) state.circles[state.selected].classList.remove("sel");
   state.selected = i;
@@ -656,7 +659,7 @@ function drawProfile() {
   let lo = state.vmin, hi = state.vmax;
   const nodes = [];
   if (e) {
-    const index = new Map(v.buses.map((b, i) => [b, i]));
+    const index = state.index;
     for (const n of e.voltages) {
       if (!PHASES.includes(n.phase) || n.vm_pu === null) continue;
       const i = index.get(n.bus);
@@ -691,6 +694,7 @@ function drawProfile() {
   if (e) {
     const r1 = (z) => Math.round(z * 10) / 10;
     const nb = v.buses.length;
+    const dotted = nodes.length <= 3000;  // a dot per node where they can be told apart
     for (const ph of PHASES) {
       const st = PHASE_STYLE[ph];
       const mine = nodes.filter((n) => n.phase === ph);
@@ -699,7 +703,7 @@ function drawProfile() {
       const trace = [], dots = [], band = [];
       for (const n of mine) {
         const px = r1(x(dist[n.i])), py = r1(y(n.vm));
-        dots.push("M" + px + " " + py + "h0");
+        if (dotted) dots.push("M" + px + " " + py + "h0");
         if (n.band > 0) band.push("M" + px + " " + r1(y(n.vm + n.band)) + "V" + r1(y(n.vm - n.band)));
         const p = v.parent[n.i];
         if (p >= 0 && !isNaN(vmAt[p])) trace.push("M" + r1(x(dist[p])) + " " + r1(y(vmAt[p])) + "L" + px + " " + py);
@@ -716,6 +720,7 @@ function drawProfile() {
                `<text class="limit-label" x="${W - R - 4}" y="${y(val) + (name === "max" ? -5 : 13)}" text-anchor="end">${name} ${val}</text>`);
   }
   svg.setAttribute("viewBox", `0 0 ${W} ${H}`);
+  svg.classList.toggle("big", nodes.length > 3000);
   svg.innerHTML = parts.join("");
   const anySigma = nodes.some((n) => n.band > 0);
   $("profile-legend").innerHTML = PHASES.map((ph) =>
