@@ -187,6 +187,7 @@ def test_with_a_token_the_page_asks_for_it(browser: Any, real_models: Path) -> N
         page.close()
 
 
+@pytest.mark.slow
 def test_a_feeder_of_5000_buses_renders(browser: Any, real_models: Path,
                                         tmp_path_factory: pytest.TempPathFactory) -> None:
     """Every marker of a feeder as large as IEEE 8500 shows its value.
