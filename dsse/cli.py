@@ -141,7 +141,7 @@ def _register_optional() -> None:
     import importlib
 
     for mod in ("dsse.cmd_estimate", "dsse.cmd_train", "dsse.cmd_reproduce", "dsse.cmd_serve",
-                "dsse.cmd_feeders"):
+                "dsse.cmd_feeders", "dsse.cmd_screenshot"):
         try:
             importlib.import_module(mod)
         except ModuleNotFoundError as exc:
