@@ -36,7 +36,7 @@ def public(request):
 
 
 def test_nodes_and_ybus_are_opendss_own(public):
-    name, f = public
+    _name, f = public
     assert f.n_nodes == f.data["opendss"]["ynode_count"]
     pf = PowerFlow(f)
     dss.Text.Command("Set Tolerance=1e-10")
