@@ -1,8 +1,8 @@
 """Neural-network inputs from measurements: one encoding shared by training and serving.
 
 Each measurement of a plan gives *features*: phasors as rectangular parts (so angles
-never wrap), powers as P and Q, magnitudes as they are; zero injections give none (they
-are constants). A missing measurement's features take a default (the training mean)
+never wrap), powers as P and Q, magnitudes as they are, tap positions and capacitor and switch
+states as their numbers; zero injections give none (they are constants). A missing measurement's features take a default (the training mean)
 and its *indicator* feature is 1. The input vector is ``[features..., indicators...]``.
 
 The normalisation (means and scales) is baked into the ONNX graph, so this module only
@@ -25,6 +25,9 @@ FEATURES: dict[str, tuple[str, ...]] = {
     "power": ("p_kw", "q_kvar"),
     "voltage_magnitude": ("vm_pu",),
     "zero_injection": (),
+    "tap_position": ("tap",),
+    "capacitor_state": ("closed",),
+    "switch_state": ("closed",),
 }
 
 

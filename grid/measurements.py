@@ -691,12 +691,16 @@ def make_plan(feeder: Feeder, scenario: Scenario) -> MeasurementPlan:
         plan.append(PlannedMeasurement(
             id=f"vm-{b}-{ph}", kind="voltage_magnitude", bus=b, phase=ph,
             rel_sigma=scenario.voltage_magnitude / sig, nodes=(n,), truth_column=n))
-    # what SCADA telemeters of the feeder's state: every tap, capacitor and switch
+    # what SCADA telemeters of the feeder's state: every regulator and switch, and each
+    # capacitor a control switches (a fixed bank keeps its imported state unless a
+    # snapshot says otherwise: the paper's lab feeder has fixed banks and no states)
     for k, r in enumerate(feeder.regulators):
         plan.append(PlannedMeasurement(id=f"tap-{r.name.split('.', 1)[-1]}",
                                        kind="tap_position", bus=r.bus, element=r.name,
                                        truth_column=k))
     for k, c in enumerate(feeder.capacitors):
+        if not c.controlled:
+            continue
         plan.append(PlannedMeasurement(id=f"cap-{c.name.split('.', 1)[-1]}",
                                        kind="capacitor_state", bus=c.bus, element=c.name,
                                        nodes=c.nodes, truth_column=k))
