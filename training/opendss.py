@@ -844,3 +844,234 @@ class PowerFlow:
                 key = f"{buses[k // ncond]}.{PHASES[node - 1]}"
                 inj[pos[key]] -= c[k]
         return inj
+
+    # --- field conditions: source, controls, discrete states, DERs, loadshapes ---
+
+    def _field(self) -> dict[str, Any]:
+        """The controllable elements, from feeder.json where it lists them, else OpenDSS's."""
+        cached = getattr(self, "_field_cache", None)
+        if cached is not None:
+            return cached
+        dss = _dss()
+        data = self.feeder.data
+
+        def short(name: str) -> str:
+            return name.split(".", 1)[1] if "." in name else name
+
+        regs: list[tuple[str, str, int, float]] = []
+        if "regulators" in data:
+            for r in data["regulators"]:
+                regs.append((r["name"], short(r["transformer"]), int(r["winding"]),
+                             float(r["tap_step_pu"])))
+        else:
+            i = dss.RegControls.First()
+            while i:
+                name, xf, wdg = dss.RegControls.Name(), dss.RegControls.Transformer(), \
+                    int(dss.RegControls.TapWinding())
+                dss.Transformers.Name(xf)
+                dss.Transformers.Wdg(wdg)
+                step = (dss.Transformers.MaxTap() - dss.Transformers.MinTap()) / max(
+                    dss.Transformers.NumTaps(), 1)
+                regs.append((f"RegControl.{name}", xf, wdg, float(step)))
+                i = dss.RegControls.Next()
+        if "capacitors" in data:
+            caps = [short(c["name"]) for c in data["capacitors"]]
+        else:
+            caps = list(dss.Capacitors.AllNames() or [])
+            caps = [c for c in caps if c and c.lower() != "none"]
+        if "switches" in data:
+            switches = [s["name"] if "." in s["name"] else f"Line.{s['name']}"
+                        for s in data["switches"]]
+        else:
+            switches = []
+            i = dss.Lines.First()
+            while i:
+                if dss.Lines.IsSwitch():
+                    switches.append(f"Line.{dss.Lines.Name()}")
+                i = dss.Lines.Next()
+        if "ders" in data:
+            ders = [d["name"] for d in data["ders"]]
+        else:
+            ders = []
+            for cls, coll in (("PVSystem", dss.PVsystems), ("Generator", dss.Generators),
+                              ("Storage", getattr(dss, "Storages", None))):
+                names = (coll.AllNames() or []) if coll is not None else []
+                ders += [f"{cls}.{n}" for n in names if n and n.lower() != "none"]
+        pvs = [d for d in ders if d.lower().startswith("pvsystem.")]
+        self._field_cache = {"regulators": regs, "capacitors": caps, "switches": switches,
+                             "ders": ders, "pv": pvs}
+        return self._field_cache
+
+    @property
+    def regulator_names(self) -> list[str]:
+        """Names of the tap-changing regulators, the column order of :meth:`taps`."""
+        return [r[0] for r in self._field()["regulators"]]
+
+    @property
+    def capacitor_names(self) -> list[str]:
+        """Capacitor element names, the column order of :meth:`capacitor_states`."""
+        return [f"Capacitor.{c}" for c in self._field()["capacitors"]]
+
+    @property
+    def switch_names(self) -> list[str]:
+        """Switch element names, the column order of :meth:`switch_states`."""
+        return list(self._field()["switches"])
+
+    @property
+    def der_names(self) -> list[str]:
+        """DER element names (PVSystem, Generator, Storage), the order of :meth:`der_powers`."""
+        return list(self._field()["ders"])
+
+    @property
+    def pv_names(self) -> list[str]:
+        """The feeder's own PVSystem elements."""
+        return list(self._field()["pv"])
+
+    def set_control_mode(self, mode: str) -> None:
+        """``off``: taps and capacitors stay put; ``static``: controls act in every solve."""
+        if mode not in ("off", "static"):
+            raise FeederError(f"control mode '{mode}' is not 'off' or 'static'")
+        _command(f"Set ControlMode={'Off' if mode == 'off' else 'Static'}")
+        _command("Set MaxControlIter=100")
+
+    def source_pu(self) -> float:
+        """The (first) Vsource's ``pu`` setting."""
+        dss = _dss()
+        dss.Vsources.First()
+        return float(dss.Vsources.PU())
+
+    def set_source_pu(self, pu: float) -> None:
+        """Set the (first) Vsource's ``pu``: the transmission-side voltage."""
+        dss = _dss()
+        dss.Vsources.First()
+        dss.Vsources.PU(float(pu))
+
+    def taps(self) -> np.ndarray:
+        """Each regulator's tap position in steps from neutral (int)."""
+        dss = _dss()
+        out = np.zeros(len(self._field()["regulators"]), dtype=np.int32)
+        for k, (_name, xf, wdg, step) in enumerate(self._field()["regulators"]):
+            dss.Transformers.Name(xf)
+            dss.Transformers.Wdg(wdg)
+            out[k] = round((dss.Transformers.Tap() - 1.0) / step)
+        return out
+
+    def set_taps(self, taps: Sequence[int]) -> None:
+        """Put every regulator at a tap position (steps from neutral)."""
+        dss = _dss()
+        for (_name, xf, wdg, step), t in zip(self._field()["regulators"], taps, strict=True):
+            dss.Transformers.Name(xf)
+            dss.Transformers.Wdg(wdg)
+            dss.Transformers.Tap(1.0 + int(t) * step)
+
+    def capacitor_states(self) -> np.ndarray:
+        """Each capacitor's state: True when closed (any of its steps in)."""
+        dss = _dss()
+        out = np.zeros(len(self._field()["capacitors"]), dtype=bool)
+        for k, name in enumerate(self._field()["capacitors"]):
+            dss.Capacitors.Name(name)
+            out[k] = any(int(s) for s in dss.Capacitors.States())
+        return out
+
+    def set_capacitor_states(self, closed: Sequence[bool]) -> None:
+        """Close (every step of) or open each capacitor."""
+        dss = _dss()
+        for name, c in zip(self._field()["capacitors"], closed, strict=True):
+            dss.Capacitors.Name(name)
+            n = int(dss.Capacitors.NumSteps())
+            dss.Capacitors.States([1 if c else 0] * n)
+
+    def switch_states(self) -> np.ndarray:
+        """Each switch's state: True when closed (enabled, no conductor open)."""
+        dss = _dss()
+        out = np.zeros(len(self._field()["switches"]), dtype=bool)
+        for k, name in enumerate(self._field()["switches"]):
+            dss.Circuit.SetActiveElement(name)
+            out[k] = bool(dss.CktElement.Enabled()) and not (
+                dss.CktElement.IsOpen(1, 0) or dss.CktElement.IsOpen(2, 0))
+        return out
+
+    def reset_controls(self) -> None:
+        """Clear every RegControl's and CapControl's pending actions and timers."""
+        dss = _dss()
+        for coll in (dss.RegControls, dss.CapControls):
+            i = coll.First()
+            while i:
+                coll.Reset()
+                i = coll.Next()
+
+    def set_pv_rating(self, pmpp_kw: Sequence[float]) -> None:
+        """Give each of the feeder's PVSystems a new Pmpp (kW at 1 kW/m²).
+
+        The inverter's kVA is scaled by the same factor, so its ratio to Pmpp is kept.
+        """
+        dss = _dss()
+        for name, pmpp in zip(self.pv_names, pmpp_kw, strict=True):
+            dss.PVsystems.Name(name.split(".", 1)[1])
+            old_p, old_s = float(dss.PVsystems.Pmpp()), float(dss.PVsystems.kVARated())
+            ratio = old_s / old_p if old_p > 0 else 1.1
+            dss.PVsystems.Pmpp(float(pmpp))
+            dss.PVsystems.kVARated(max(float(pmpp) * ratio, 1e-6))
+
+    def set_irradiance(self, kw_per_m2: float) -> None:
+        """Set the irradiance (kW/m²) every one of the feeder's PVSystems sees."""
+        dss = _dss()
+        for name in self.pv_names:
+            dss.PVsystems.Name(name.split(".", 1)[1])
+            dss.PVsystems.Irradiance(float(kw_per_m2))
+
+    def der_powers(self) -> tuple[np.ndarray, np.ndarray]:
+        """Each DER's P (kW) and Q (kvar), consumption positive (generation negative)."""
+        dss = _dss()
+        names = self.der_names
+        p = np.zeros(len(names))
+        q = np.zeros(len(names))
+        for k, name in enumerate(names):
+            dss.Circuit.SetActiveElement(name)
+            s = np.asarray(dss.CktElement.Powers(), dtype=float)
+            ncond = dss.CktElement.NumConductors()
+            p[k] = s[0:2 * ncond:2].sum()
+            q[k] = s[1:2 * ncond:2].sum()
+        return p, q
+
+    def load_shapes(self) -> list[Any]:
+        """Each feeder load's own OpenDSS loadshape (yearly, else daily), or None.
+
+        Returns:
+            One :class:`training.profiles.LoadShape` or None per load, feeder load order.
+        """
+        from training.profiles import LoadShape
+
+        dss = _dss()
+        read: dict[str, LoadShape] = {}
+        out: list[LoadShape | None] = []
+        for idx in self._load_idx:
+            dss.Loads.Idx(idx)
+            name = (dss.Loads.Yearly() or dss.Loads.Daily() or "").lower()
+            if not name or name == "default":
+                out.append(None)
+                continue
+            if name not in read:
+                dss.LoadShape.Name(name)
+                npts = int(dss.LoadShape.Npts())
+                pm = np.asarray(dss.LoadShape.PMult(), dtype=float)[:npts]
+                qm = np.asarray(dss.LoadShape.QMult(), dtype=float)
+                qm = qm[:npts] if len(qm) >= npts and npts > 1 else np.zeros(0)
+                interval = float(dss.LoadShape.HrInterval())
+                hours = None
+                if interval <= 0:
+                    hours = np.asarray(dss.LoadShape.TimeArray(), dtype=float)[:npts]
+                read[name] = LoadShape(name=name, interval_h=interval, p_mult=pm, q_mult=qm,
+                                       use_actual=bool(dss.LoadShape.UseActual()), hours=hours)
+            out.append(read[name])
+        return out
+
+    def pv_ratings(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Each of the feeder's PVSystems' Pmpp (kW), inverter kVA and irradiance (kW/m²)."""
+        dss = _dss()
+        out = np.zeros((3, len(self.pv_names)))
+        for k, name in enumerate(self.pv_names):
+            dss.PVsystems.Name(name.split(".", 1)[1])
+            out[:, k] = (dss.PVsystems.Pmpp(), dss.PVsystems.kVARated(),
+                         dss.PVsystems.Irradiance())
+        return out[0], out[1], out[2]
