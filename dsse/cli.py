@@ -91,19 +91,47 @@ def import_feeder_cmd(
 def simulate(
     model_dir: Annotated[Path, typer.Argument(help="Folder holding feeder.json.")],
     snapshots: Annotated[int | None, typer.Option(help="Steps from the year's start.")] = None,
-    seed: Annotated[int, typer.Option(help="Seed of the load profiles.")] = 0,
-    sigma: Annotated[float, typer.Option(help="Load variability (0.25 = 25%).")] = 0.25,
+    conditions: Annotated[str | None, typer.Option(
+        help="Start from a preset: lab (fixed source, controls off, no PV) or field "
+             "(source 0.95-1.05 p.u., controls acting, PV 30%).")] = None,
+    seed: Annotated[int | None, typer.Option(help="Seed of loads, source drift, clouds.")] = None,
+    sigma: Annotated[float | None, typer.Option(help="Load variability (0.25 = 25%).")] = None,
+    loads: Annotated[str | None, typer.Option(
+        help="bdew, or feeder (its own loadshapes where a load has one).")] = None,
+    source: Annotated[str | None, typer.Option(
+        help="fixed (the feeder's Vsource pu) or profile (daily shape + drift).")] = None,
+    source_min: Annotated[float | None, typer.Option(help="Source band low, p.u.")] = None,
+    source_max: Annotated[float | None, typer.Option(help="Source band high, p.u.")] = None,
+    controls: Annotated[str | None, typer.Option(
+        help="off, or static (regulators, LTCs, capacitors act every step).")] = None,
+    pv_share: Annotated[float | None, typer.Option(
+        help="PV capacity as a share of peak load (0 = none).")] = None,
+    latitude: Annotated[float | None, typer.Option(help="PV site latitude.")] = None,
+    longitude: Annotated[float | None, typer.Option(help="PV site longitude.")] = None,
     workers: Annotated[int | None, typer.Option(help="Local worker processes.")] = None,
     scheduler: Annotated[str | None, typer.Option(help="Dask scheduler address.")] = None,
 ) -> None:
-    """Simulate a year of 15-minute power flows and write the truth under DIR/truth."""
-    from training.profiles import ProfileConfig
+    """Simulate a year of 15-minute power flows and write the truth under DIR/truth.
+
+    The conditions are read from DIR/conditions.json (the lab setting where there is
+    none); options override them and are written back, so a later run repeats the year.
+    """
+    from training.conditions import resolve_conditions, save_conditions
     from training.simulate import simulate as run
 
-    truth = run(model_dir, snapshots=snapshots, config=ProfileConfig(seed=seed, sigma=sigma),
-                workers=workers, scheduler=scheduler)
+    cond, changed = resolve_conditions(
+        model_dir, conditions, seed=seed, sigma=sigma, loads=loads, source=source,
+        source_min_pu=source_min, source_max_pu=source_max, controls=controls,
+        pv_share=pv_share, latitude_deg=latitude, longitude_deg=longitude)
+    if changed:
+        save_conditions(model_dir, cond)
+    truth = run(model_dir, snapshots=snapshots, conditions=cond, workers=workers,
+                scheduler=scheduler)
+    ops = truth.metadata["operations"]
     typer.echo(f"simulated {truth.steps} steps in {truth.metadata['elapsed_s']:.1f} s "
-               f"-> {model_dir / 'truth'}")
+               f"({'lab' if cond.is_lab else 'field'} conditions; "
+               f"{ops['tap_operations']} tap and {ops['capacitor_operations']} capacitor "
+               f"operations) -> {model_dir / 'truth'}")
 
 
 @app.command()

@@ -98,6 +98,12 @@ class Conditions:
             raise DsseError(f"conditions preset '{name}' is not one of {', '.join(PRESETS)}")
         return cls.lab(**over) if name == "lab" else cls.field(**over)
 
+    def profile_config(self) -> Any:
+        """The load-profile settings of these conditions (seed and variability)."""
+        from training.profiles import ProfileConfig
+
+        return ProfileConfig(seed=self.seed, sigma=self.sigma)
+
     @property
     def is_lab(self) -> bool:
         """True when the year is simulated exactly as the laboratory setting does."""

@@ -965,21 +965,32 @@ class PowerFlow:
             dss.Transformers.Tap(1.0 + int(t) * step)
 
     def capacitor_states(self) -> np.ndarray:
-        """Each capacitor's state: True when closed (any of its steps in)."""
+        """Each capacitor's number of closed steps (0 = open; 1 = closed for one-step banks).
+
+        A CapControl opens a one-step bank by opening its terminal: that counts as open.
+        """
         dss = _dss()
-        out = np.zeros(len(self._field()["capacitors"]), dtype=bool)
+        out = np.zeros(len(self._field()["capacitors"]), dtype=np.int8)
         for k, name in enumerate(self._field()["capacitors"]):
             dss.Capacitors.Name(name)
-            out[k] = any(int(s) for s in dss.Capacitors.States())
+            steps = sum(1 for s in dss.Capacitors.States() if int(s))
+            dss.Circuit.SetActiveElement(f"Capacitor.{name}")
+            out[k] = 0 if dss.CktElement.IsOpen(1, 0) else steps
         return out
 
-    def set_capacitor_states(self, closed: Sequence[bool]) -> None:
-        """Close (every step of) or open each capacitor."""
+    def set_capacitor_states(self, closed_steps: Sequence[int]) -> None:
+        """Close the first ``closed_steps`` steps of each capacitor and open the others."""
         dss = _dss()
-        for name, c in zip(self._field()["capacitors"], closed, strict=True):
+        for name, c in zip(self._field()["capacitors"], closed_steps, strict=True):
             dss.Capacitors.Name(name)
             n = int(dss.Capacitors.NumSteps())
-            dss.Capacitors.States([1 if c else 0] * n)
+            if int(c) <= 0:
+                dss.Capacitors.Open()
+                continue
+            dss.Capacitors.Close()  # closes the terminal and every step
+            if int(c) < n:
+                states = " ".join("1" if k < int(c) else "0" for k in range(n))
+                _command(f"Capacitor.{name}.states=[{states}]")
 
     def switch_states(self) -> np.ndarray:
         """Each switch's state: True when closed (enabled, no conductor open)."""
@@ -992,12 +1003,20 @@ class PowerFlow:
         return out
 
     def reset_controls(self) -> None:
-        """Clear every RegControl's and CapControl's pending actions and timers."""
+        """Clear every RegControl's and CapControl's pending actions and timers.
+
+        CapControl dead times are set to 0 as well: in a static solution a dead time only
+        delays a reclose against the other controls' actions, by an amount that depends on
+        when the bank last opened, a memory that the taps and capacitor states do not
+        carry. A 15-minute step is longer than any dead time, so nothing else changes.
+        """
         dss = _dss()
         for coll in (dss.RegControls, dss.CapControls):
             i = coll.First()
             while i:
                 coll.Reset()
+                if coll is dss.CapControls:
+                    coll.DeadTime(0.0)
                 i = coll.Next()
 
     def set_pv_rating(self, pmpp_kw: Sequence[float]) -> None:
@@ -1045,8 +1064,12 @@ class PowerFlow:
         dss = _dss()
         read: dict[str, LoadShape] = {}
         out: list[LoadShape | None] = []
-        for idx in self._load_idx:
-            dss.Loads.Idx(idx)
+        names = [x.lower() for x in dss.Loads.AllNames()]
+        for ld in self.feeder.loads:
+            if ld.is_der:
+                out.append(None)
+                continue
+            dss.Loads.Idx(names.index(ld.name.lower()) + 1)
             name = (dss.Loads.Yearly() or dss.Loads.Daily() or "").lower()
             if not name or name == "default":
                 out.append(None)

@@ -20,7 +20,7 @@ The truth is written under ``DIR/truth/``::
     load_q_kvar.npy    (steps, loads) actual load reactive power, kvar
     source_pu.npy      (steps,) Vsource pu of each step
     taps.npy           (steps, regulators) int tap steps from neutral (metadata regulators)
-    capacitors.npy     (steps, capacitors) bool closed (metadata capacitors)
+    capacitors.npy     (steps, capacitors) int8 closed steps, 0 = open (metadata capacitors)
     switches.npy       (steps, switches) bool closed (metadata switches)
     der_p_kw.npy       (steps, ders) DER active power, consumption positive (metadata ders)
     der_q_kvar.npy     (steps, ders) DER reactive power
@@ -159,6 +159,11 @@ class LoadPowerModel:
     def powers(self, v_v: np.ndarray, p_kw: np.ndarray, q_kvar: np.ndarray
                ) -> tuple[np.ndarray, np.ndarray]:
         """(steps, loads) P in kW and Q in kvar from (steps, nodes) voltages in volts."""
+        with np.errstate(divide="ignore", invalid="ignore"):  # DER rows: vminpu 0
+            return self._powers(v_v, p_kw, q_kvar)
+
+    def _powers(self, v_v: np.ndarray, p_kw: np.ndarray, q_kvar: np.ndarray
+                ) -> tuple[np.ndarray, np.ndarray]:
         va = v_v[:, self.a]
         vb = np.where(self.b >= 0, v_v[:, np.maximum(self.b, 0)], 0.0)
         r = np.abs(va - vb) / self.vbase
@@ -202,8 +207,13 @@ def pmu_current_model(feeder: Feeder) -> np.ndarray:
 _WORKER_PF: dict[str, Any] = {}
 
 
-def _power_flow(feeder_doc: dict[str, Any]) -> Any:
-    """This process's compiled feeder (compiled once, reused while it stays compiled)."""
+def _power_flow(feeder_doc: dict[str, Any], fresh: bool = False) -> Any:
+    """This process's compiled feeder (compiled once, reused while it stays compiled).
+
+    Args:
+        feeder_doc: the ``feeder.json`` document.
+        fresh: compile anew even when this process holds the feeder compiled.
+    """
     import opendssdirect as dss
 
     from training.opendss import PowerFlow
@@ -212,15 +222,15 @@ def _power_flow(feeder_doc: dict[str, Any]) -> Any:
     key = feeder.sha256
     pf = _WORKER_PF.get(key)
     # another PowerFlow (a test's, a bench's) may have compiled another circuit meanwhile
-    if pf is not None and (dss.Circuit.Name() != pf.circuit_name
-                           or dss.Circuit.NumNodes() != pf.circuit_nodes):
+    if pf is not None and (fresh or dss.Circuit.Name() != pf.circuit_name
+                           or dss.Basic.DataPath() != pf.circuit_path):
         pf = None
     if pf is None:
         pf = PowerFlow(feeder)
         dss.Text.Command(f"Set Tolerance={TOLERANCE}")
         dss.Text.Command("Set MaxIterations=50")
         pf.circuit_name = dss.Circuit.Name()
-        pf.circuit_nodes = dss.Circuit.NumNodes()
+        pf.circuit_path = dss.Basic.DataPath()  # each compile has its own folder
         pmpp, kva, irr = pf.pv_ratings()
         pf.initial = {"taps": pf.taps(), "capacitors": pf.capacitor_states(),
                       "source_pu": pf.source_pu(), "pv_pmpp_kw": pmpp, "pv_kva": kva,
@@ -239,9 +249,8 @@ def _prepare(pf: Any, setup: dict[str, Any], start: dict[str, np.ndarray] | None
 
     init = pf.initial
     mode = setup.get("controls", "off")
-    if getattr(pf, "control_mode", "off") != mode:
+    if (dss.Solution.ControlMode() != -1) != (mode != "off"):  # -1: OpenDSS's CONTROLSOFF
         pf.set_control_mode(mode)
-        pf.control_mode = mode
     if pf.source_pu() != init["source_pu"]:
         pf.set_source_pu(init["source_pu"])
     pmpp = np.asarray(setup.get("pv_pmpp_kw", init["pv_pmpp_kw"]), dtype=float)
@@ -252,13 +261,13 @@ def _prepare(pf: Any, setup: dict[str, Any], start: dict[str, np.ndarray] | None
         for name, g in zip(pf.pv_names, init["irradiance"], strict=True):
             dss.PVsystems.Name(name.split(".", 1)[1])
             dss.PVsystems.Irradiance(float(g))
+    if mode != "off":  # clears pending actions (a CapControl's puts its bank to normal)
+        pf.reset_controls()
     state = start if start is not None else init
     if not np.array_equal(pf.taps(), state["taps"]):
         pf.set_taps(state["taps"])
     if not np.array_equal(pf.capacitor_states(), state["capacitors"]):
         pf.set_capacitor_states(state["capacitors"])
-    if mode != "off":
-        pf.reset_controls()
 
 
 def _state_dependent_pmu(pf: Any) -> bool:
@@ -293,11 +302,14 @@ def run_chunk(feeder_doc: dict[str, Any], p_kw: np.ndarray, q_kvar: np.ndarray,
         The arrays of :class:`Truth` plus ``_start_taps``/``_start_capacitors``, the state
         the chunk started from.
     """
-    pf = _power_flow(feeder_doc)
-    feeder = pf.feeder
     setup = setup or {}
-    _prepare(pf, setup, start)
     controls = setup.get("controls", "off") != "off"
+    # controls keep memories of their own beyond taps and states (armed actions, the
+    # regulators' and banks' last operations): a chunk with controls acting starts from a
+    # fresh compile, so that it depends on its start state and inputs alone
+    pf = _power_flow(feeder_doc, fresh=controls)
+    feeder = pf.feeder
+    _prepare(pf, setup, start)
     steps = p_kw.shape[0]
     v = np.empty((steps, feeder.n_nodes), dtype=complex)
     n_i = len(pmu_current_labels(feeder))
@@ -305,7 +317,7 @@ def run_chunk(feeder_doc: dict[str, Any], p_kw: np.ndarray, q_kvar: np.ndarray,
     n_reg, n_cap = len(pf.regulator_names), len(pf.capacitor_names)
     n_sw, n_der = len(pf.switch_names), len(pf.der_names)
     taps = np.empty((steps, n_reg), dtype=np.int32)
-    caps = np.empty((steps, n_cap), dtype=bool)
+    caps = np.empty((steps, n_cap), dtype=np.int8)
     sw = np.empty((steps, n_sw), dtype=bool)
     der_p = np.zeros((steps, n_der))
     der_q = np.zeros((steps, n_der))
@@ -345,6 +357,12 @@ def run_chunk(feeder_doc: dict[str, Any], p_kw: np.ndarray, q_kvar: np.ndarray,
     if with_extras:
         cur = cur_dss[:done] if cur_dss is not None else v @ pmu_current_model(feeder).T
         lp, lq = LoadPowerModel(feeder).powers(v, p_kw, q_kvar)
+        der_cols = [k for k, ld in enumerate(feeder.loads) if ld.is_der]
+        if der_cols:  # DERs listed among the loads: their output as OpenDSS solved it
+            pos = {n.lower(): i for i, n in enumerate(pf.der_names)}
+            src_cols = [pos[feeder.loads[k].name.lower()] for k in der_cols]
+            lp[:, der_cols] = der_p[:done][:, src_cols]
+            lq[:, der_cols] = der_q[:done][:, src_cols]
     else:
         cur = np.zeros((done, n_i), dtype=complex)
         lp = np.zeros_like(p_kw)
@@ -420,7 +438,7 @@ def year_inputs(feeder: Feeder, conditions: Conditions | None = None,
         config: profile settings; from the conditions' seed and sigma when None.
     """
     cond = conditions or Conditions.lab()
-    cfg = config or ProfileConfig(seed=cond.seed, sigma=cond.sigma)
+    cfg = config or cond.profile_config()
     profiles = make_profiles(feeder, cfg)
     steps = profiles.p_kw.shape[0]
     info: dict[str, Any] = {"control_mode": cond.controls}
@@ -441,7 +459,8 @@ def year_inputs(feeder: Feeder, conditions: Conditions | None = None,
                           cond.pv_tilt_deg, cond.pv_azimuth_deg)
         if cond.clouds:
             g = g * cloud_index(steps, cond.seed)
-        peak_kw = float(profiles.p_kw.sum(axis=1).max())
+        demand = np.asarray([not ld.is_der for ld in feeder.loads], dtype=bool)
+        peak_kw = float(profiles.p_kw[:, demand].sum(axis=1).max())
         capacity_kw = cond.pv_share * peak_kw
         pf = _power_flow(feeder.data)
         pv_names = pf.pv_names
@@ -454,7 +473,7 @@ def year_inputs(feeder: Feeder, conditions: Conditions | None = None,
             irr = g
             placement = "the feeder's own PVSystems (Pmpp and kVA scaled)"
         else:
-            kw = np.array([ld.kw for ld in feeder.loads])
+            kw = np.array([ld.kw if not ld.is_der else 0.0 for ld in feeder.loads])
             w = kw / kw.sum()
             p_kw = p_kw - g[:, None] * capacity_kw * w[None, :]
             placement = "behind the meter of every load, by its nominal kW (net load metered)"
