@@ -10,6 +10,7 @@ that drifts slowly around the load's nominal one.
 
 from __future__ import annotations
 
+import functools
 import warnings
 from dataclasses import asdict, dataclass
 from typing import Any
@@ -79,6 +80,7 @@ class Profiles:
         }
 
 
+@functools.lru_cache(maxsize=4)
 def _bdew_shapes(year: int) -> tuple[dict[str, np.ndarray], str]:
     import pandas as pd  # noqa: F401  (demandlib needs pandas < 3)
     from demandlib import bdew
@@ -204,6 +206,17 @@ def irradiance_pu(times: Any, latitude_deg: float, longitude_deg: float, altitud
     g = np.nan_to_num(poa["poa_global"].to_numpy(dtype=float), nan=0.0)
     g[sun["apparent_zenith"].to_numpy() >= 90.0] = 0.0
     return np.clip(g, 0.0, None) / 1000.0
+
+
+@functools.lru_cache(maxsize=8)
+def clear_sky_year(start: str, steps: int, timezone: str, latitude_deg: float,
+                   longitude_deg: float, altitude_m: float, tilt_deg: float,
+                   azimuth_deg: float) -> np.ndarray:
+    """:func:`irradiance_pu` of every step from ``start`` (cached; read-only)."""
+    g = irradiance_pu(step_times(start, steps, timezone), latitude_deg, longitude_deg,
+                      altitude_m, tilt_deg, azimuth_deg)
+    g.flags.writeable = False
+    return g
 
 
 @dataclass

@@ -47,11 +47,10 @@ from training.profiles import (
     ProfileConfig,
     Profiles,
     apply_load_shapes,
+    clear_sky_year,
     cloud_index,
-    irradiance_pu,
     make_profiles,
     source_profile,
-    step_times,
 )
 
 TRUTH_DIR = "truth"
@@ -454,9 +453,9 @@ def year_inputs(feeder: Feeder, conditions: Conditions | None = None,
     setup: dict[str, Any] = {"controls": cond.controls}
     irr = pv_kw = None
     if cond.pv_share > 0:
-        times = step_times(profiles.start, steps, cond.timezone)
-        g = irradiance_pu(times, cond.latitude_deg, cond.longitude_deg, cond.altitude_m,
-                          cond.pv_tilt_deg, cond.pv_azimuth_deg)
+        g = clear_sky_year(profiles.start, steps, cond.timezone, cond.latitude_deg,
+                           cond.longitude_deg, cond.altitude_m, cond.pv_tilt_deg,
+                           cond.pv_azimuth_deg)
         if cond.clouds:
             g = g * cloud_index(steps, cond.seed)
         demand = np.asarray([not ld.is_der for ld in feeder.loads], dtype=bool)

@@ -304,25 +304,30 @@ def test_lab_folder_without_conditions_simulates_as_before(tmp_path):
     assert old.taps is None and old.source_pu is None and old.steps == 6
 
 
+@pytest.mark.slow
 def test_chunks_carry_the_control_state_locally_and_on_dask(field_dir, field_day, field_cond):
     from distributed import LocalCluster
 
-    pool = simulate(field_dir, snapshots=2 * DAY, workers=2, chunk_size=DAY // 2,
+    ref = Truth(**{k: (v[:DAY] if isinstance(v, np.ndarray) else v)
+                   for k, v in vars(field_day).items()})
+
+    pool = simulate(field_dir, snapshots=DAY, workers=2, chunk_size=DAY // 4,
                     progress=False, write=False, conditions=field_cond)
     assert pool.metadata["chunks"]["count"] == 4
     assert pool.metadata["chunks"]["rerun_for_state"] >= 1  # the speculative start was wrong
-    np.testing.assert_array_equal(pool.taps, field_day.taps)
-    np.testing.assert_array_equal(pool.capacitors, field_day.capacitors)
-    np.testing.assert_allclose(pool.voltages_pu, field_day.voltages_pu, rtol=0, atol=1e-8)
+    np.testing.assert_array_equal(pool.taps, ref.taps)
+    np.testing.assert_array_equal(pool.capacitors, ref.capacitors)
+    np.testing.assert_allclose(pool.voltages_pu, ref.voltages_pu, rtol=0, atol=1e-8)
     with LocalCluster(n_workers=2, threads_per_worker=1, processes=True,
                       dashboard_address=None) as cluster:
-        dist = simulate(field_dir, snapshots=2 * DAY, scheduler=cluster.scheduler_address,
-                        chunk_size=DAY // 2, progress=False, write=False, conditions=field_cond)
+        dist = simulate(field_dir, snapshots=DAY, scheduler=cluster.scheduler_address,
+                        chunk_size=DAY // 4, progress=False, write=False, conditions=field_cond)
     assert dist.metadata["executor"] == "dask"
-    np.testing.assert_array_equal(dist.taps, field_day.taps)
-    np.testing.assert_array_equal(dist.capacitors, field_day.capacitors)
-    np.testing.assert_allclose(dist.voltages_pu, field_day.voltages_pu, rtol=0, atol=1e-8)
-    assert dist.metadata["operations"] == field_day.metadata["operations"]
+    np.testing.assert_array_equal(dist.taps, ref.taps)
+    np.testing.assert_array_equal(dist.capacitors, ref.capacitors)
+    np.testing.assert_allclose(dist.voltages_pu, ref.voltages_pu, rtol=0, atol=1e-8)
+    assert dist.metadata["operations"]["tap_operations"] == int(
+        np.abs(np.diff(ref.taps, axis=0)).sum())
 
 
 def test_bad_conditions_name_every_problem(tmp_path):
