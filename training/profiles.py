@@ -68,6 +68,7 @@ class Profiles:
 
     def metadata(self) -> dict[str, Any]:
         """A description of the profiles for the dataset's metadata."""
+        kinds = ["feeder loadshape" if k.startswith("loadshape:") else k for k in self.kinds]
         return {
             "source": "demandlib BDEW standard load profiles (get_scaled_power_profiles)",
             "step_minutes": STEP_MINUTES,
@@ -75,7 +76,7 @@ class Profiles:
             "steps": int(self.p_kw.shape[0]),
             "variation": "per-load autocorrelated log-normal multiplier (AR(1) in log space)",
             "peak_scaling": "each load's peak equals its nominal kW",
-            "kinds": dict(sorted({k: self.kinds.count(k) for k in set(self.kinds)}.items())),
+            "kinds": dict(sorted({k: kinds.count(k) for k in set(kinds)}.items())),
             **{f"config_{k}": v for k, v in asdict(self.config).items()},
         }
 

@@ -211,7 +211,7 @@ def _power_flow(feeder_doc: dict[str, Any], fresh: bool = False) -> Any:
 
     Args:
         feeder_doc: the ``feeder.json`` document.
-        fresh: compile anew even when this process holds the feeder compiled.
+        fresh: compile anew if a chunk has run on this process's compile.
     """
     import opendssdirect as dss
 
@@ -221,7 +221,7 @@ def _power_flow(feeder_doc: dict[str, Any], fresh: bool = False) -> Any:
     key = feeder.sha256
     pf = _WORKER_PF.get(key)
     # another PowerFlow (a test's, a bench's) may have compiled another circuit meanwhile
-    if pf is not None and (fresh or dss.Circuit.Name() != pf.circuit_name
+    if pf is not None and ((fresh and pf.ran_chunk) or dss.Circuit.Name() != pf.circuit_name
                            or dss.Basic.DataPath() != pf.circuit_path):
         pf = None
     if pf is None:
@@ -230,6 +230,7 @@ def _power_flow(feeder_doc: dict[str, Any], fresh: bool = False) -> Any:
         dss.Text.Command("Set MaxIterations=50")
         pf.circuit_name = dss.Circuit.Name()
         pf.circuit_path = dss.Basic.DataPath()  # each compile has its own folder
+        pf.ran_chunk = False
         pmpp, kva, irr = pf.pv_ratings()
         pf.initial = {"taps": pf.taps(), "capacitors": pf.capacitor_states(),
                       "source_pu": pf.source_pu(), "pv_pmpp_kw": pmpp, "pv_kva": kva,
@@ -307,6 +308,7 @@ def run_chunk(feeder_doc: dict[str, Any], p_kw: np.ndarray, q_kvar: np.ndarray,
     # regulators' and banks' last operations): a chunk with controls acting starts from a
     # fresh compile, so that it depends on its start state and inputs alone
     pf = _power_flow(feeder_doc, fresh=controls)
+    pf.ran_chunk = True
     feeder = pf.feeder
     _prepare(pf, setup, start)
     steps = p_kw.shape[0]
