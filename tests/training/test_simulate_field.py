@@ -341,3 +341,14 @@ def test_bad_conditions_name_every_problem(tmp_path):
     with pytest.raises(DsseError) as err:
         Conditions.lab(controls="time", source_min_pu=1.1, source_max_pu=1.0)
     assert "controls 'time'" in str(err.value) and "source band" in str(err.value)
+
+
+def test_on_demand_steps_with_controls_warm_up_a_day(field_dir, field_day, field_cond):
+    feeder = Feeder.load(field_dir)
+    k = 2 * DAY - 1
+    t = solve_steps(feeder, [k], conditions=field_cond)
+    assert "warm-up" in t.metadata["control_history"]
+    assert t.taps.shape == (1, 4) and t.source_pu[0] == field_day.source_pu[k]
+    # a day of history from the compiled state settles where the year's run stands
+    np.testing.assert_array_equal(t.taps[0], field_day.taps[k])
+    np.testing.assert_allclose(t.voltages_pu[0], field_day.voltages_pu[k], rtol=0, atol=1e-8)
