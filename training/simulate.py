@@ -554,7 +554,7 @@ def simulate(
     bar = tqdm(total=n, unit="step", desc=f"simulate {feeder.name}", disable=not progress)
     t0 = time.perf_counter()
     doc = feeder.data
-    reruns = 0
+    reruns = {"rerun_for_state": 0, "rerun_steps": 0}
     if scheduler:
         from distributed import Client, as_completed
 
@@ -599,7 +599,7 @@ def simulate(
     keys = [k for k in results[0] if not k.startswith("_")]  # type: ignore[index]
     merged = {k: np.concatenate([r[k] for r in results if r is not None]) for k in keys}
     meta = _metadata(feeder, inputs, n, elapsed, scheduler)
-    meta["chunks"] = {"count": len(parts), "size": chunk_size, "rerun_for_state": reruns}
+    meta["chunks"] = {"count": len(parts), "size": chunk_size, **reruns}
     meta.update(_operations(merged, meta))
     truth = Truth(metadata=meta, **merged)
     if write:
@@ -608,9 +608,14 @@ def simulate(
 
 
 def _carry_state(results: list[dict[str, np.ndarray] | None], parts: list[slice],
-                 inputs: YearInputs, call: Callable[..., dict[str, np.ndarray]]) -> int:
-    """Re-run, in order, each chunk that did not start where the previous one ended."""
-    reruns = 0
+                 inputs: YearInputs, call: Callable[..., dict[str, np.ndarray]]
+                 ) -> dict[str, int]:
+    """Re-run, in order, each chunk that did not start where the previous one ended.
+
+    Returns:
+        How many chunks were re-run and how many steps the re-runs solved.
+    """
+    reruns = steps = 0
     for i in range(1, len(parts)):
         prev, cur = results[i - 1], results[i]
         assert prev is not None and cur is not None
@@ -621,7 +626,8 @@ def _carry_state(results: list[dict[str, np.ndarray] | None], parts: list[slice]
                     **inputs.part(parts[i]))
         results[i] = _splice(cur, redo)
         reruns += 1
-    return reruns
+        steps += int(redo["voltages_pu"].shape[0])
+    return {"rerun_for_state": reruns, "rerun_steps": steps}
 
 
 def _operations(merged: dict[str, np.ndarray], meta: dict[str, Any]) -> dict[str, Any]:
