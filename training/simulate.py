@@ -637,9 +637,9 @@ def _operations(merged: dict[str, np.ndarray], meta: dict[str, Any]) -> dict[str
         else np.zeros(taps.shape[1], dtype=np.int64)
     per_cap = (np.diff(caps.astype(np.int8), axis=0) != 0).sum(axis=0) if len(caps) > 1 \
         else np.zeros(caps.shape[1], dtype=np.int64)
-    return {"operations": {
-        "tap_operations": int(per_reg.sum()),
-        "capacitor_operations": int(per_cap.sum()),
+    totals = {"tap_operations": int(per_reg.sum()), "capacitor_operations": int(per_cap.sum())}
+    return {**totals, "operations": {
+        **totals,
         "counting": "tap steps moved and capacitor switchings between consecutive steps",
         "per_regulator": dict(zip(meta["regulators"], per_reg.tolist(), strict=True)),
         "per_capacitor": dict(zip(meta["capacitors"], per_cap.tolist(), strict=True)),
