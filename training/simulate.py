@@ -323,6 +323,10 @@ def run_chunk(feeder_doc: dict[str, Any], p_kw: np.ndarray, q_kvar: np.ndarray,
     der_p = np.zeros((steps, n_der))
     der_q = np.zeros((steps, n_der))
     read_currents = with_extras and _state_dependent_pmu(pf)
+    # load models other than 1, 2 and 5 (CVR, ZIP, ...): their powers as OpenDSS solved them
+    read_loads = with_extras and any(ld.model not in (1, 2, 5) for ld in feeder.loads)
+    lp_dss = np.empty(p_kw.shape) if read_loads else None
+    lq_dss = np.empty(q_kvar.shape) if read_loads else None
     cur_dss = np.empty((steps, n_i), dtype=complex) if read_currents else None
     src = np.full(steps, pf.initial["source_pu"]) if source_pu is None else \
         np.asarray(source_pu, dtype=float)
@@ -345,6 +349,8 @@ def run_chunk(feeder_doc: dict[str, Any], p_kw: np.ndarray, q_kvar: np.ndarray,
             taps[k], caps[k], sw[k] = taps[0], caps[0], sw[0]
         if cur_dss is not None:
             cur_dss[k] = pf.branch_currents_a()
+        if lp_dss is not None and lq_dss is not None:
+            lp_dss[k], lq_dss[k] = pf.load_powers()
         if n_der:
             der_p[k], der_q[k] = pf.der_powers()
         if (until is not None and np.array_equal(taps[k], until["taps"][k])
@@ -357,7 +363,10 @@ def run_chunk(feeder_doc: dict[str, Any], p_kw: np.ndarray, q_kvar: np.ndarray,
     # OpenDSS's own readings
     if with_extras:
         cur = cur_dss[:done] if cur_dss is not None else v @ pmu_current_model(feeder).T
-        lp, lq = LoadPowerModel(feeder).powers(v, p_kw, q_kvar)
+        if lp_dss is not None and lq_dss is not None:
+            lp, lq = lp_dss[:done], lq_dss[:done]
+        else:
+            lp, lq = LoadPowerModel(feeder).powers(v, p_kw, q_kvar)
         der_cols = [k for k, ld in enumerate(feeder.loads) if ld.is_der]
         if der_cols:  # DERs listed among the loads: their output as OpenDSS solved it
             pos = {n.lower(): i for i, n in enumerate(pf.der_names)}

@@ -352,3 +352,23 @@ def test_on_demand_steps_with_controls_warm_up_a_day(field_dir, field_day, field
     # a day of history from the compiled state settles where the year's run stands
     np.testing.assert_array_equal(t.taps[0], field_day.taps[k])
     np.testing.assert_allclose(t.voltages_pu[0], field_day.voltages_pu[k], rtol=0, atol=1e-8)
+
+
+def test_a_cvr_load_takes_opendss_powers(tmp_path):
+    entry = write_field_feeder(tmp_path / "src", pv=False)
+    entry.write_text(entry.read_text().replace(
+        "conn=delta model=1 kv=4.16 kw=450", "conn=delta model=4 cvrwatts=0.8 cvrvars=3 "
+        "kv=4.16 kw=450"))
+    write_feeder(import_feeder(entry, ["sourcebus", "m2"], name="cvr"), tmp_path / "m")
+    feeder = Feeder.load(tmp_path / "m")
+    t = simulate(tmp_path / "m", snapshots=3, workers=1, progress=False, write=False)
+    profiles = make_profiles(feeder)
+    pf = PowerFlow(feeder)
+    dss.Text.Command("Set Tolerance=1e-10")
+    pf.set_loads(profiles.p_kw[2], profiles.q_kvar[2])
+    pf.solve()
+    p, q = pf.load_powers()
+    np.testing.assert_allclose(t.load_p_kw[2], p, rtol=1e-7)
+    np.testing.assert_allclose(t.load_q_kvar[2], q, rtol=1e-7)
+    k = [ld.name for ld in feeder.loads].index("l3")
+    assert abs(p[k] - profiles.p_kw[2, k]) > 1e-3 * profiles.p_kw[2, k]  # not constant PQ
