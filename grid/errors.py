@@ -4,7 +4,8 @@
 
     DsseError
     ├── FeederError            a feeder file or model folder is unusable
-    │   └── FeederCompileError an OpenDSS source does not compile or solve
+    │   ├── FeederCompileError an OpenDSS source does not compile or solve
+    │   └── PartitionError     P2N2's PMU partitions cannot be built on the bus graph
     ├── InvalidScenario        a scenario file is malformed
     ├── InvalidMeasurement     a snapshot holds measurements that cannot be used
     ├── NotObservableError     the measurements do not determine every node
@@ -27,6 +28,10 @@ class FeederError(DsseError):
 
 class FeederCompileError(FeederError):
     """An OpenDSS source does not compile or solve."""
+
+
+class PartitionError(FeederError):
+    """P2N2's PMU partitions cannot be built on the feeder's bus graph."""
 
 
 class InvalidScenario(DsseError):

@@ -63,12 +63,46 @@ after two weight matrices; in hops {4,5} has diameter 1, and one hop is all the
 information bus 5 needs beyond its own bus (the PMU at 4 measures bus 4's voltage and
 the current of branch 4-5), so we count hops throughout, as for the number of layers.
 
-Everything here is numpy and networkx; the torch models (``training.models``) only
-multiply by these masks.
+*Meshed feeders.* Nothing above needs a tree. Parallel branches (a bank of single-phase
+units between two buses) are one edge of the bus graph and a branch from a bus to itself
+is none; loops are allowed: a partition's diameter and eccentricities are shortest paths
+inside it, so a loop only shortens them. A bus graph in several pieces (an island cut off
+by open switches) has no P2N2: :class:`PartitionError` names the buses cut off.
+
+*Zero-injection chains* (our addition for real feeders, :class:`Construction`): a public
+feeder has most of its buses without load or generation (851 of the European LV
+feeder's 907), so the paper's depth rule makes the network as deep as the feeder is long
+in line sections (165 layers there). Such a bus with two neighbours carries the same
+current in as out: Kron reduction eliminates it exactly (its voltage is a fixed linear
+combination of its two neighbours', ``V_e = -Y_ee^-1 Y_eT V_T``) and joins its neighbours
+by one edge; a bus without injection and a single neighbour (a dead end) is eliminated
+likewise. Repeated until nothing changes, this leaves the buses that matter (loads,
+generators, capacitors, regulator ends, the source and the PMU buses) and the junctions
+between them, and depth counts hops between those. The network is built on that reduced
+graph only; an eliminated node has no neurons and takes its outputs (``vm_pu`` and
+``va_deg``) from a linear map, the *through readout*, of the outputs of the nodes of the
+kept buses it was eliminated onto (the two ends of its chain, all their phases): the
+physics of the elimination itself, fitted by least squares on the training truth and
+trained with the rest. Reduction is ``auto`` by default: used only where the paper's
+construction would exceed ``max_layers`` (40), so IEEE 123 (18 layers) keeps the paper's
+network exactly.
+
+*Hop stride*: where even the reduced graph is deeper than ``max_layers`` hops, every
+connection spans ``s = ceil(depth / max_layers)`` hops (the admittance mask becomes
+"buses at most ``s`` hops apart", the structure of ``(I + A)^s``); a partition of
+diameter ``D`` then needs ``ceil(D / s)`` layers and a node under the node rule
+``min(ceil(ecc / s) + 2, ceil(D / s))``, by the argument above taken ``s`` hops a layer.
+
+Masks are scipy sparse matrices and receptive fields are propagated bus by bus (the
+nodes of a bus share its connections and depth), never as dense node-by-node products.
+
+Everything here is numpy, scipy and networkx; the torch models (``training.models``)
+only multiply by these masks.
 """
 
 from __future__ import annotations
 
+import math
 from collections.abc import Sequence
 from dataclasses import dataclass
 from functools import cached_property
@@ -76,17 +110,24 @@ from typing import Any
 
 import networkx as nx
 import numpy as np
+import scipy.sparse as sp
+from scipy.sparse import csgraph
 
+from grid.errors import PartitionError
 from grid.feeder import Feeder
 
 ARCHS = ("p2n2", "pawnn")
 DEPTH_RULES = ("partition", "node")
+REDUCE_MODES = ("auto", "chains", "none")
+MAX_LAYERS = 40
+"""The most hidden layers ``auto`` construction builds (see the module docstring)."""
 
 P2N2_DESIGN: dict[str, Any] = {"width": 1, "depth_rule": "node", "skip": "partition",
-                               "bridge_rank": 16}
+                               "bridge_rank": 16, "reduce": "auto", "max_layers": MAX_LAYERS}
 """The P2N2 that ``dsse train`` builds (``training.train.default_config`` reads it): one
-neuron per node, the node depth rule, the linear path inside each partition and a
-rank-16 bridge across them. ``dsse describe`` counts its parameters from this."""
+neuron per node, the node depth rule, the linear path inside each partition, a rank-16
+bridge across them, zero-injection chains eliminated where the paper's construction
+would exceed 40 layers. ``dsse describe`` counts its parameters from this."""
 
 
 @dataclass(frozen=True)
@@ -108,7 +149,7 @@ class Partition:
 
     @property
     def depth(self) -> int:
-        """Layers the partition needs: its diameter in hops, at least 1."""
+        """Hops the partition needs: its diameter in hops, at least 1."""
         return max(self.diameter_hops, 1)
 
     def to_json(self) -> dict[str, Any]:
@@ -123,29 +164,75 @@ class Partition:
         }
 
 
+def _as_csr(mask: Any) -> sp.csr_matrix:
+    """A boolean mask (dense or sparse) as a CSR matrix of bools."""
+    return sp.csr_matrix(mask).astype(bool)
+
+
+def _bool_product(a: sp.spmatrix, b: sp.spmatrix) -> sp.csr_matrix:
+    """The boolean product of two sparse masks (no integer counts kept)."""
+    out = (sp.csr_matrix(a, dtype=np.int32) @ sp.csr_matrix(b, dtype=np.int32)).tocsr()
+    out.data = np.ones_like(out.data, dtype=np.int32)
+    return out.astype(bool)
+
+
+def _bfs_distances(adj: sp.csr_matrix, source: int) -> np.ndarray:
+    return csgraph.shortest_path(adj, unweighted=True, directed=False, indices=[source])[0]
+
+
+def _eccentricities(adj: sp.csr_matrix) -> np.ndarray:
+    """Hop eccentricity of every vertex of a connected graph (symmetric, no loops).
+
+    A tree takes three breadth-first searches (every farthest vertex is an end of a
+    diameter); a meshed graph one search per vertex, in blocks.
+    """
+    n = adj.shape[0]
+    if n == 1:
+        return np.zeros(1, dtype=int)
+    if adj.nnz // 2 == n - 1:
+        d0 = _bfs_distances(adj, 0)
+        a = int(np.argmax(d0))
+        da = _bfs_distances(adj, a)
+        b = int(np.argmax(da))
+        db = _bfs_distances(adj, b)
+        return np.maximum(da, db).astype(int)
+    ecc = np.zeros(n, dtype=int)
+    block = max(1, 2_000_000 // n)
+    for i in range(0, n, block):
+        d = csgraph.shortest_path(adj, unweighted=True, directed=False,
+                                  indices=np.arange(i, min(n, i + block)))
+        ecc[i:i + block] = d.max(axis=1).astype(int)
+    return ecc
+
+
 class Topology:
     """Partitions, depths and masks of a network of buses and bus-phase nodes.
 
     Args:
         buses: bus names in a fixed order.
-        edges: branches as (bus1, bus2).
+        edges: branches as (bus1, bus2); parallel branches are one edge and a branch
+            from a bus to itself is none. Loops are allowed.
         node_bus: the bus of every node, in node order.
         pmu_buses: buses with a PMU.
         depth_rule: how P2N2 prunes, one of :data:`DEPTH_RULES` (see the module
             docstring): ``partition`` (the paper's rule) or ``node``.
+        hop_stride: hops one connection spans (1: the paper's admittance mask).
 
     Raises:
-        ValueError: an edge, node or PMU names a bus that is not in ``buses``, or the
-            depth rule is unknown.
+        ValueError: an edge, node or PMU names a bus that is not in ``buses``, the
+            depth rule is unknown or the stride is below 1.
     """
 
     def __init__(self, buses: Sequence[str], edges: Sequence[tuple[str, str]],
                  node_bus: Sequence[str], pmu_buses: Sequence[str],
-                 depth_rule: str = "partition") -> None:
+                 depth_rule: str = "partition", hop_stride: int = 1) -> None:
         if depth_rule not in DEPTH_RULES:
             raise ValueError(f"unknown depth rule {depth_rule!r}; expected one of "
                              f"{', '.join(DEPTH_RULES)}")
+        if hop_stride < 1:
+            raise ValueError(f"hop stride must be at least 1, got {hop_stride}")
         self.depth_rule = depth_rule
+        self.hop_stride = int(hop_stride)
         self.buses = list(buses)
         index = {b: i for i, b in enumerate(self.buses)}
         unknown = sorted({b for e in edges for b in e if b not in index}
@@ -159,33 +246,95 @@ class Topology:
         self.pmu_buses = list(dict.fromkeys(pmu_buses))
         self.graph = nx.Graph()
         self.graph.add_nodes_from(self.buses)
-        self.graph.add_edges_from(self.edges)
+        self.graph.add_edges_from((a, b) for a, b in self.edges if a != b)
+        self._node_bus_idx = np.array([index[b] for b in self.node_bus], dtype=int)
 
     @classmethod
     def from_feeder(cls, feeder: Feeder, pmu_buses: Sequence[str] | None = None,
                     depth_rule: str = "partition") -> Topology:
-        """The topology of a feeder; its own PMU buses when ``pmu_buses`` is None."""
+        """The topology of a feeder (not reduced); its own PMU buses when ``pmu_buses`` is None."""
         pmus = list(pmu_buses) if pmu_buses is not None else [p.bus for p in feeder.pmus]
-        return cls(feeder.bus_names, [(b.bus1, b.bus2) for b in feeder.branches],
-                   feeder.node_bus, pmus, depth_rule)
+        return cls(feeder.bus_names, feeder_edges(feeder), feeder.node_bus, pmus, depth_rule)
 
     def with_depth_rule(self, depth_rule: str) -> Topology:
         """The same network and PMUs under another depth rule (self if it is the same)."""
         if depth_rule == self.depth_rule:
             return self
-        return Topology(self.buses, self.edges, self.node_bus, self.pmu_buses, depth_rule)
+        return Topology(self.buses, self.edges, self.node_bus, self.pmu_buses, depth_rule,
+                        self.hop_stride)
+
+    def with_hop_stride(self, hop_stride: int) -> Topology:
+        """The same network and PMUs with another hop stride (self if it is the same)."""
+        if hop_stride == self.hop_stride:
+            return self
+        return Topology(self.buses, self.edges, self.node_bus, self.pmu_buses,
+                        self.depth_rule, hop_stride)
 
     @property
     def n_nodes(self) -> int:
         """Number of bus-phase nodes."""
         return len(self.node_bus)
 
+    # --- bus-level structure -------------------------------------------------------------
+
+    @cached_property
+    def bus_adjacency(self) -> sp.csr_matrix:
+        """(buses, buses) symmetric 0/1 adjacency of the bus graph, no self loops."""
+        n = len(self.buses)
+        rows, cols = [], []
+        for a, b in self.graph.edges:
+            i, j = self.bus_index[a], self.bus_index[b]
+            rows += [i, j]
+            cols += [j, i]
+        return sp.csr_matrix((np.ones(len(rows), dtype=np.int8), (rows, cols)), shape=(n, n))
+
+    @cached_property
+    def bus_reach(self) -> sp.csr_matrix:
+        """(buses, buses) bool: at most ``hop_stride`` hops apart (the same bus included)."""
+        step = (sp.identity(len(self.buses), dtype=np.int8, format="csr")
+                + self.bus_adjacency).astype(bool)
+        out = step
+        for _ in range(self.hop_stride - 1):
+            out = _bool_product(out, step)
+        return sp.csr_matrix(out)
+
+    @cached_property
+    def incidence(self) -> sp.csr_matrix:
+        """(nodes, buses) bool: the bus of every node."""
+        n = self.n_nodes
+        return sp.csr_matrix((np.ones(n, dtype=bool), (np.arange(n), self._node_bus_idx)),
+                             shape=(n, len(self.buses)))
+
+    @cached_property
+    def nodes_per_bus(self) -> np.ndarray:
+        """(buses,) how many nodes every bus has."""
+        return np.bincount(self._node_bus_idx, minlength=len(self.buses))
+
+    def _expand(self, bus_mask: sp.spmatrix) -> sp.csr_matrix:
+        """A (buses, buses) mask as the (nodes, nodes) mask of their nodes."""
+        p = sp.csr_matrix(self.incidence, dtype=np.int8)
+        return _bool_product(_bool_product(p, bus_mask), p.T)
+
     # --- partitions ----------------------------------------------------------------------
 
     @cached_property
     def partitions(self) -> list[Partition]:
-        """The PMU vertex-cut partitions, largest first (ties: first bus in order)."""
+        """The PMU vertex-cut partitions, largest first (ties: first bus in order).
+
+        Raises:
+            PartitionError: the bus graph is in several pieces.
+        """
         g = self.graph
+        n_comp, labels = csgraph.connected_components(self.bus_adjacency, directed=False)
+        if n_comp > 1:
+            main = int(labels[self.bus_index[self.pmu_buses[0]]]) if self.pmu_buses else \
+                int(np.bincount(labels).argmax())
+            cut = [b for b, lab in zip(self.buses, labels, strict=True) if lab != main]
+            shown = ", ".join(cut[:8]) + (f", … ({len(cut)} buses)" if len(cut) > 8 else "")
+            raise PartitionError(
+                f"no P2N2 partitions: the bus graph is in {n_comp} pieces, buses {shown} "
+                f"are not connected to {self.buses[int(np.flatnonzero(labels == main)[0])]}"
+                " (an island left by an open switch?); P2N2 needs one connected network")
         pmus = set(self.pmu_buses)
         rest = g.subgraph([b for b in self.buses if b not in pmus])
         groups: list[set[str]] = []
@@ -199,43 +348,59 @@ class Topology:
             if g.degree[p] == 0:
                 groups.append({p})
         out = []
+        self._ecc: dict[tuple[str, ...], np.ndarray] = {}
         for grp in groups:
-            sub = g.subgraph(grp)
-            if not nx.is_connected(sub):  # cannot happen on a connected bus graph
-                raise ValueError(f"partition {sorted(grp)} is not connected")
-            diam = nx.diameter(sub) if len(grp) > 1 else 0
+            buses = tuple(sorted(grp, key=self.bus_index.__getitem__))
+            idx = np.array([self.bus_index[b] for b in buses])
+            ecc = _eccentricities(self.bus_adjacency[idx][:, idx].tocsr())
+            self._ecc[buses] = ecc
             its_pmus = [p for p in self.pmu_buses if p in grp]
-            ecc = min(nx.eccentricity(sub, p) for p in its_pmus) if its_pmus else None
-            out.append(Partition(
-                buses=tuple(sorted(grp, key=self.bus_index.__getitem__)),
-                pmu_buses=tuple(its_pmus), diameter_hops=int(diam),
-                pmu_eccentricity_hops=None if ecc is None else int(ecc)))
+            pe = min(int(ecc[buses.index(p)]) for p in its_pmus) if its_pmus else None
+            out.append(Partition(buses=buses, pmu_buses=tuple(its_pmus),
+                                 diameter_hops=int(ecc.max()), pmu_eccentricity_hops=pe))
         out.sort(key=lambda p: (-len(p.buses), self.bus_index[p.buses[0]]))
         return out
 
+    def _layers_for(self, hops: int) -> int:
+        return max(1, math.ceil(hops / self.hop_stride))
+
     @cached_property
-    def n_layers(self) -> int:
-        """Hidden layers: the depth of the deepest partition."""
+    def depth_hops(self) -> int:
+        """Depth of the deepest partition, in hops."""
         return max(p.depth for p in self.partitions)
 
     @cached_property
+    def n_layers(self) -> int:
+        """Hidden layers: the depth of the deepest partition (in strides of hops)."""
+        return self._layers_for(self.depth_hops)
+
+    @cached_property
     def bus_depth(self) -> dict[str, int]:
-        """Depth of every bus under the depth rule, at least 1.
+        """The layer every bus gives its output from (depth rule and stride), at least 1.
 
         ``partition``: the largest depth of the partitions that hold it. ``node``: two
         more than the largest distance from it to a bus of a partition that holds it (its
-        eccentricity there), but no more than that partition's depth.
+        eccentricity there), but no more than that partition's depth; distances and
+        depths in strides of ``hop_stride`` hops, rounded up.
         """
         out: dict[str, int] = {}
-        for p in self.partitions:
+        parts = self.partitions
+        for p in parts:
+            full = self._layers_for(p.depth)
             if self.depth_rule == "partition" or len(p.buses) == 1:
-                depth = dict.fromkeys(p.buses, p.depth)
+                depth = np.full(len(p.buses), full)
             else:
-                ecc = nx.eccentricity(self.graph.subgraph(p.buses))
-                depth = {b: min(e + 2, p.depth) for b, e in ecc.items()}
-            for b in p.buses:
-                out[b] = max(out.get(b, 0), depth[b], 1)
+                ecc = self._ecc[p.buses]
+                depth = np.minimum(np.ceil(ecc / self.hop_stride).astype(int) + 2, full)
+            for b, d in zip(p.buses, depth.tolist(), strict=True):
+                out[b] = max(out.get(b, 0), int(d), 1)
         return out
+
+    def _bus_depth_vec(self, arch: str) -> np.ndarray:
+        _check_arch(arch)
+        if arch == "pawnn":
+            return np.full(len(self.buses), self.n_layers, dtype=int)
+        return np.array([self.bus_depth[b] for b in self.buses], dtype=int)
 
     def node_depth(self, arch: str = "p2n2") -> np.ndarray:
         """The layer (1-based) every node gives its output from.
@@ -243,40 +408,48 @@ class Topology:
         Raises:
             ValueError: unknown ``arch``.
         """
-        _check_arch(arch)
-        if arch == "pawnn":
-            return np.full(self.n_nodes, self.n_layers, dtype=int)
-        return np.array([self.bus_depth[b] for b in self.node_bus], dtype=int)
+        return self._bus_depth_vec(arch)[self._node_bus_idx]
+
+    def _bus_active(self, arch: str) -> np.ndarray:
+        depth = self._bus_depth_vec(arch)
+        return np.arange(1, self.n_layers + 1)[:, None] <= depth[None, :]
 
     def active(self, arch: str = "p2n2") -> np.ndarray:
         """(layers, nodes) bool: node ``i`` has neurons in hidden layer ``l + 1``."""
-        depth = self.node_depth(arch)
-        return np.arange(1, self.n_layers + 1)[:, None] <= depth[None, :]
+        return self._bus_active(arch)[:, self._node_bus_idx]
 
-    # --- masks ---------------------------------------------------------------------------
+    # --- masks (sparse) ------------------------------------------------------------------
 
     @cached_property
-    def adjacency(self) -> np.ndarray:
-        """(nodes, nodes) bool admittance mask: the buses are the same or adjacent."""
-        nb = np.array([self.bus_index[b] for b in self.node_bus])
-        bus_adj = np.eye(len(self.buses), dtype=bool)
-        for a, b in self.edges:
-            i, j = self.bus_index[a], self.bus_index[b]
-            bus_adj[i, j] = bus_adj[j, i] = True
-        return bus_adj[np.ix_(nb, nb)]
+    def adjacency(self) -> sp.csr_matrix:
+        """(nodes, nodes) sparse bool admittance mask: same or adjacent buses.
 
-    def hidden_masks(self, arch: str = "p2n2") -> list[np.ndarray]:
-        """Masks between consecutive hidden layers, ``L - 1`` of them.
+        Adjacent: at most ``hop_stride`` hops apart.
+        """
+        return self._expand(self.bus_reach)
+
+    @staticmethod
+    def _restrict(mask: sp.spmatrix, rows: np.ndarray, cols: np.ndarray) -> sp.csr_matrix:
+        left = sp.diags(rows.astype(np.int8), dtype=np.int8)
+        right = sp.diags(cols.astype(np.int8), dtype=np.int8)
+        return sp.csr_matrix(left @ sp.csr_matrix(mask, dtype=np.int8) @ right).astype(bool)
+
+    def hidden_masks(self, arch: str = "p2n2") -> list[sp.csr_matrix]:
+        """Masks between consecutive hidden layers, ``L - 1`` sparse (nodes, nodes) bools.
 
         ``masks[l - 1][i, j]`` (layers 1-based) is True where node ``j`` of layer ``l``
         feeds node ``i`` of layer ``l + 1``.
         """
         act = self.active(arch)
         adj = self.adjacency
-        return [adj & act[j + 1][:, None] & act[j + 1][None, :]
-                for j in range(self.n_layers - 1)]
+        out = []
+        for j in range(self.n_layers - 1):
+            m = self._restrict(adj, act[j + 1], act[j + 1])
+            m.eliminate_zeros()
+            out.append(m)
+        return out
 
-    def readout_masks(self, arch: str = "p2n2") -> dict[int, np.ndarray]:
+    def readout_masks(self, arch: str = "p2n2") -> dict[int, sp.csr_matrix]:
         """Masks from a hidden layer to the outputs, keyed by the (1-based) layer.
 
         ``masks[d][i, j]`` is True where node ``j`` of layer ``d`` feeds node ``i``'s
@@ -284,49 +457,41 @@ class Topology:
         """
         depth = self.node_depth(arch)
         act = self.active(arch)
-        adj = self.adjacency
-        return {int(d): adj & (depth == d)[:, None] & act[d - 1][None, :]
-                for d in sorted(set(depth.tolist()))}
+        out = {}
+        for d in sorted(set(depth.tolist())):
+            m = self._restrict(self.adjacency, depth == d, act[d - 1])
+            m.eliminate_zeros()
+            out[int(d)] = m
+        return out
 
-    def anchor_mask(self, arch: str = "p2n2") -> np.ndarray:
-        """(nodes, nodes) bool: node ``i``'s outputs also read node ``j``'s outputs.
+    def _bus_anchor(self, arch: str) -> sp.csr_matrix:
+        n = len(self.buses)
+        if arch == "pawnn":
+            return sp.csr_matrix((n, n), dtype=bool)
+        pmus = set(self.pmu_buses)
+        pairs: set[tuple[int, int]] = set()
+        for p in self.partitions:
+            src = [self.bus_index[b] for b in p.pmu_buses]
+            for b in p.buses:
+                if b not in pmus:
+                    pairs.update((self.bus_index[b], s) for s in src)
+        if not pairs:
+            return sp.csr_matrix((n, n), dtype=bool)
+        r, c = zip(*sorted(pairs), strict=True)
+        return sp.csr_matrix((np.ones(len(r), dtype=bool), (r, c)), shape=(n, n))
+
+    def anchor_mask(self, arch: str = "p2n2") -> sp.csr_matrix:
+        """(nodes, nodes) sparse bool: node ``i``'s outputs also read node ``j``'s outputs.
 
         The boundary readout (our addition to P2N2, see the module docstring): a node
         that is not on a PMU bus reads the outputs of the PMU-bus nodes of its
         partitions. Empty for PAWNN, which has no partitions.
         """
         _check_arch(arch)
-        out = np.zeros((self.n_nodes, self.n_nodes), dtype=bool)
-        if arch == "pawnn":
-            return out
-        nodes_of: dict[str, list[int]] = {}
-        for i, b in enumerate(self.node_bus):
-            nodes_of.setdefault(b, []).append(i)
-        pmus = set(self.pmu_buses)
-        for p in self.partitions:
-            targets = [i for b in p.buses if b not in pmus for i in nodes_of.get(b, [])]
-            sources = [j for b in p.pmu_buses for j in nodes_of.get(b, [])]
-            out[np.ix_(targets, sources)] = True
-        return out
+        return self._expand(self._bus_anchor(arch))
 
-    def partition_field(self, input_mask: np.ndarray) -> np.ndarray:
-        """(nodes, inputs) bool: the input is measured inside a partition of the node's bus.
-
-        An input's buses are those of the nodes it feeds (``input_mask``); it lies inside
-        a partition when all of them do. This is what the paper's separability asks of a
-        node: its own partitions' measurements (the boundary readout brings the rest).
-        """
-        member = np.zeros((len(self.buses), len(self.partitions)), dtype=bool)
-        for j, p in enumerate(self.partitions):
-            member[[self.bus_index[b] for b in p.buses], j] = True
-        nb = np.array([self.bus_index[b] for b in self.node_bus])
-        node_member = member[nb]  # (nodes, partitions)
-        # input k lies inside partition j when every node it feeds is a member of j
-        outside = (input_mask.T.astype(np.int64) @ (~node_member).astype(np.int64)) > 0
-        return (node_member.astype(np.int64) @ (~outside).T.astype(np.int64)) > 0
-
-    def input_mask(self, input_buses: Sequence[Sequence[str]]) -> np.ndarray:
-        """(nodes, inputs) bool: input ``k`` feeds the nodes of the buses it names.
+    def input_mask(self, input_buses: Sequence[Sequence[str]]) -> sp.csr_matrix:
+        """(nodes, inputs) sparse bool: input ``k`` feeds the nodes of the buses it names.
 
         Args:
             input_buses: for every input column, the buses of its measurement (one bus,
@@ -335,42 +500,120 @@ class Topology:
         Raises:
             ValueError: an input names an unknown bus or none at all.
         """
-        nb = np.array([self.bus_index[b] for b in self.node_bus])
-        out = np.zeros((self.n_nodes, len(input_buses)), dtype=bool)
+        rows, cols = [], []
         for k, buses in enumerate(input_buses):
             if not buses:
                 raise ValueError(f"input {k} names no bus")
-            for b in buses:
+            for b in dict.fromkeys(buses):
                 if b not in self.bus_index:
                     raise ValueError(f"input {k} names unknown bus {b!r}")
-                out[:, k] |= nb == self.bus_index[b]
+                rows.append(self.bus_index[b])
+                cols.append(k)
+        bus_in = sp.csr_matrix((np.ones(len(rows), dtype=np.int8), (rows, cols)),
+                               shape=(len(self.buses), len(input_buses)))
+        return _bool_product(self.incidence, bus_in)
+
+    def _input_groups(self, input_mask: Any) -> tuple[sp.csr_matrix, np.ndarray, np.ndarray]:
+        """Inputs grouped by the set of buses they feed.
+
+        Returns:
+            (buses, groups) bool membership, (groups,) inputs per group, (inputs,) the
+            group of every input.
+        """
+        im = _as_csr(input_mask)
+        col_bus = _bool_product(im.T, self.incidence).tocsr()  # (inputs, buses)
+        col_bus.sort_indices()
+        keys: dict[bytes, int] = {}
+        group = np.empty(col_bus.shape[0], dtype=int)
+        for k in range(col_bus.shape[0]):
+            key = col_bus.indices[col_bus.indptr[k]:col_bus.indptr[k + 1]].tobytes()
+            group[k] = keys.setdefault(key, len(keys))
+        n_g = len(keys)
+        counts = np.bincount(group, minlength=n_g)
+        first = np.zeros(n_g, dtype=int)
+        first[group[::-1]] = np.arange(group.size)[::-1]
+        member = col_bus[first].T.tocsr()  # (buses, groups)
+        return member, counts, group
+
+    def _bus_partition_member(self) -> np.ndarray:
+        member = np.zeros((len(self.buses), len(self.partitions)), dtype=bool)
+        for j, p in enumerate(self.partitions):
+            member[[self.bus_index[b] for b in p.buses], j] = True
+        return member
+
+    def _bus_partition_field(self, member_g: sp.csr_matrix) -> np.ndarray:
+        """(buses, groups) bool: the group lies inside a partition of the bus."""
+        member = self._bus_partition_member()
+        outside = (sp.csr_matrix(member_g.T, dtype=np.int32)
+                   @ (~member).astype(np.int32)) > 0  # (groups, partitions)
+        inside = (~np.asarray(outside)).astype(np.int32)
+        return (member.astype(np.int32) @ inside.T) > 0
+
+    def _bus_field(self, arch: str, member_g: sp.csr_matrix, anchor: bool) -> np.ndarray:
+        """(buses, groups) bool: the input groups each bus's outputs depend on."""
+        act = self._bus_active(arch)
+        depth = self._bus_depth_vec(arch)
+        reach = self.bus_reach
+        f = member_g.toarray() & act[0][:, None]
+        out = np.zeros(f.shape, dtype=bool)
+        for layer in range(1, self.n_layers + 1):
+            rows = np.flatnonzero(depth == layer)
+            src = act[layer - 1]
+            if rows.size:
+                ro = reach[rows][:, src].astype(np.float32)
+                out[rows] = (ro @ f[src].astype(np.float32)) > 0
+            if layer < self.n_layers:
+                a = np.flatnonzero(act[layer])
+                nxt = np.zeros(f.shape, dtype=bool)
+                hm = reach[a][:, a].astype(np.float32)
+                nxt[a] = (hm @ f[a].astype(np.float32)) > 0
+                f = nxt
+        if anchor:
+            am = self._bus_anchor(arch).astype(np.float32)
+            out |= (am @ out.astype(np.float32)) > 0
         return out
 
-    def receptive_field(self, arch: str, input_mask: np.ndarray, anchor: bool = False,
-                        ) -> np.ndarray:
-        """(nodes, inputs) bool: the inputs each node's outputs depend on.
+    def _to_nodes(self, bus_field: np.ndarray, group: np.ndarray) -> sp.csr_matrix:
+        """A (buses, groups) field as the (nodes, inputs) mask."""
+        cols = sp.csr_matrix((np.ones(group.size, dtype=np.int8),
+                              (group, np.arange(group.size))),
+                             shape=(bus_field.shape[1], group.size))
+        bf = sp.csr_matrix(bus_field, dtype=np.int8)
+        return _bool_product(_bool_product(self.incidence, bf), cols)
+
+    def partition_field(self, input_mask: Any) -> sp.csr_matrix:
+        """(nodes, inputs) bool: the input is measured inside a partition of the node's bus.
+
+        An input's buses are those of the nodes it feeds (``input_mask``); it lies inside
+        a partition when all of them do. This is what the paper's separability asks of a
+        node: its own partitions' measurements (the boundary readout brings the rest).
+        """
+        member_g, _, group = self._input_groups(input_mask)
+        return self._to_nodes(self._bus_partition_field(member_g), group)
+
+    def receptive_field(self, arch: str, input_mask: Any, anchor: bool = False,
+                        ) -> sp.csr_matrix:
+        """(nodes, inputs) sparse bool: the inputs each node's outputs depend on.
 
         Args:
             arch: ``p2n2`` or ``pawnn``.
             input_mask: the (nodes, inputs) input mask.
             anchor: include what the boundary readout brings in.
         """
-        act = self.active(arch)
-        reach = input_mask & act[0][:, None]
-        fields = {1: reach}
-        for layer, m in enumerate(self.hidden_masks(arch), start=2):
-            reach = (m.astype(np.int64) @ reach.astype(np.int64)) > 0
-            fields[layer] = reach
-        out = np.zeros(input_mask.shape, dtype=bool)
-        for d, m in self.readout_masks(arch).items():
-            out |= (m.astype(np.int64) @ fields[d].astype(np.int64)) > 0
-        if anchor:
-            out |= (self.anchor_mask(arch).astype(np.int64) @ out.astype(np.int64)) > 0
-        return out
+        member_g, _, group = self._input_groups(input_mask)
+        return self._to_nodes(self._bus_field(arch, member_g, anchor), group)
 
     # --- sizes ---------------------------------------------------------------------------
 
-    def parameter_count(self, arch: str, n_inputs_mask: np.ndarray, width: int = 1,
+    def _node_weighted(self, bus_mask: sp.spmatrix, rows: np.ndarray, cols: np.ndarray,
+                       ) -> int:
+        """Node-level nonzeros of a bus mask restricted to ``rows`` x ``cols`` buses."""
+        nb = self.nodes_per_bus.astype(np.int64)
+        left = nb * rows
+        right = nb * cols
+        return int(left @ (sp.csr_matrix(bus_mask, dtype=np.int64) @ right))
+
+    def parameter_count(self, arch: str, n_inputs_mask: Any, width: int = 1,
                         n_outputs_per_node: int = 2, anchor: bool = False) -> int:
         """Weights and biases of a network of this topology.
 
@@ -389,18 +632,31 @@ class Topology:
             L = self.n_layers
             return (n * k * n_in + n * k) + (L - 1) * ((n * k) ** 2 + n * k) + \
                 (n * k) * (n * n_out) + n * n_out
+        im = _as_csr(n_inputs_mask)
+        bact = self._bus_active(arch).astype(np.int64)
         act = self.active(arch)
-        count = int(n_inputs_mask[act[0]].sum()) * k + int(act[0].sum()) * k
-        for j, m in enumerate(self.hidden_masks(arch)):
-            count += int(m.sum()) * k * k + int(act[j + 1].sum()) * k
-        for m in self.readout_masks(arch).values():
-            count += int(m.sum()) * k * n_out
+        depth = self._bus_depth_vec(arch)
+        nb = self.nodes_per_bus.astype(np.int64)
+        count = int(im[np.flatnonzero(act[0])].nnz) * k + int(act[0].sum()) * k
+        for j in range(self.n_layers - 1):
+            count += self._node_weighted(self.bus_reach, bact[j + 1], bact[j + 1]) * k * k \
+                + int(nb @ bact[j + 1]) * k
+        for d in sorted(set(depth.tolist())):
+            count += self._node_weighted(self.bus_reach, (depth == d).astype(np.int64),
+                                         bact[d - 1]) * k * n_out
         if anchor:
-            count += int(self.anchor_mask(arch).sum()) * n_out * n_out
+            ones = np.ones(len(self.buses), dtype=np.int64)
+            count += self._node_weighted(self._bus_anchor(arch), ones, ones) * n_out * n_out
         return count + n * n_out
 
-    def linear_path_mask(self, arch: str, input_mask: np.ndarray, skip: str) -> np.ndarray:
-        """(nodes, inputs) bool: the inputs the linear input-to-output path reads per node.
+    def _path_bus_field(self, arch: str, member_g: sp.csr_matrix, skip: str) -> np.ndarray:
+        field = self._bus_field(arch, member_g, anchor=False)
+        if skip == "partition" and arch == "p2n2":
+            field &= self._bus_partition_field(member_g)
+        return field
+
+    def linear_path_mask(self, arch: str, input_mask: Any, skip: str) -> sp.csr_matrix:
+        """(nodes, inputs) sparse bool: the inputs the linear input-to-output path reads.
 
         Args:
             arch: ``p2n2``, ``pawnn`` or ``dense``.
@@ -408,16 +664,15 @@ class Topology:
             skip: ``none``, ``field`` (what the network itself sees), ``partition`` (P2N2:
                 that, inside the node's own partitions) or ``dense`` (every input).
         """
+        shape = input_mask.shape
         if skip == "none":
-            return np.zeros(input_mask.shape, dtype=bool)
+            return sp.csr_matrix(shape, dtype=bool)
         if skip == "dense" or arch == "dense":
-            return np.ones(input_mask.shape, dtype=bool)
-        field = self.receptive_field(arch, input_mask)
-        if skip == "partition" and arch == "p2n2":
-            field &= self.partition_field(input_mask)
-        return field
+            return sp.csr_matrix(np.ones(shape, dtype=bool))
+        member_g, _, group = self._input_groups(input_mask)
+        return self._to_nodes(self._path_bus_field(arch, member_g, skip), group)
 
-    def linear_path_count(self, arch: str, input_mask: np.ndarray, skip: str,
+    def linear_path_count(self, arch: str, input_mask: Any, skip: str,
                           bridge_rank: int = 0, n_outputs_per_node: int = 2) -> int:
         """Weights of the linear input-to-output path of a network (and its bridge).
 
@@ -429,7 +684,14 @@ class Topology:
             n_outputs_per_node: outputs of every node.
         """
         n, n_in = input_mask.shape
-        path = int(self.linear_path_mask(arch, input_mask, skip).sum())
+        if skip == "none":
+            path = 0
+        elif skip == "dense" or arch == "dense":
+            path = n * n_in
+        else:
+            member_g, counts, _ = self._input_groups(input_mask)
+            field = self._path_bus_field(arch, member_g, skip).astype(np.int64)
+            path = int(self.nodes_per_bus.astype(np.int64) @ field @ counts.astype(np.int64))
         return n_outputs_per_node * path + bridge_rank * (n_in + n_outputs_per_node * n)
 
     def describe(self) -> dict[str, Any]:
@@ -441,7 +703,331 @@ class Topology:
             "partitions": [p.to_json() for p in self.partitions],
             "layers": self.n_layers,
             "depth_rule": self.depth_rule,
+            "hop_stride": self.hop_stride,
         }
+
+
+# --- zero-injection chains ---------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class ChainReduction:
+    """Zero-injection chains and dead ends eliminated from a bus graph (Kron reduction).
+
+    Attributes:
+        kept: the buses that stay, in the network's order.
+        edges: the edges between them, one per pair of buses.
+        through: every eliminated bus and the kept buses its voltage follows from (the
+            ends of its chain, or the bus its dead end hangs off).
+    """
+
+    kept: tuple[str, ...]
+    edges: tuple[tuple[str, str], ...]
+    through: dict[str, tuple[str, ...]]
+
+
+def reduce_chains(buses: Sequence[str], edges: Sequence[tuple[str, str]],
+                  keep: set[str] | Sequence[str]) -> ChainReduction:
+    """Eliminate every bus not in ``keep`` that has one or two neighbours, until none is left.
+
+    A bus of two neighbours is replaced by an edge between them (merged with one that is
+    already there); a bus of one is dropped. Either may leave a neighbour eliminable in
+    turn (a dead-end branch of zero-injection buses folds away entirely, a loop of them
+    hanging off one bus too).
+
+    Args:
+        buses: every bus, in order.
+        edges: the branches as (bus1, bus2); parallel ones and self loops allowed.
+        keep: the buses that must stay (with an injection, a PMU, the source, ...).
+    """
+    keep = set(keep)
+    index = {b: i for i, b in enumerate(buses)}
+    g = nx.Graph()
+    g.add_nodes_from(buses)
+    g.add_edges_from((a, b) for a, b in edges if a != b)
+    parents: dict[str, tuple[str, ...]] = {}
+    order: list[str] = []
+    queue = [b for b in reversed(buses) if b not in keep]
+    while queue:
+        b = queue.pop()
+        if b not in g:
+            continue
+        nb = list(g[b])
+        if not 1 <= len(nb) <= 2:
+            continue
+        g.remove_node(b)
+        parents[b] = tuple(nb)
+        order.append(b)
+        if len(nb) == 2:
+            g.add_edge(nb[0], nb[1])
+        queue.extend(x for x in nb if x not in keep)
+    through: dict[str, tuple[str, ...]] = {}
+    for b in reversed(order):  # a bus's parents went after it
+        ends: dict[str, None] = {}
+        for p in parents[b]:
+            for t in through.get(p, (p,)):
+                ends[t] = None
+        through[b] = tuple(sorted(ends, key=index.__getitem__))
+    kept = tuple(b for b in buses if b in g)
+    red_edges = tuple(sorted(((a, b) if index[a] < index[b] else (b, a) for a, b in g.edges),
+                             key=lambda e: (index[e[0]], index[e[1]])))
+    return ChainReduction(kept=kept, edges=red_edges,
+                          through={b: through[b] for b in buses if b in through})
+
+
+class Construction:
+    """The graph a P2N2/PAWNN is built on and how every node of the feeder maps to it.
+
+    :meth:`build` decides (see the module docstring): zero-injection chains eliminated
+    (``reduce``: ``chains``; ``auto`` does so only where the paper's construction is
+    deeper than ``max_layers``; ``none`` keeps every bus), then a hop stride where the
+    result is still deeper than ``max_layers``. ``core`` is the :class:`Topology` the
+    network's layers follow; the *kept* nodes are its nodes, the *eliminated* ones take
+    their outputs from :meth:`through_mask`.
+
+    Attributes:
+        core: the topology of the network's layers.
+        node_bus: the bus of every node of the feeder.
+        kept_nodes: (core nodes,) the feeder index of every core node, in core order.
+        eliminated_nodes: (others,) the feeder index of every eliminated node.
+        through: every eliminated bus and the kept buses it is read through.
+        reduce: the reduction asked for.
+        reduced: whether buses were eliminated.
+        max_layers: the layer cap asked for (None: none).
+    """
+
+    def __init__(self, core: Topology, node_bus: Sequence[str], kept_nodes: np.ndarray,
+                 through: dict[str, tuple[str, ...]], reduce: str = "none",
+                 max_layers: int | None = None, full: Topology | None = None,
+                 rebuild: dict[str, Any] | None = None) -> None:
+        self.core = core
+        self.node_bus = list(node_bus)
+        self.kept_nodes = np.asarray(kept_nodes, dtype=int)
+        mask = np.ones(len(self.node_bus), dtype=bool)
+        mask[self.kept_nodes] = False
+        self.eliminated_nodes = np.flatnonzero(mask)
+        self.through = dict(through)
+        self.reduce = reduce
+        self.reduced = bool(self.through)
+        self.max_layers = max_layers
+        self._full = full
+        self._rebuild = rebuild
+
+    @classmethod
+    def build(cls, buses: Sequence[str], edges: Sequence[tuple[str, str]],
+              node_bus: Sequence[str], pmu_buses: Sequence[str],
+              injection_buses: set[str] | Sequence[str] | None = None,
+              depth_rule: str = "partition", reduce: str = "none",
+              max_layers: int | None = None) -> Construction:
+        """Decide the network's graph (see the class docstring).
+
+        Args:
+            buses: bus names in a fixed order.
+            edges: branches as (bus1, bus2).
+            node_bus: the bus of every node.
+            pmu_buses: buses with a PMU (never eliminated).
+            injection_buses: buses with a load, generator, capacitor or source (never
+                eliminated); None: every bus.
+            depth_rule: one of :data:`DEPTH_RULES`.
+            reduce: one of :data:`REDUCE_MODES`.
+            max_layers: the most layers before a hop stride is taken (None: no cap).
+
+        Raises:
+            ValueError: unknown mode, a cap below 1, or unknown buses.
+            PartitionError: the bus graph is in several pieces.
+        """
+        if reduce not in REDUCE_MODES:
+            raise ValueError(f"unknown reduction {reduce!r}; expected one of "
+                             f"{', '.join(REDUCE_MODES)}")
+        if max_layers is not None and max_layers < 1:
+            raise ValueError(f"max_layers must be at least 1, got {max_layers}")
+        args = {"buses": list(buses), "edges": list(edges), "node_bus": list(node_bus),
+                "pmu_buses": list(pmu_buses), "injection_buses":
+                None if injection_buses is None else set(injection_buses),
+                "reduce": reduce, "max_layers": max_layers}
+        full = Topology(buses, edges, node_bus, pmu_buses, depth_rule)
+        core, kept, through = full, np.arange(len(node_bus)), {}
+        if reduce == "chains" or (reduce == "auto" and max_layers is not None
+                                  and full.depth_hops > max_layers):
+            keep = set(buses) if injection_buses is None else set(injection_buses)
+            red = reduce_chains(buses, edges, keep | set(pmu_buses))
+            if red.through:
+                kept_set = set(red.kept)
+                kept = np.array([i for i, b in enumerate(node_bus) if b in kept_set], dtype=int)
+                core = Topology(red.kept, red.edges, [node_bus[i] for i in kept], pmu_buses,
+                                depth_rule)
+                through = red.through
+        if max_layers is not None and core.depth_hops > max_layers:
+            core = core.with_hop_stride(math.ceil(core.depth_hops / max_layers))
+        return cls(core, node_bus, kept, through, reduce, max_layers, full, args)
+
+    @classmethod
+    def from_feeder(cls, feeder: Feeder, pmu_buses: Sequence[str] | None = None,
+                    depth_rule: str = "partition", reduce: str = "none",
+                    max_layers: int | None = None) -> Construction:
+        """The construction of a feeder; its own PMU buses when ``pmu_buses`` is None."""
+        pmus = list(pmu_buses) if pmu_buses is not None else [p.bus for p in feeder.pmus]
+        return cls.build(feeder.bus_names, feeder_edges(feeder), feeder.node_bus, pmus,
+                         injection_buses(feeder), depth_rule, reduce, max_layers)
+
+    @classmethod
+    def of_topology(cls, topo: Topology) -> Construction:
+        """A topology used as it is: nothing eliminated, its own stride."""
+        return cls(topo, topo.node_bus, np.arange(topo.n_nodes), {}, "none", None, topo)
+
+    def with_depth_rule(self, depth_rule: str) -> Construction:
+        """The same construction under another depth rule (self if it is the same)."""
+        if depth_rule == self.core.depth_rule:
+            return self
+        if self._rebuild is None:
+            return Construction.of_topology(self.core.with_depth_rule(depth_rule))
+        return Construction.build(**self._rebuild, depth_rule=depth_rule)
+
+    @property
+    def full(self) -> Topology:
+        """The feeder's own topology (every bus, stride 1, the paper's construction)."""
+        if self._full is None:  # pragma: no cover - always set by the constructors
+            raise ValueError("no full topology")
+        return self._full
+
+    @property
+    def n_nodes(self) -> int:
+        """Nodes of the feeder (kept and eliminated)."""
+        return len(self.node_bus)
+
+    @property
+    def n_layers(self) -> int:
+        """Hidden layers of the network."""
+        return self.core.n_layers
+
+    @property
+    def hop_stride(self) -> int:
+        """Hops one connection spans."""
+        return self.core.hop_stride
+
+    def map_input_buses(self, input_buses: Sequence[Sequence[str]]) -> list[tuple[str, ...]]:
+        """Every input's buses on the core: an eliminated bus stands for its kept ones."""
+        out = []
+        for buses in input_buses:
+            mapped: dict[str, None] = {}
+            for b in buses:
+                for t in self.through.get(b, (b,)):
+                    mapped[t] = None
+            out.append(tuple(mapped))
+        return out
+
+    def input_mask(self, input_buses: Sequence[Sequence[str]]) -> sp.csr_matrix:
+        """(core nodes, inputs) sparse bool input mask (see :meth:`Topology.input_mask`)."""
+        return self.core.input_mask(self.map_input_buses(input_buses))
+
+    def through_mask(self) -> sp.csr_matrix:
+        """(eliminated nodes, core nodes) sparse bool: the through readout.
+
+        An eliminated node's outputs read the outputs of every node of the kept buses
+        it was eliminated onto.
+        """
+        core = self.core
+        rows, cols = [], []
+        nodes_of: dict[int, list[int]] = {}
+        for j, b in enumerate(core._node_bus_idx.tolist()):
+            nodes_of.setdefault(b, []).append(j)
+        for i, node in enumerate(self.eliminated_nodes.tolist()):
+            for t in self.through[self.node_bus[node]]:
+                js = nodes_of.get(core.bus_index[t], [])
+                rows += [i] * len(js)
+                cols += js
+        return sp.csr_matrix((np.ones(len(rows), dtype=bool), (rows, cols)),
+                             shape=(self.eliminated_nodes.size, core.n_nodes))
+
+    def node_field(self, arch: str, input_mask: Any, anchor: bool = True) -> sp.csr_matrix:
+        """(feeder nodes, inputs) sparse bool: the inputs every node's outputs depend on.
+
+        Args:
+            arch: ``p2n2`` or ``pawnn``.
+            input_mask: the (core nodes, inputs) mask of :meth:`input_mask`.
+            anchor: include the boundary readout (P2N2).
+        """
+        core_field = self.core.receptive_field(arch, input_mask, anchor)
+        elim_field = _bool_product(self.through_mask(), core_field)
+        perm = np.concatenate([self.kept_nodes, self.eliminated_nodes])
+        stacked = sp.vstack([core_field, elim_field]).tocsr()
+        return stacked[np.argsort(perm)].astype(bool)
+
+    def parameter_count(self, arch: str, input_mask: Any, width: int = 1,
+                        n_outputs_per_node: int = 2, anchor: bool = False) -> int:
+        """Weights and biases of the network: the core's plus the through readout's."""
+        n_out = n_outputs_per_node
+        core = self.core.parameter_count(arch, input_mask, width, n_out, anchor)
+        return core + int(self.through_mask().nnz) * n_out * n_out + \
+            int(self.eliminated_nodes.size) * n_out
+
+    def describe(self) -> dict[str, Any]:
+        """The construction: reduction, stride, and the core's partitions (JSON-ready)."""
+        info = self.core.describe()
+        info["buses"] = len(self.full.buses)
+        info["nodes"] = self.n_nodes
+        where: dict[str, int] = {}
+        for j, p in enumerate(self.core.partitions):
+            for b in p.buses:
+                where.setdefault(b, j)
+        extra = [0] * len(self.core.partitions)
+        for ends in self.through.values():
+            extra[where[ends[0]]] += 1
+        for p, e in zip(info["partitions"], extra, strict=True):
+            p["eliminated_buses"] = e
+        info["construction"] = {
+            "reduce": self.reduce,
+            "reduced": self.reduced,
+            "max_layers": self.max_layers,
+            "buses_kept": len(self.core.buses),
+            "buses_eliminated": len(self.through),
+            "nodes_kept": int(self.kept_nodes.size),
+            "nodes_eliminated": int(self.eliminated_nodes.size),
+            "hop_stride": self.hop_stride,
+            "depth_hops": self.core.depth_hops,
+            "depth_hops_unreduced": self.full.depth_hops,
+            "layers_unreduced": self.full.n_layers,
+        }
+        return info
+
+
+def dense_parameter_count(n_nodes: int, n_inputs: int, layers: int, width: int = 1,
+                          n_outputs_per_node: int = 2) -> int:
+    """Parameters of a fully connected network of ``layers`` layers of ``width`` per node."""
+    n, k, n_out = n_nodes, width, n_outputs_per_node
+    return (n * k * n_inputs + n * k) + (layers - 1) * ((n * k) ** 2 + n * k) + \
+        (n * k) * (n * n_out) + n * n_out
+
+
+def feeder_edges(feeder: Feeder) -> list[tuple[str, str]]:
+    """The bus pairs a feeder's branches join (a third winding joins both other buses)."""
+    out: list[tuple[str, str]] = []
+    for b in feeder.branches:
+        out.append((b.bus1, b.bus2))
+        bus3 = getattr(b, "bus3", None)
+        if bus3:
+            out += [(b.bus1, bus3), (b.bus2, bus3)]
+    return out
+
+
+def injection_buses(feeder: Feeder) -> set[str]:
+    """Buses that carry an injection or a control, which chain reduction keeps.
+
+    Every bus not listed as zero-injection, the source, the buses of loads, shunts,
+    PMUs and (``dsse-feeder/2``) capacitors, DERs, regulator and switch ends.
+    """
+    zero = set(feeder.zero_injection_buses)
+    keep = {b for b in feeder.bus_names if b not in zero}
+    keep.add(feeder.source_bus)
+    keep |= {ld.bus for ld in feeder.loads} | {s.bus for s in feeder.shunts}
+    keep |= {p.bus for p in feeder.pmus}
+    data = feeder.data
+    for key, fields in (("ders", ("bus",)), ("capacitors", ("bus",)),
+                        ("regulators", ("bus", "bus1", "bus2")),
+                        ("switches", ("bus1", "bus2"))):
+        for item in data.get(key, []) or []:
+            keep |= {str(item[f]) for f in fields if item.get(f)}
+    return keep & set(feeder.bus_names)
 
 
 def measurement_buses(feeder: Feeder, kind: str, bus: str, element: str | None) -> tuple[str, ...]:

@@ -29,6 +29,11 @@ Implementation choices:
   initialised by least squares on the training set (see :mod:`training.train`).
 - Input normalisation ``(x - mean) / std`` and output de-normalisation are buffers of the
   module, so the exported graph takes the raw :class:`~grid.features.InputLayout` vector.
+- On a reduced construction (:class:`grid.topology.Construction`: zero-injection chains
+  eliminated) everything above is built on the *core* (the kept buses' nodes); the
+  outputs of an eliminated node are the *through readout*, a masked linear map of the
+  final outputs (magnitudes and angles) of the nodes of the kept buses it was eliminated
+  onto, fitted on the training truth (:func:`training.train.init_through_readout`).
 """
 
 from __future__ import annotations
@@ -39,11 +44,20 @@ from itertools import pairwise
 from typing import Any
 
 import numpy as np
+import scipy.sparse as sp
 import torch
 import torch.nn.functional as F  # noqa: N812
 from torch import nn
 
-from grid.topology import ARCHS, DEPTH_RULES, Topology
+from grid.topology import (
+    ARCHS,
+    DEPTH_RULES,
+    MAX_LAYERS,
+    REDUCE_MODES,
+    Construction,
+    Topology,
+    dense_parameter_count,
+)
 
 ACTIVATIONS: dict[str, Callable[[torch.Tensor], torch.Tensor]] = {
     "tanh": torch.tanh,
@@ -128,6 +142,11 @@ class ModelConfig:
             a partition's measurements say about the others beyond the PMU-bus voltages
             the boundary readout passes on: physically, the currents through the PMU
             bus, a few numbers per phase.
+        reduce: eliminate zero-injection chains, one of
+            :data:`grid.topology.REDUCE_MODES` (``auto``: where the paper's construction
+            would be deeper than ``max_layers``).
+        max_layers: the most hidden layers; a deeper (reduced) graph is built with a hop
+            stride. None: no cap (the paper's construction, however deep).
     """
 
     arch: str = "p2n2"
@@ -138,17 +157,22 @@ class ModelConfig:
     anchor: bool = True
     depth_rule: str = "node"
     bridge_rank: int = 0
+    reduce: str = "auto"
+    max_layers: int | None = MAX_LAYERS
 
     def __post_init__(self) -> None:
         problems = [f"unknown {what} {value!r}; expected one of {', '.join(choices)}"
                     for what, value, choices in (
                         ("arch", self.arch, ARCHS), ("activation", self.activation, ACTIVATIONS),
-                        ("skip", self.skip, SKIPS), ("depth rule", self.depth_rule, DEPTH_RULES))
+                        ("skip", self.skip, SKIPS), ("depth rule", self.depth_rule, DEPTH_RULES),
+                        ("reduce", self.reduce, REDUCE_MODES))
                     if value not in choices]
         if self.width < 1:
             problems.append("width must be at least 1")
         if self.bridge_rank < 0:
             problems.append("bridge_rank must be 0 or more")
+        if self.max_layers is not None and self.max_layers < 1:
+            problems.append("max_layers must be at least 1")
         if problems:
             raise ValueError("; ".join(problems))
 
@@ -240,22 +264,31 @@ class PhysicsAwareNet(nn.Module):
     """PAWNN or P2N2 over a feeder topology.
 
     Args:
-        topo: partitions and masks.
-        input_mask: (nodes, inputs) bool, which inputs reach which nodes' first neurons.
+        topo: partitions and masks: a :class:`~grid.topology.Topology` used as it is, or a
+            :class:`~grid.topology.Construction` (its core, plus the through readout of
+            the nodes it eliminated).
+        input_mask: (core nodes, inputs) bool (dense or sparse), which inputs reach which
+            nodes' first neurons.
         config: architecture choices.
-        norm: input/output scaling.
+        norm: input/output scaling (over every node of the feeder).
     """
 
-    def __init__(self, topo: Topology, input_mask: np.ndarray, config: ModelConfig,
-                 norm: Normalization) -> None:
+    def __init__(self, topo: Topology | Construction, input_mask: np.ndarray | sp.spmatrix,
+                 config: ModelConfig, norm: Normalization) -> None:
         super().__init__()
         self.config = config
-        topo = topo.with_depth_rule(config.depth_rule)
+        cons = topo if isinstance(topo, Construction) else Construction.of_topology(topo)
+        cons = cons.with_depth_rule(config.depth_rule)
+        self.construction = cons
+        topo = cons.core
         self.topology = topo
+        input_mask = (input_mask.toarray() if sp.issparse(input_mask)
+                      else np.asarray(input_mask)).astype(bool)
         k = config.width
         n = topo.n_nodes
         n_in = input_mask.shape[1]
-        self.n_nodes = n
+        self.n_nodes = cons.n_nodes
+        self.n_core = n
         self.n_inputs = n_in
         self.n_layers = topo.n_layers
         depth = topo.node_depth(config.arch)
@@ -278,7 +311,7 @@ class PhysicsAwareNet(nn.Module):
         side = layout_sides(topo)
         for j in range(L - 1):
             rows, cols = layer_nodes[j + 1], layer_nodes[j]
-            m = hidden_masks[j][np.ix_(rows, cols)]
+            m = hidden_masks[j][rows][:, cols].toarray()
             chunks, windows = nn.ModuleList(), []
             for r0, r1 in _runs_by_key(side[rows]):
                 c0, c1 = _window(m[r0:r1])
@@ -301,7 +334,7 @@ class PhysicsAwareNet(nn.Module):
             rows = order[depth[order] == d]
             if rows.size == 0:
                 continue
-            m = readout_masks[d][np.ix_(rows, layer_nodes[d - 1])]
+            m = readout_masks[d][rows][:, layer_nodes[d - 1]].toarray()
             self.readout_layers.append(d)
             self.readout_nodes.append(rows)
             self.readout.append(MaskedLinear(np.concatenate([_kron(m, 1, k)] * 2), gain=0.0))
@@ -312,7 +345,7 @@ class PhysicsAwareNet(nn.Module):
         self._identity_order = bool((seq == np.arange(2 * n)).all())
         self.skip: MaskedLinear | None = None
         if config.skip != "none":
-            sm = topo.linear_path_mask(config.arch, input_mask, config.skip)
+            sm = topo.linear_path_mask(config.arch, input_mask, config.skip).toarray()
             self.skip = MaskedLinear(np.concatenate([sm, sm]), bias=False, gain=0.0)
         self.bridge_in: nn.Linear | None = None
         self.bridge_out: nn.Linear | None = None
@@ -322,13 +355,31 @@ class PhysicsAwareNet(nn.Module):
             with torch.no_grad():
                 self.bridge_out.weight.zero_()
         self.anchor: MaskedLinear | None = None
-        am = topo.anchor_mask(config.arch) if config.anchor else np.zeros((n, n), dtype=bool)
-        src = np.flatnonzero(am.any(axis=0))
+        am = topo.anchor_mask(config.arch) if config.anchor else sp.csr_matrix((n, n),
+                                                                                dtype=bool)
+        src = np.flatnonzero(np.asarray(am.sum(axis=0)).ravel() > 0)
         self.register_buffer("anchor_cols", torch.as_tensor(np.concatenate([src, n + src]),
                                                             dtype=torch.long))
         if src.size:
-            self.anchor = MaskedLinear(np.kron(np.ones((2, 2)), am[:, src]), bias=False,
-                                       gain=0.0)
+            self.anchor = MaskedLinear(np.kron(np.ones((2, 2)), am[:, src].toarray()),
+                                       bias=False, gain=0.0)
+        # the through readout of eliminated nodes, from the core's outputs
+        self.through: MaskedLinear | None = None
+        kept, elim = cons.kept_nodes, cons.eliminated_nodes
+        full_n = cons.n_nodes
+        core_cols = np.concatenate([kept, full_n + kept])
+        self.register_buffer("core_cols", torch.as_tensor(core_cols, dtype=torch.long))
+        t_src = np.zeros(0, dtype=int)
+        if elim.size:
+            tm = cons.through_mask()
+            t_src = np.flatnonzero(np.asarray(tm.sum(axis=0)).ravel() > 0)
+            self.through = MaskedLinear(np.kron(np.ones((2, 2)), tm[:, t_src].toarray()),
+                                        gain=0.0)
+        self.register_buffer("through_cols", torch.as_tensor(np.concatenate([t_src, n + t_src]),
+                                                             dtype=torch.long))
+        seq_full = np.concatenate([core_cols, elim, full_n + elim])
+        self.register_buffer("full_inverse", torch.as_tensor(np.argsort(seq_full),
+                                                             dtype=torch.long))
         self.act = ACTIVATIONS[config.activation]
         self.scale_inputs = True
         for name, arr in (("in_mean", norm.in_mean), ("in_std", norm.in_std),
@@ -365,6 +416,10 @@ class PhysicsAwareNet(nn.Module):
         if self.bridge_in is not None and self.bridge_out is not None:
             # after the boundary readout, which reads the PMU-bus outputs without it
             out = out + self.bridge_out(self.bridge_in(xn))
+        if self.through is not None:
+            # eliminated nodes read the core's final outputs, then one gather orders all
+            out = torch.cat([out, self.through(out[:, self.through_cols])],
+                            dim=1)[:, self.full_inverse]
         return out
 
     def forward(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
@@ -380,6 +435,8 @@ class PhysicsAwareNet(nn.Module):
         layers: list[MaskedLinear] = [self.inp, *hidden, *self.readout]  # type: ignore[list-item]
         if self.anchor is not None:
             layers.append(self.anchor)
+        if self.through is not None:
+            layers.append(self.through)
         if self.skip is not None:
             layers.append(self.skip)
         return layers
@@ -418,6 +475,6 @@ def output_scales(vm_pu: np.ndarray, va_deg: np.ndarray) -> tuple[np.ndarray, np
             np.concatenate([np.full(n, max(vm_s, 1e-9)), np.full(n, max(va_s, 1e-9))]))
 
 
-def count_dense(topo: Topology, n_inputs: int, width: int) -> int:
-    """Parameters of a fully connected network of the same layers and width."""
-    return topo.parameter_count("dense", np.ones((topo.n_nodes, n_inputs), dtype=bool), width)
+def count_dense(topo: Topology | Construction, n_inputs: int, width: int) -> int:
+    """Parameters of a fully connected network of the same layers and width (every node)."""
+    return dense_parameter_count(topo.n_nodes, n_inputs, topo.n_layers, width)

@@ -40,7 +40,7 @@ import numpy as np
 import torch
 from threadpoolctl import threadpool_limits
 
-from grid.topology import P2N2_DESIGN, Topology, layout_input_buses
+from grid.topology import P2N2_DESIGN, Construction, Topology, layout_input_buses
 from training.baselines import solve_ridge
 from training.dataset import (
     STREAM_TEST,
@@ -180,16 +180,27 @@ def metrics(vm_hat: np.ndarray, vm_true: np.ndarray, va_hat: np.ndarray | None =
     return out
 
 
+def model_construction(ds: Dataset, config: ModelConfig) -> Construction:
+    """The graph a network of ``config`` is built on for a dataset's feeder and PMUs."""
+    return Construction.from_feeder(ds.feeder, ds.plan.scenario.pmu_buses, config.depth_rule,
+                                    config.reduce, config.max_layers)
+
+
 def build_model(ds: Dataset, config: ModelConfig, norm: Normalization | None = None,
-                topo: Topology | None = None) -> PhysicsAwareNet:
-    """A fresh network for a dataset's feeder and layout (normalization from ``norm``)."""
-    topo = topo or Topology.from_feeder(ds.feeder, ds.plan.scenario.pmu_buses)
-    im = topo.input_mask(layout_input_buses(ds.feeder, ds.plan, ds.layout))
+                topo: Topology | Construction | None = None) -> PhysicsAwareNet:
+    """A fresh network for a dataset's feeder and layout (normalization from ``norm``).
+
+    ``topo``: a topology used as it is, a construction, or None (the construction
+    ``config`` asks for, :func:`model_construction`).
+    """
+    cons = (model_construction(ds, config) if topo is None
+            else topo if isinstance(topo, Construction) else Construction.of_topology(topo))
+    im = cons.input_mask(layout_input_buses(ds.feeder, ds.plan, ds.layout))
     if norm is None:
         n = ds.feeder.n_nodes
         norm = Normalization(np.zeros(ds.layout.size), np.ones(ds.layout.size),
                              np.zeros(2 * n), np.ones(2 * n))
-    return PhysicsAwareNet(topo, im, config, norm)
+    return PhysicsAwareNet(cons, im, config, norm)
 
 
 @torch.no_grad()
@@ -219,10 +230,13 @@ def init_linear_path(model: PhysicsAwareNet, xn: np.ndarray, yn: np.ndarray,
     The hidden network's readouts start at zero, so the fresh model *is* this linear
     estimator. With P2N2's boundary readout the fit has two stages: the outputs of the
     PMU-bus nodes from their inputs, then every other output from its own inputs and
-    those fitted PMU-bus outputs.
+    those fitted PMU-bus outputs. On a reduced construction the path reaches the core's
+    nodes (``yn`` may hold every node; its core columns are used).
     """
     if model.skip is None:
         return
+    if yn.shape[1] != 2 * model.n_core:
+        yn = yn[:, model.core_cols.numpy()]
     mask = model.skip.mask.numpy() > 0
     w = solve_ridge(xn, yn, alpha, mask=None if mask.all() else mask)
     weight = w[:-1].T.copy()
@@ -248,10 +262,36 @@ def init_linear_path(model: PhysicsAwareNet, xn: np.ndarray, yn: np.ndarray,
         model.skip.weight.copy_(torch.as_tensor(weight, dtype=torch.float32) * model.skip.mask)
         # the readout biases of each node take the intercept
         inter = torch.as_tensor(intercept, dtype=torch.float32)
-        n = model.n_nodes
+        n = model.n_core
         for nodes, lin in zip(model.readout_nodes, model.readout, strict=True):
             idx = torch.as_tensor(nodes, dtype=torch.long)
             lin.bias.copy_(torch.cat([inter[idx], inter[n + idx]]))  # type: ignore[union-attr]
+
+
+def init_through_readout(model: PhysicsAwareNet, yn: np.ndarray, alpha: float) -> None:
+    """Fit the through readout of eliminated nodes on the (normalized) truth.
+
+    The outputs of an eliminated node follow from those of the kept buses it was
+    eliminated onto (Kron reduction: a fixed linear map of their phasors, near-linear in
+    magnitude and angle): masked least squares of its true outputs on theirs.
+
+    Args:
+        model: the network (nothing happens without eliminated nodes).
+        yn: (rows, 2 * nodes) normalized true outputs of every node.
+        alpha: ridge penalty.
+    """
+    if model.through is None:
+        return
+    n = model.n_nodes
+    elim = model.construction.eliminated_nodes
+    src = model.core_cols.numpy()[model.through_cols.numpy()]
+    tgt = np.concatenate([elim, n + elim])
+    mask = model.through.mask.numpy() > 0
+    w = solve_ridge(yn[:, src], yn[:, tgt], alpha, mask=mask)
+    with torch.no_grad():
+        model.through.weight.copy_(torch.as_tensor(w[:-1].T, dtype=torch.float32)
+                                   * model.through.mask)
+        model.through.bias.copy_(torch.as_tensor(w[-1], dtype=torch.float32))  # type: ignore[union-attr]
 
 
 def _fit_bridge(model: PhysicsAwareNet, xn: np.ndarray, yn: np.ndarray, weight: np.ndarray,
@@ -350,6 +390,7 @@ def train(ds: Dataset, config: TrainConfig, progress: bool = False,
     with threadpool_limits(limits=max(1, config.threads), user_api="blas"):
         init_linear_path(model, np.concatenate(draws), np.tile(y_tr, (len(draws), 1)),
                          config.skip_alpha)
+        init_through_readout(model, y_tr, config.skip_alpha)
     del draws
     val_rows = split.val
     # validation snapshots miss meters like the training ones, so early stopping weighs both
@@ -359,7 +400,7 @@ def train(ds: Dataset, config: TrainConfig, progress: bool = False,
 
     decay, no_decay, linear = [], [], []
     for name, p in model.named_parameters():
-        if name.startswith(("skip.", "anchor.", "bridge_in.", "bridge_out.")):
+        if name.startswith(("skip.", "anchor.", "bridge_in.", "bridge_out.", "through.")):
             linear.append(p)
         else:
             (decay if name.endswith("weight") else no_decay).append(p)

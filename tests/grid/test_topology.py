@@ -36,7 +36,7 @@ def test_six_bus_partitions_depths_and_layers(six):
 
 
 def test_six_bus_admittance_mask_is_same_or_adjacent_bus(six):
-    adj = six.adjacency
+    adj = six.adjacency.toarray()
     expected = np.eye(6, dtype=bool)
     for a, b in SIX_EDGES:
         expected[_n(a), _n(b)] = expected[_n(b), _n(a)] = True
@@ -44,18 +44,18 @@ def test_six_bus_admittance_mask_is_same_or_adjacent_bus(six):
 
 
 def test_six_bus_pawnn_uses_the_admittance_mask_in_every_layer(six):
-    masks = six.hidden_masks("pawnn")
+    masks = [m.toarray() for m in six.hidden_masks("pawnn")]
     assert len(masks) == 2  # between layers 1-2 and 2-3
     for m in masks:
-        np.testing.assert_array_equal(m, six.adjacency)
-    ro = six.readout_masks("pawnn")
+        np.testing.assert_array_equal(m, six.adjacency.toarray())
+    ro = {d: m.toarray() for d, m in six.readout_masks("pawnn").items()}
     assert list(ro) == [3]
-    np.testing.assert_array_equal(ro[3], six.adjacency)
+    np.testing.assert_array_equal(ro[3], six.adjacency.toarray())
 
 
 def test_six_bus_p2n2_prunes_the_finished_partitions(six):
-    pawnn = six.hidden_masks("pawnn")
-    p2n2 = six.hidden_masks("p2n2")
+    pawnn = [m.toarray() for m in six.hidden_masks("pawnn")]
+    p2n2 = [m.toarray() for m in six.hidden_masks("p2n2")]
     cut = [("4", "5"), ("4", "6"), ("5", "4"), ("6", "4")]
     # the paper: zeroed between layers 2 and 3 ...
     for i, j in cut:
@@ -68,7 +68,7 @@ def test_six_bus_p2n2_prunes_the_finished_partitions(six):
         assert not m[_n("5")].any() and not m[:, _n("5")].any()
         assert not m[_n("6")].any() and not m[:, _n("6")].any()
         keep = [_n(b) for b in "1234"]
-        np.testing.assert_array_equal(m[np.ix_(keep, keep)], six.adjacency[np.ix_(keep, keep)])
+        np.testing.assert_array_equal(m[np.ix_(keep, keep)], six.adjacency.toarray()[np.ix_(keep, keep)])
     # exactly the cut connections plus the finished nodes' self connections go
     removed = {(int(i), int(j)) for i, j in zip(*np.nonzero(pawnn[1] & ~p2n2[1]), strict=True)}
     assert removed == {(_n(i), _n(j)) for i, j in cut} | {(_n("5"), _n("5")),
@@ -78,31 +78,31 @@ def test_six_bus_p2n2_prunes_the_finished_partitions(six):
 def test_six_bus_p2n2_readouts_and_activity(six):
     act = six.active("p2n2")
     assert act.tolist() == [[True] * 6, [True] * 4 + [False] * 2, [True] * 4 + [False] * 2]
-    ro = six.readout_masks("p2n2")
+    ro = {d: m.toarray() for d, m in six.readout_masks("p2n2").items()}
     assert sorted(ro) == [1, 3]
     # buses 5 and 6 give their output from layer 1, reading themselves and bus 4
     assert set(np.flatnonzero(ro[1][_n("5")])) == {_n("4"), _n("5")}
     assert set(np.flatnonzero(ro[1][_n("6")])) == {_n("4"), _n("6")}
     assert not ro[1][: _n("5")].any()
     assert not ro[3][_n("5")].any() and not ro[3][:, _n("5")].any()
-    np.testing.assert_array_equal(ro[3][:4, :4], six.adjacency[:4, :4])
+    np.testing.assert_array_equal(ro[3][:4, :4], six.adjacency.toarray()[:4, :4])
 
 
 def test_six_bus_anchor_mask(six):
-    am = six.anchor_mask("p2n2")
+    am = six.anchor_mask("p2n2").toarray()
     # every node off the PMU bus reads the PMU bus; the PMU bus reads nothing
     assert set(zip(*np.nonzero(am), strict=True)) == {(_n(b), _n("4")) for b in "12356"}
-    assert not six.anchor_mask("pawnn").any()
+    assert not six.anchor_mask("pawnn").toarray().any()
 
 
 def test_six_bus_parameter_counts(six):
     im = np.eye(6, dtype=bool)  # one input per bus
-    adj_nnz = int(six.adjacency.sum())  # 6 + 2 * 5
+    adj_nnz = int(six.adjacency.toarray().sum())  # 6 + 2 * 5
     assert adj_nnz == 16
     n, out = 6, 2
     pawnn = (6 + n) + 2 * (adj_nnz + n) + adj_nnz * out + n * out
     assert six.parameter_count("pawnn", im) == pawnn
-    inner = int(six.adjacency[:4, :4].sum())  # 4 + 2 * 3
+    inner = int(six.adjacency.toarray()[:4, :4].sum())  # 4 + 2 * 3
     ro1 = 2 + 2  # 5 <- {4, 5}, 6 <- {4, 6}
     ro3 = inner
     p2n2 = (6 + n) + 2 * (inner + 4) + (ro1 + ro3) * out + n * out
@@ -118,7 +118,7 @@ def test_six_bus_parameter_counts(six):
 
 
 def test_input_mask_by_measurement_location(six):
-    m = six.input_mask([("2",), ("4", "5"), ("6",)])
+    m = six.input_mask([("2",), ("4", "5"), ("6",)]).toarray()
     assert m.shape == (6, 3)
     assert set(np.flatnonzero(m[:, 0])) == {_n("2")}
     assert set(np.flatnonzero(m[:, 1])) == {_n("4"), _n("5")}
@@ -135,7 +135,7 @@ def test_multi_phase_nodes_share_their_bus_mask():
     t = Topology(buses, [("a", "b"), ("b", "c")], nodes, [])
     assert len(t.partitions) == 1 and t.partitions[0].diameter_hops == 2
     assert t.partitions[0].pmu_eccentricity_hops is None
-    adj = t.adjacency
+    adj = t.adjacency.toarray()
     assert adj[:3, :3].all() and adj[:3, 3:5].all() and not adj[:3, 5].any()
     assert adj[5, 3:].all()
 
@@ -184,7 +184,7 @@ def test_ieee123_input_mask_and_parameter_ratio(ieee123):
                   strict=True))
     assert by["pmu-149-va/v_re_pu"] == ("149",)
     assert set(by["pmu-60-L58-ia/i_re_a"]) == {"57", "60"}
-    im = t.input_mask(cols)
+    im = t.input_mask(cols).toarray()
     assert im.shape == (247, layout.size)
     assert im.any(axis=0).all()
     p2n2 = t.parameter_count("p2n2", im, width=2)
@@ -210,15 +210,15 @@ def test_node_rule_keeps_every_partition_measurement_in_view(ieee123, anchor):
     cols = layout_input_buses(ieee123, plan, layout)
     part = Topology.from_feeder(ieee123)
     node = part.with_depth_rule("node")
-    im = part.input_mask(cols)
+    im = part.input_mask(cols).toarray()
     # every input measured inside a partition of a node's bus reaches that node
     own = np.zeros(im.shape, dtype=bool)
     for p in part.partitions:
         rows = np.isin(ieee123.node_bus, p.buses)
         inside = np.array([all(b in p.buses for b in c) for c in cols])
         own[np.ix_(rows, inside)] = True
-    field_node = node.receptive_field("p2n2", im, anchor)
-    field_part = part.receptive_field("p2n2", im, anchor)
+    field_node = node.receptive_field("p2n2", im, anchor).toarray()
+    field_part = part.receptive_field("p2n2", im, anchor).toarray()
     assert (field_node >= own & field_part).all() and (field_node <= field_part).all()
     assert own.sum() > 0.4 * im.size
     d_node, d_part = node.node_depth("p2n2"), part.node_depth("p2n2")

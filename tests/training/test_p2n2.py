@@ -110,7 +110,7 @@ def test_model_structure_follows_the_topology(ieee123, small_dir, arch, rule):
             full[r:r + m.shape[0], a:b] = m
             r += m.shape[0]
         assert r == rows.size * k
-        node = hm[layer - 1][np.ix_(rows, cols)]
+        node = hm[layer - 1][rows][:, cols].toarray()
         np.testing.assert_array_equal(full, np.kron(node, np.ones((k, k))))
     if arch == "pawnn" or rule == "node":
         # the largest partition and the rest, apart from bus 60: two chunks and a small one
