@@ -6,6 +6,7 @@ torch is imported inside the command functions only, so importing this module (w
 
 from __future__ import annotations
 
+import time
 from pathlib import Path
 from typing import Annotated, Any
 
@@ -15,42 +16,50 @@ from dsse.cli import app, emit, fail, friendly
 
 
 def describe_model_dir(model_dir: Path, scenario: str = "1", width: int | None = None,
+                       reduce: str | None = None, max_layers: int | None = -1,
                        ) -> dict[str, Any]:
     """Partitions, layers and parameter counts of P2N2, PAWNN and a dense network.
 
     Counts are of the network of ``width`` neurons per node (P2N2's design width when
     None) and, separately, of the linear input-to-output path each one carries: P2N2 as
     ``dsse train`` builds it (:data:`grid.topology.P2N2_DESIGN`), P2N2 under the paper's
-    depth rule with the linear path over its whole receptive field, PAWNN, dense.
+    depth rule with the linear path over its whole receptive field, PAWNN, dense. All on
+    the construction ``dsse train`` builds (``reduce`` and ``max_layers`` as the design
+    unless given; ``max_layers`` None: no cap, -1: the design's).
     """
     from grid.features import InputLayout
     from grid.feeder import Feeder
     from grid.measurements import load_scenario, make_plan
-    from grid.topology import P2N2_DESIGN, Topology, layout_input_buses
+    from grid.topology import P2N2_DESIGN, Construction, dense_parameter_count, layout_input_buses
 
+    t0 = time.perf_counter()
     feeder = Feeder.load(model_dir)
     sc = load_scenario(scenario)
     plan = make_plan(feeder, sc)
     layout = InputLayout.from_plan(plan)
     width = int(P2N2_DESIGN["width"]) if width is None else width
-    base = Topology.from_feeder(feeder, sc.pmu_buses)
-    im = base.input_mask(layout_input_buses(feeder, plan, layout))
+    reduce = str(P2N2_DESIGN["reduce"]) if reduce is None else reduce
+    cap = P2N2_DESIGN["max_layers"] if max_layers == -1 else max_layers
+    base = Construction.from_feeder(feeder, sc.pmu_buses, "partition", reduce, cap)
+    cols = layout_input_buses(feeder, plan, layout)
+    im = base.input_mask(cols)
+    design = base.with_depth_rule(P2N2_DESIGN["depth_rule"])
     variants = {
-        "p2n2": ("p2n2", base.with_depth_rule(P2N2_DESIGN["depth_rule"]),
-                 P2N2_DESIGN["skip"], int(P2N2_DESIGN["bridge_rank"])),
-        "p2n2_paper_rule": ("p2n2", base.with_depth_rule("partition"), "field", 0),
+        "p2n2": ("p2n2", design, P2N2_DESIGN["skip"], int(P2N2_DESIGN["bridge_rank"])),
+        "p2n2_paper_rule": ("p2n2", base, "field", 0),
         "pawnn": ("pawnn", base, "field", 0),
     }
     counts: dict[str, Any] = {}
-    for key, (arch, topo, skip, rank) in variants.items():
-        net = topo.parameter_count(arch, im, width, anchor=arch == "p2n2")
-        lin = topo.linear_path_count(arch, im, skip, rank)
+    for key, (arch, cons, skip, rank) in variants.items():
+        net = cons.parameter_count(arch, im, width, anchor=arch == "p2n2")
+        lin = cons.core.linear_path_count(arch, im, skip, rank)
         counts[key] = {"network": net, "linear_path": lin, "total": net + lin,
-                       "depth_rule": topo.depth_rule if arch == "p2n2" else None,
+                       "depth_rule": cons.core.depth_rule if arch == "p2n2" else None,
                        "linear_path_kind": skip, "bridge_rank": rank,
-                       "active_nodes_per_layer": topo.active(arch).sum(axis=1).tolist()}
-    dense = base.parameter_count("dense", im, width)
-    lin_dense = base.linear_path_count("dense", im, "dense")
+                       "active_nodes_per_layer": cons.core.active(arch).sum(axis=1).tolist()}
+    n, n_in = feeder.n_nodes, layout.size
+    dense = dense_parameter_count(n, n_in, base.n_layers, width)
+    lin_dense = 2 * n * n_in
     counts["dense"] = {"network": dense, "linear_path": lin_dense, "total": dense + lin_dense}
     for key in ("p2n2", "p2n2_paper_rule"):
         counts[f"{key}_over_pawnn"] = {
@@ -66,7 +75,19 @@ def describe_model_dir(model_dir: Path, scenario: str = "1", width: int | None =
         "width": width,
         **info,
         "parameters": counts,
+        "seconds": round(time.perf_counter() - t0, 2),
     }
+
+
+def _construction_problems(reduce: str | None, max_layers: int | None) -> list[str]:
+    from grid.topology import REDUCE_MODES
+
+    problems = []
+    if reduce is not None and reduce not in REDUCE_MODES:
+        problems.append(f"--reduce must be one of {', '.join(REDUCE_MODES)}, got {reduce!r}")
+    if max_layers is not None and max_layers < 0:
+        problems.append("--max-layers must be 0 (no cap) or more")
+    return problems
 
 
 def _print_description(d: dict[str, Any]) -> None:
@@ -77,9 +98,22 @@ def _print_description(d: dict[str, Any]) -> None:
     for k, p in enumerate(d["partitions"], start=1):
         buses = p["buses"]
         shown = ", ".join(buses[:12]) + (f", … ({len(buses)} buses)" if len(buses) > 12 else "")
+        if p.get("eliminated_buses"):
+            shown += f" (+ {p['eliminated_buses']} eliminated)"
         typer.echo(f"  {k}. diameter {p['diameter_hops']} hops (depth {p['depth']}), "
                    f"farthest bus from its PMU {p['pmu_eccentricity_hops']} hops, PMUs "
                    f"{', '.join(p['pmu_buses'])}: {shown}")
+    c = d["construction"]
+    if c["reduced"]:
+        typer.echo(f"zero-injection chains eliminated ({c['reduce']}): {c['buses_kept']} buses "
+                   f"kept, {c['buses_eliminated']} eliminated ({c['nodes_eliminated']} nodes "
+                   f"read through their chains' ends); the paper's construction: "
+                   f"{c['layers_unreduced']} layers")
+    else:
+        typer.echo(f"no bus eliminated (reduce {c['reduce']}): the paper's construction")
+    if c["hop_stride"] > 1:
+        typer.echo(f"hop stride {c['hop_stride']}: {c['depth_hops']} hops deep, more than "
+                   f"{c['max_layers']} layers at one hop a layer")
     typer.echo(f"layers: {d['layers']} (the deepest partition)")
     pc = d["parameters"]
     typer.echo(f"parameters at {d['width']} neuron(s) per node (network + linear path):")
@@ -102,12 +136,21 @@ def describe(
     scenario: Annotated[str, typer.Option(help="Scenario: 1, 2, 3, a name or YAML.")] = "1",
     width: Annotated[int | None, typer.Option(help="Neurons per node (default: P2N2's "
                                               "design width).")] = None,
+    reduce: Annotated[str | None, typer.Option(
+        help="Eliminate zero-injection chains: auto (where the paper's construction would "
+             "exceed --max-layers), chains or none.")] = None,
+    max_layers: Annotated[int | None, typer.Option(
+        help="Most hidden layers before connections span several hops (0: no cap).")] = None,
     as_json: Annotated[bool, typer.Option("--json", help="Print JSON.")] = False,
 ) -> None:
     """Print the PMU partitions, the layer count and the parameter counts."""
+    problems = _construction_problems(reduce, max_layers)
     if width is not None and width < 1:
-        fail("--width must be at least 1")
-    d = describe_model_dir(model_dir, scenario, width)
+        problems.append("--width must be at least 1")
+    if problems:
+        fail("; ".join(problems))
+    cap = -1 if max_layers is None else (None if max_layers == 0 else max_layers)
+    d = describe_model_dir(model_dir, scenario, width, reduce, cap)
     if as_json:
         emit(d)
     else:
@@ -132,6 +175,12 @@ def train(
         help="torch threads (1 is fastest on a shared 2-core machine).")] = 1,
     budget_s: Annotated[float | None, typer.Option(
         "--budget-s", help="Stop training after this many seconds (default 200).")] = None,
+    reduce: Annotated[str | None, typer.Option(
+        help="Eliminate zero-injection chains: auto (where the paper's construction would "
+             "exceed --max-layers), chains or none.")] = None,
+    max_layers: Annotated[int | None, typer.Option(
+        help="Most hidden layers before connections span several hops (0: no cap; "
+             "default 40).")] = None,
 ) -> None:
     """Train P2N2 or PAWNN on the simulated truth and export ONNX + manifest."""
     from dataclasses import replace
@@ -144,6 +193,9 @@ def train(
         fail(f"--arch must be p2n2 or pawnn, got {arch!r}")
     if split not in SPLITS:
         fail(f"--split must be one of {', '.join(SPLITS)}, got {split!r}")
+    problems = _construction_problems(reduce, max_layers)
+    if problems:
+        fail("; ".join(problems))
     cfg = default_config(arch)
     cfg = replace(cfg, split=split, seed=seed, threads=threads)
     if quick:
@@ -154,6 +206,10 @@ def train(
         cfg = replace(cfg, model=replace(cfg.model, width=width))
     if epochs is not None:
         cfg = replace(cfg, epochs=max(1, epochs))
+    if reduce is not None:
+        cfg = replace(cfg, model=replace(cfg.model, reduce=reduce))
+    if max_layers is not None:
+        cfg = replace(cfg, model=replace(cfg.model, max_layers=max_layers or None))
     if budget_s is not None:
         cfg = replace(cfg, max_seconds=budget_s if budget_s > 0 else None)
     ds = Dataset.load(model_dir, scenario)
@@ -165,5 +221,7 @@ def train(
     typer.echo(f"{arch} {ds.plan.scenario.name}: nu {m['nu']:.3g} pu^2, rmse {m['rmse_pu']:.3g} "
                f"pu, angle mae {m['va_mae_deg']:.3g} deg on {m['snapshots']} {m['split']} "
                f"snapshots; {res.model.n_params():,d} parameters; best epoch "
-               f"{res.best_epoch} of {len(res.history) - 1} in {res.seconds:.0f} s")
+               f"{res.best_epoch} of {len(res.history) - 1} in {res.seconds:.0f} s; "
+               f"{res.model.n_layers} layers on {res.model.n_core:,d} of "
+               f"{res.model.n_nodes:,d} nodes")
     typer.echo(f"wrote {onnx_path} and {man_path}")
