@@ -70,7 +70,8 @@ def test_six_bus_p2n2_prunes_the_finished_partitions(six):
         assert not m[_n("5")].any() and not m[:, _n("5")].any()
         assert not m[_n("6")].any() and not m[:, _n("6")].any()
         keep = [_n(b) for b in "1234"]
-        np.testing.assert_array_equal(m[np.ix_(keep, keep)], six.adjacency.toarray()[np.ix_(keep, keep)])
+        adj = six.adjacency.toarray()
+        np.testing.assert_array_equal(m[np.ix_(keep, keep)], adj[np.ix_(keep, keep)])
     # exactly the cut connections plus the finished nodes' self connections go
     removed = {(int(i), int(j)) for i, j in zip(*np.nonzero(pawnn[1] & ~p2n2[1]), strict=True)}
     assert removed == {(_n(i), _n(j)) for i, j in cut} | {(_n("5"), _n("5")),
