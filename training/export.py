@@ -132,12 +132,22 @@ def onnx_session(path: str | Path, threads: int = 1) -> Any:
 
 
 def parity(model: PhysicsAwareNet, path: str | Path, x: np.ndarray) -> float:
-    """Largest absolute difference between torch and onnxruntime outputs on ``x``."""
+    """Largest absolute difference between torch and onnxruntime outputs on ``x``.
+
+    Beyond four float32 units of the value: an angle above 128 degrees (a feeder behind a
+    delta-wye transformer) has a float32 resolution of 1.5e-5 degrees, which the two
+    runtimes may round apart.
+    """
     sess = onnx_session(path)
     vm_o, va_o = sess.run(list(OUTPUT_NAMES), {INPUT_NAME: np.asarray(x, dtype=np.float32)})
     with torch.no_grad():
         vm_t, va_t = model.eval()(torch.as_tensor(np.asarray(x, dtype=np.float32)))
-    return float(max(np.abs(vm_o - vm_t.numpy()).max(), np.abs(va_o - va_t.numpy()).max()))
+
+    def beyond(o: np.ndarray, t: np.ndarray) -> float:
+        excess = np.abs(o - t) - 4 * np.spacing(np.abs(t).astype(np.float32))
+        return float(max(excess.max(), 0.0))
+
+    return max(beyond(vm_o, vm_t.numpy()), beyond(va_o, va_t.numpy()))
 
 
 def manifest(res: TrainResult, onnx_path: Path, extra: dict[str, Any] | None = None,

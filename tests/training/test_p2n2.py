@@ -342,3 +342,93 @@ def test_train_parallel_gives_what_train_gives(small_dir, tmp_path):
     # the rebuilt design exports, and onnxruntime agrees with torch (export checks it)
     onnx_path, _ = export(parallel[0], tmp_path)
     assert onnx_path.is_file()
+
+
+def test_auto_construction_on_ieee123_is_the_papers_network(small_dir):
+    ds = Dataset.load(small_dir, "1")
+    auto = build_model(ds, ModelConfig(arch="p2n2", width=1, skip="partition"))
+    paper = build_model(ds, ModelConfig(arch="p2n2", width=1, skip="partition", reduce="none",
+                                        max_layers=None))
+    assert auto.through is None and auto.n_core == auto.n_nodes == 247
+    assert auto.n_layers == paper.n_layers == 18 and auto.n_active == paper.n_active
+    assert auto.n_params() == paper.n_params()
+    for (ka, va), (kp, vp) in zip(auto.state_dict().items(), paper.state_dict().items(),
+                                  strict=True):
+        assert ka == kp and va.shape == vp.shape
+        if ka.endswith("mask"):
+            assert torch.equal(va, vp), ka
+
+
+@pytest.fixture(scope="module")
+def reduced(small_dir):
+    ds = Dataset.load(small_dir, "1")
+    return train(ds, _tiny(epochs=2, model=ModelConfig(arch="p2n2", width=1, skip="partition",
+                                                       anchor=True, reduce="chains")))
+
+
+def test_reduced_model_reads_eliminated_nodes_through_their_chain_ends(reduced, ieee123):
+    from grid.topology import layout_input_buses as lib
+
+    m = reduced.model
+    cons = m.construction
+    assert m.n_nodes == 247 and m.n_core == 224 and m.n_layers == 17
+    elim = cons.eliminated_nodes
+    assert elim.size == 23 and m.through is not None
+    # every parameter the construction counts is in the model
+    ds = reduced.dataset
+    im = cons.input_mask(lib(ieee123, ds.plan, ds.layout))
+    linear = cons.core.linear_path_count("p2n2", im, "partition")
+    assert m.n_params() == cons.parameter_count("p2n2", im, 1, anchor=True) + linear
+    # the through readout is the physics of the elimination: from the true voltages of
+    # the chain ends it gives the true voltages of the buses between them
+    rows = reduced.split.test
+    vm_t, va_t = ds.targets(rows)
+    y = np.concatenate([vm_t, va_t], axis=1)
+    mean, std = m.out_mean.numpy(), m.out_std.numpy()
+    src = m.core_cols.numpy()[m.through_cols.numpy()]
+    tgt = np.concatenate([elim, 247 + elim])
+    with torch.no_grad():
+        yn = m.through(torch.as_tensor((y - mean)[:, src] / std[src], dtype=torch.float32))
+    ye = yn.numpy() * std[tgt] + mean[tgt]
+    assert np.abs(ye[:, :elim.size] - vm_t[:, elim]).max() < 1e-4
+    assert np.abs(ye[:, elim.size:] - va_t[:, elim]).max() < 0.01
+    # so the estimates of eliminated nodes are as good as those of the nodes kept
+    x = held_out_inputs(ds, rows, 0)
+    vm, _ = predict(m, x)
+    mae = np.abs(vm - vm_t).mean(axis=0)
+    assert mae[elim].mean() < 1.5 * mae[cons.kept_nodes].mean()
+    assert reduced.metrics["nu"] < 2e-5
+
+
+def test_reduced_model_exports_and_onnxruntime_agrees(reduced, tmp_path):
+    from training.export import export, onnx_session
+
+    onnx_path, man_path = export(reduced, tmp_path)  # raises if onnxruntime disagrees
+    man = json.loads(man_path.read_text())
+    assert man["model"]["reduce"] == "chains" and man["topology"]["layers"] == 17
+    assert len(man["outputs"]["nodes"]) == 247
+    x = held_out_inputs(reduced.dataset, reduced.split.test[:50], 0).astype(np.float32)
+    vm_o, _ = onnx_session(onnx_path).run(None, {"x": x})
+    vm_t, _ = predict(reduced.model, x)
+    np.testing.assert_allclose(vm_o, vm_t, atol=1e-5)
+
+
+def test_describe_reports_the_construction(small_dir):
+    from typer.testing import CliRunner
+
+    from dsse.cli import app
+
+    runner = CliRunner()
+    r = runner.invoke(app, ["describe", str(small_dir), "--reduce", "chains", "--json"])
+    assert r.exit_code == 0, r.output
+    d = json.loads(r.output)
+    c = d["construction"]
+    assert c["reduced"] and c["buses_kept"] == 112 and c["buses_eliminated"] == 8
+    assert c["layers_unreduced"] == 18 and d["layers"] == 17 and c["hop_stride"] == 1
+    r = runner.invoke(app, ["describe", str(small_dir), "--reduce", "none", "--max-layers", "6"])
+    assert r.exit_code == 0, r.output
+    assert "hop stride 3: 18 hops deep" in r.output and "layers: 6" in r.output
+    r = runner.invoke(app, ["describe", str(small_dir), "--reduce", "kron", "--max-layers", "-1"])
+    assert r.exit_code == 1
+    assert "--reduce must be one of auto, chains, none" in r.output
+    assert "--max-layers must be 0 (no cap) or more" in r.output
