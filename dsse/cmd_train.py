@@ -225,3 +225,29 @@ def train(
                f"{res.model.n_layers} layers on {res.model.n_core:,d} of "
                f"{res.model.n_nodes:,d} nodes")
     typer.echo(f"wrote {onnx_path} and {man_path}")
+
+
+@app.command()
+@friendly
+def scale(
+    model_dirs: Annotated[list[Path], typer.Argument(help="Model folders (feeder.json, and "
+                                                          "truth/ to train).")],
+    out: Annotated[Path, typer.Option(help="Report path without suffix (.md and .json).")]
+        = Path("reports/scale"),
+    scenario: Annotated[str, typer.Option(help="Scenario: 1, 2, 3, a name or YAML.")] = "1",
+    train: Annotated[bool, typer.Option(help="Train a quick P2N2 where there is a truth.")]
+        = True,
+) -> None:
+    """Tabulate P2N2's construction, parameters and training time against feeder size."""
+    import sys
+
+    from training.scale import scale_table
+
+    command = "dsse scale " + " ".join(sys.argv[2:]) if len(sys.argv) > 2 else "dsse scale"
+    rows = scale_table(model_dirs, out, scenario, train, command)
+    for r in rows:
+        typer.echo(f"{r['feeder']}: {r['nodes']:,d} nodes, {r['layers']} layers (paper "
+                   f"{r['layers_paper']}), {r['params_total']:,d} parameters, describe "
+                   f"{r['describe_s']} s" + (f", train --quick {r['train_quick_s']} s, nu "
+                                             f"{r['nu']:.3g}" if "nu" in r else ""))
+    typer.echo(f"wrote {out.with_suffix('.md')} and {out.with_suffix('.json')}")
