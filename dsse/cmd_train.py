@@ -14,10 +14,14 @@ import typer
 
 from dsse.cli import app, emit, fail, friendly
 
+FIELD_BUDGET = 100_000_000
+"""Largest :meth:`grid.topology.Topology.field_cost` ``dsse describe`` propagates for the
+comparison networks' linear paths without ``--full`` (a few seconds here)."""
+
 
 def describe_model_dir(model_dir: Path, scenario: str = "1", width: int | None = None,
                        reduce: str | None = None, max_layers: int | None = -1,
-                       ) -> dict[str, Any]:
+                       full: bool = False) -> dict[str, Any]:
     """Partitions, layers and parameter counts of P2N2, PAWNN and a dense network.
 
     Counts are of the network of ``width`` neurons per node (P2N2's design width when
@@ -25,7 +29,9 @@ def describe_model_dir(model_dir: Path, scenario: str = "1", width: int | None =
     ``dsse train`` builds it (:data:`grid.topology.P2N2_DESIGN`), P2N2 under the paper's
     depth rule with the linear path over its whole receptive field, PAWNN, dense. All on
     the construction ``dsse train`` builds (``reduce`` and ``max_layers`` as the design
-    unless given; ``max_layers`` None: no cap, -1: the design's).
+    unless given; ``max_layers`` None: no cap, -1: the design's). The comparisons'
+    linear paths are counted where that is quick (:data:`FIELD_BUDGET`) or ``full``;
+    else they are None.
     """
     from grid.features import InputLayout
     from grid.feeder import Feeder
@@ -50,10 +56,15 @@ def describe_model_dir(model_dir: Path, scenario: str = "1", width: int | None =
         "pawnn": ("pawnn", base, "field", 0),
     }
     counts: dict[str, Any] = {}
+    n_groups = len(set(base.map_input_buses(cols)))
     for key, (arch, cons, skip, rank) in variants.items():
         net = cons.parameter_count(arch, im, width, anchor=arch == "p2n2")
-        lin = cons.core.linear_path_count(arch, im, skip, rank)
-        counts[key] = {"network": net, "linear_path": lin, "total": net + lin,
+        # the comparisons' linear paths need every receptive field: skipped where large
+        lin: int | None = None
+        if key == "p2n2" or full or cons.core.field_cost(n_groups) <= FIELD_BUDGET:
+            lin = cons.core.linear_path_count(arch, im, skip, rank, exact=key != "p2n2")
+        counts[key] = {"network": net, "linear_path": lin,
+                       "total": None if lin is None else net + lin,
                        "depth_rule": cons.core.depth_rule if arch == "p2n2" else None,
                        "linear_path_kind": skip, "bridge_rank": rank,
                        "active_nodes_per_layer": cons.core.active(arch).sum(axis=1).tolist()}
@@ -62,9 +73,11 @@ def describe_model_dir(model_dir: Path, scenario: str = "1", width: int | None =
     lin_dense = 2 * n * n_in
     counts["dense"] = {"network": dense, "linear_path": lin_dense, "total": dense + lin_dense}
     for key in ("p2n2", "p2n2_paper_rule"):
+        both = counts[key]["total"] is not None and counts["pawnn"]["total"] is not None
         counts[f"{key}_over_pawnn"] = {
             "network": round(counts[key]["network"] / counts["pawnn"]["network"], 4),
-            "total": round(counts[key]["total"] / counts["pawnn"]["total"], 4),
+            "total": round(counts[key]["total"] / counts["pawnn"]["total"], 4) if both
+            else None,
         }
     info = base.describe()
     info.pop("depth_rule", None)
@@ -122,11 +135,16 @@ def _print_description(d: dict[str, Any]) -> None:
               "pawnn": "pawnn", "dense": "dense"}
     for key, label in labels.items():
         c = pc[key]
+        if c["linear_path"] is None:
+            typer.echo(f"  {c['network']:>11,d} + {'?':>8} = {'?':>11}  {label} (linear path "
+                       "not counted: --full)")
+            continue
         typer.echo(f"  {c['network']:>11,d} + {c['linear_path']:>8,d} = {c['total']:>11,d}  "
                    f"{label}")
     for key in ("p2n2", "p2n2_paper_rule"):
         r = pc[f"{key}_over_pawnn"]
-        typer.echo(f"  {key} / pawnn: {r['network']:.3f} (network), {r['total']:.3f} (total)")
+        total = "?" if r["total"] is None else f"{r['total']:.3f}"
+        typer.echo(f"  {key} / pawnn: {r['network']:.3f} (network), {total} (total)")
 
 
 @app.command()
@@ -141,6 +159,8 @@ def describe(
              "exceed --max-layers), chains or none.")] = None,
     max_layers: Annotated[int | None, typer.Option(
         help="Most hidden layers before connections span several hops (0: no cap).")] = None,
+    full: Annotated[bool, typer.Option(
+        help="Count the comparison networks' linear paths however long it takes.")] = False,
     as_json: Annotated[bool, typer.Option("--json", help="Print JSON.")] = False,
 ) -> None:
     """Print the PMU partitions, the layer count and the parameter counts."""
@@ -150,7 +170,7 @@ def describe(
     if problems:
         fail("; ".join(problems))
     cap = -1 if max_layers is None else (None if max_layers == 0 else max_layers)
-    d = describe_model_dir(model_dir, scenario, width, reduce, cap)
+    d = describe_model_dir(model_dir, scenario, width, reduce, cap, full)
     if as_json:
         emit(d)
     else:

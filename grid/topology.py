@@ -102,6 +102,7 @@ only multiply by these masks.
 
 from __future__ import annotations
 
+import contextlib
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -176,6 +177,40 @@ def _bool_product(a: sp.spmatrix, b: sp.spmatrix) -> sp.csr_matrix:
     return out.astype(bool)
 
 
+def _pack(mask: np.ndarray) -> np.ndarray:
+    """(rows, n) bool as (rows, words) uint64 bit sets."""
+    b = np.packbits(mask, axis=1)
+    pad = (-b.shape[1]) % 8
+    if pad:
+        b = np.concatenate([b, np.zeros((b.shape[0], pad), dtype=np.uint8)], axis=1)
+    return np.ascontiguousarray(b).view(np.uint64)
+
+
+def _unpack(bits: np.ndarray, n: int) -> np.ndarray:
+    """The inverse of :func:`_pack`."""
+    return np.unpackbits(np.ascontiguousarray(bits).view(np.uint8), axis=1,
+                         count=n).astype(bool)
+
+
+def _or_product(mask: sp.spmatrix, bits: np.ndarray) -> np.ndarray:
+    """Row ``i`` of the result: the OR of the rows ``j`` of ``bits`` where ``mask[i, j]``.
+
+    Args:
+        mask: (rows, n) sparse mask.
+        bits: (n, words) bit sets.
+    """
+    m = mask if isinstance(mask, sp.csr_matrix) and mask.has_sorted_indices else \
+        sp.csr_matrix(mask, copy=True)
+    m.sort_indices()
+    out = np.zeros((m.shape[0], bits.shape[1]), dtype=bits.dtype)
+    lengths = np.diff(m.indptr)
+    # one pass per entry of the fullest row, each over the rows that have that many
+    for k in range(int(lengths.max()) if lengths.size else 0):
+        rows = np.flatnonzero(lengths > k)
+        out[rows] |= bits[m.indices[m.indptr[rows] + k]]
+    return out
+
+
 def _bfs_distances(adj: sp.csr_matrix, source: int) -> np.ndarray:
     return csgraph.shortest_path(adj, unweighted=True, directed=False, indices=[source])[0]
 
@@ -184,7 +219,9 @@ def _eccentricities(adj: sp.csr_matrix) -> np.ndarray:
     """Hop eccentricity of every vertex of a connected graph (symmetric, no loops).
 
     A tree takes three breadth-first searches (every farthest vertex is an end of a
-    diameter); a meshed graph one search per vertex, in blocks.
+    diameter). A meshed graph takes the bounding algorithm of Takes and Kosters (2011):
+    searches from vertices of extreme bounds tighten every vertex's lower and upper
+    bound until they meet, a few dozen searches on a feeder with a few loops.
     """
     n = adj.shape[0]
     if n == 1:
@@ -196,13 +233,21 @@ def _eccentricities(adj: sp.csr_matrix) -> np.ndarray:
         b = int(np.argmax(da))
         db = _bfs_distances(adj, b)
         return np.maximum(da, db).astype(int)
-    ecc = np.zeros(n, dtype=int)
-    block = max(1, 2_000_000 // n)
-    for i in range(0, n, block):
-        d = csgraph.shortest_path(adj, unweighted=True, directed=False,
-                                  indices=np.arange(i, min(n, i + block)))
-        ecc[i:i + block] = d.max(axis=1).astype(int)
-    return ecc
+    lower = np.zeros(n, dtype=np.int64)
+    upper = np.full(n, np.iinfo(np.int64).max)
+    open_ = np.ones(n, dtype=bool)
+    pick_high = False
+    while open_.any():
+        cand = np.flatnonzero(open_)
+        w = int(cand[np.argmax(upper[cand])] if pick_high else cand[np.argmin(lower[cand])])
+        pick_high = not pick_high
+        d = _bfs_distances(adj, w).astype(np.int64)
+        e = int(d.max())
+        lower = np.maximum(lower, np.maximum(d, e - d))
+        upper = np.minimum(upper, e + d)
+        lower[w] = upper[w] = e
+        open_ &= lower != upper
+    return lower.astype(int)
 
 
 class Topology:
@@ -260,15 +305,24 @@ class Topology:
         """The same network and PMUs under another depth rule (self if it is the same)."""
         if depth_rule == self.depth_rule:
             return self
-        return Topology(self.buses, self.edges, self.node_bus, self.pmu_buses, depth_rule,
-                        self.hop_stride)
+        return self._sibling(depth_rule, self.hop_stride)
 
     def with_hop_stride(self, hop_stride: int) -> Topology:
         """The same network and PMUs with another hop stride (self if it is the same)."""
         if hop_stride == self.hop_stride:
             return self
-        return Topology(self.buses, self.edges, self.node_bus, self.pmu_buses,
-                        self.depth_rule, hop_stride)
+        return self._sibling(self.depth_rule, hop_stride)
+
+    def _sibling(self, depth_rule: str, hop_stride: int) -> Topology:
+        """The same graph under other rules, sharing what does not depend on them."""
+        out = Topology(self.buses, self.edges, self.node_bus, self.pmu_buses, depth_rule,
+                       hop_stride)
+        for key in ("partitions", "bus_adjacency", "incidence", "nodes_per_bus", "_step"):
+            if key in self.__dict__:
+                out.__dict__[key] = self.__dict__[key]
+        if "partitions" in self.__dict__:
+            out._ecc = self._ecc
+        return out
 
     @property
     def n_nodes(self) -> int:
@@ -549,29 +603,50 @@ class Topology:
         inside = (~np.asarray(outside)).astype(np.int32)
         return (member.astype(np.int32) @ inside.T) > 0
 
+    def _spread(self, bits: np.ndarray) -> np.ndarray:
+        """One connection of the bus mask on bit sets.
+
+        ``hop_stride`` OR steps over the buses' neighbours: the structure of ``(I + A)^s``.
+        """
+        step = self._step
+        for _ in range(self.hop_stride):
+            bits = _or_product(step, bits)
+        return bits
+
+    @cached_property
+    def _step(self) -> sp.csr_matrix:
+        return sp.csr_matrix(sp.identity(len(self.buses), dtype=np.int8, format="csr")
+                             + self.bus_adjacency)
+
     def _bus_field(self, arch: str, member_g: sp.csr_matrix, anchor: bool) -> np.ndarray:
-        """(buses, groups) bool: the input groups each bus's outputs depend on."""
+        """(buses, groups) bool: the input groups each bus's outputs depend on.
+
+        Propagated layer by layer as bit sets (one bit per group, 64 to a word), so a
+        layer costs a gather and an OR per branch end and hop of the stride.
+        """
         act = self._bus_active(arch)
         depth = self._bus_depth_vec(arch)
-        reach = self.bus_reach
-        f = member_g.toarray() & act[0][:, None]
-        out = np.zeros(f.shape, dtype=bool)
+        n_groups = member_g.shape[1]
+        f = _pack(member_g.toarray() & act[0][:, None])
+        out = np.zeros(f.shape, dtype=np.uint64)
         for layer in range(1, self.n_layers + 1):
-            rows = np.flatnonzero(depth == layer)
-            src = act[layer - 1]
-            if rows.size:
-                ro = reach[rows][:, src].astype(np.float32)
-                out[rows] = (ro @ f[src].astype(np.float32)) > 0
+            rows = depth == layer
             if layer < self.n_layers:
-                a = np.flatnonzero(act[layer])
-                nxt = np.zeros(f.shape, dtype=bool)
-                hm = reach[a][:, a].astype(np.float32)
-                nxt[a] = (hm @ f[a].astype(np.float32)) > 0
+                a = act[layer]
+                f_a = f.copy()
+                f_a[~a] = 0
+                nxt = self._spread(f_a)
+                if rows.any():  # the finishing buses read f, which f_a lacks only on them
+                    fin = f.copy()
+                    fin[a] = 0
+                    out[rows] = nxt[rows] | self._spread(fin)[rows]
+                nxt[~a] = 0
                 f = nxt
+            elif rows.any():  # f is zero outside the layer's active buses
+                out[rows] = self._spread(f)[rows]
         if anchor:
-            am = self._bus_anchor(arch).astype(np.float32)
-            out |= (am @ out.astype(np.float32)) > 0
-        return out
+            out |= _or_product(self._bus_anchor(arch), out)
+        return _unpack(out, n_groups)
 
     def _to_nodes(self, bus_field: np.ndarray, group: np.ndarray) -> sp.csr_matrix:
         """A (buses, groups) field as the (nodes, inputs) mask."""
@@ -672,8 +747,34 @@ class Topology:
         member_g, _, group = self._input_groups(input_mask)
         return self._to_nodes(self._path_bus_field(arch, member_g, skip), group)
 
+    def _bus_field_of(self, arch: str, member_g: sp.csr_matrix, rows: np.ndarray,
+                      ) -> np.ndarray:
+        """(rows, groups) bool: :meth:`_bus_field` (no anchor) of a few buses only.
+
+        Traced backwards from each bus's readout: the buses that reach it, layer by
+        layer down to the input layer.
+        """
+        act = self._bus_active(arch)
+        depth = self._bus_depth_vec(arch)
+        reach = sp.csr_matrix(self.bus_reach, dtype=np.float32)
+        out = np.zeros((rows.size, member_g.shape[1]), dtype=bool)
+        for k, t in enumerate(rows.tolist()):
+            d = int(depth[t])
+            front = (reach[t].toarray()[0] > 0) & act[d - 1]
+            for layer in range(d - 1, 0, -1):  # sources in ``layer`` of targets in layer + 1
+                front = ((reach @ front.astype(np.float32)) > 0) & act[layer]
+            out[k] = (sp.csr_matrix(member_g, dtype=np.float32).T
+                      @ front.astype(np.float32)) > 0
+        return out
+
+    def field_cost(self, n_groups: int) -> int:
+        """Word operations of one :meth:`_bus_field` propagation (a size, not seconds)."""
+        words = -(-n_groups // 64)
+        return 2 * self.n_layers * self.hop_stride * int(self._step.nnz) * words
+
     def linear_path_count(self, arch: str, input_mask: Any, skip: str,
-                          bridge_rank: int = 0, n_outputs_per_node: int = 2) -> int:
+                          bridge_rank: int = 0, n_outputs_per_node: int = 2,
+                          exact: bool = True) -> int:
         """Weights of the linear input-to-output path of a network (and its bridge).
 
         Args:
@@ -682,6 +783,10 @@ class Topology:
             skip: as :meth:`linear_path_mask`.
             bridge_rank: rank of the low-rank bridge beside the path.
             n_outputs_per_node: outputs of every node.
+            exact: propagate every bus's receptive field. False, for P2N2's ``partition``
+                path: count the partition fields of the buses off the PMUs (which their
+                receptive fields hold, by the depth rules' construction; the tests check
+                it) and propagate the PMU buses' only, which is much faster.
         """
         n, n_in = input_mask.shape
         if skip == "none":
@@ -690,8 +795,15 @@ class Topology:
             path = n * n_in
         else:
             member_g, counts, _ = self._input_groups(input_mask)
-            field = self._path_bus_field(arch, member_g, skip).astype(np.int64)
-            path = int(self.nodes_per_bus.astype(np.int64) @ field @ counts.astype(np.int64))
+            if not exact and skip == "partition" and arch == "p2n2":
+                field = self._bus_partition_field(member_g)
+                pmu = np.array([self.bus_index[b] for b in self.pmu_buses], dtype=int)
+                if pmu.size:
+                    field[pmu] &= self._bus_field_of(arch, member_g, pmu)
+            else:
+                field = self._path_bus_field(arch, member_g, skip)
+            path = int(self.nodes_per_bus.astype(np.int64) @ field.astype(np.int64)
+                       @ counts.astype(np.int64))
         return n_outputs_per_node * path + bridge_rank * (n_in + n_outputs_per_node * n)
 
     def describe(self) -> dict[str, Any]:
@@ -798,8 +910,7 @@ class Construction:
 
     def __init__(self, core: Topology, node_bus: Sequence[str], kept_nodes: np.ndarray,
                  through: dict[str, tuple[str, ...]], reduce: str = "none",
-                 max_layers: int | None = None, full: Topology | None = None,
-                 rebuild: dict[str, Any] | None = None) -> None:
+                 max_layers: int | None = None, full: Topology | None = None) -> None:
         self.core = core
         self.node_bus = list(node_bus)
         self.kept_nodes = np.asarray(kept_nodes, dtype=int)
@@ -811,7 +922,6 @@ class Construction:
         self.reduced = bool(self.through)
         self.max_layers = max_layers
         self._full = full
-        self._rebuild = rebuild
 
     @classmethod
     def build(cls, buses: Sequence[str], edges: Sequence[tuple[str, str]],
@@ -841,10 +951,6 @@ class Construction:
                              f"{', '.join(REDUCE_MODES)}")
         if max_layers is not None and max_layers < 1:
             raise ValueError(f"max_layers must be at least 1, got {max_layers}")
-        args = {"buses": list(buses), "edges": list(edges), "node_bus": list(node_bus),
-                "pmu_buses": list(pmu_buses), "injection_buses":
-                None if injection_buses is None else set(injection_buses),
-                "reduce": reduce, "max_layers": max_layers}
         full = Topology(buses, edges, node_bus, pmu_buses, depth_rule)
         core, kept, through = full, np.arange(len(node_bus)), {}
         if reduce == "chains" or (reduce == "auto" and max_layers is not None
@@ -859,7 +965,7 @@ class Construction:
                 through = red.through
         if max_layers is not None and core.depth_hops > max_layers:
             core = core.with_hop_stride(math.ceil(core.depth_hops / max_layers))
-        return cls(core, node_bus, kept, through, reduce, max_layers, full, args)
+        return cls(core, node_bus, kept, through, reduce, max_layers, full)
 
     @classmethod
     def from_feeder(cls, feeder: Feeder, pmu_buses: Sequence[str] | None = None,
@@ -879,9 +985,11 @@ class Construction:
         """The same construction under another depth rule (self if it is the same)."""
         if depth_rule == self.core.depth_rule:
             return self
-        if self._rebuild is None:
-            return Construction.of_topology(self.core.with_depth_rule(depth_rule))
-        return Construction.build(**self._rebuild, depth_rule=depth_rule)
+        core = self.core.with_depth_rule(depth_rule)
+        full = None if self._full is None else (
+            core if self._full is self.core else self._full.with_depth_rule(depth_rule))
+        return Construction(core, self.node_bus, self.kept_nodes, self.through, self.reduce,
+                            self.max_layers, full)
 
     @property
     def full(self) -> Topology:
@@ -1000,33 +1108,34 @@ def dense_parameter_count(n_nodes: int, n_inputs: int, layers: int, width: int =
 
 
 def feeder_edges(feeder: Feeder) -> list[tuple[str, str]]:
-    """The bus pairs a feeder's branches join (a third winding joins both other buses)."""
-    out: list[tuple[str, str]] = []
-    for b in feeder.branches:
-        out.append((b.bus1, b.bus2))
-        bus3 = getattr(b, "bus3", None)
-        if bus3:
-            out += [(b.bus1, bus3), (b.bus2, bus3)]
-    return out
+    """The bus pairs a feeder's branches join in its default state (open switches left out).
+
+    A third winding joins the first winding's bus; parallel branches give repeated pairs
+    (one edge of the topology).
+    """
+    return [(a, b) for a, b, _ in feeder.bus_edges()]
 
 
 def injection_buses(feeder: Feeder) -> set[str]:
     """Buses that carry an injection or a control, which chain reduction keeps.
 
     Every bus not listed as zero-injection, the source, the buses of loads, shunts,
-    PMUs and (``dsse-feeder/2``) capacitors, DERs, regulator and switch ends.
+    capacitors, DERs and PMUs, both ends of every regulated transformer and of every
+    switch (whose state changes the network).
     """
     zero = set(feeder.zero_injection_buses)
     keep = {b for b in feeder.bus_names if b not in zero}
     keep.add(feeder.source_bus)
     keep |= {ld.bus for ld in feeder.loads} | {s.bus for s in feeder.shunts}
     keep |= {p.bus for p in feeder.pmus}
-    data = feeder.data
-    for key, fields in (("ders", ("bus",)), ("capacitors", ("bus",)),
-                        ("regulators", ("bus", "bus1", "bus2")),
-                        ("switches", ("bus1", "bus2"))):
-        for item in data.get(key, []) or []:
-            keep |= {str(item[f]) for f in fields if item.get(f)}
+    keep |= {c.bus for c in feeder.capacitors}
+    keep |= {str(d["bus"]) for d in feeder.data.get("ders", []) or [] if d.get("bus")}
+    for r in feeder.regulators:
+        keep.add(r.bus)
+        with contextlib.suppress(KeyError):
+            keep |= set(feeder.branch(r.transformer).buses)
+    for sw in feeder.switches:
+        keep |= {sw.bus1, sw.bus2}
     return keep & set(feeder.bus_names)
 
 

@@ -451,3 +451,17 @@ def test_ieee123_is_the_papers_network_under_auto_and_loses_eight_buses_to_chain
     keep = injection_buses(ieee123)
     assert not keep & set(chains.through)
     assert {"149", "60", ieee123.source_bus} <= set(chains.core.buses)
+
+
+@pytest.mark.parametrize("seed", range(6))
+def test_eccentricities_of_meshed_graphs_by_bounds_equal_networkx(seed):
+    import networkx as nx
+
+    from grid.topology import _eccentricities
+
+    rng = np.random.default_rng(seed)
+    buses, edges, _ = _random_meshed(rng, 60, extra=int(rng.integers(1, 8)))
+    t = Topology(buses, edges, buses, [])
+    ecc = _eccentricities(t.bus_adjacency)
+    want = nx.eccentricity(t.graph)
+    assert ecc.tolist() == [want[b] for b in buses]
