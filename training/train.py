@@ -54,6 +54,8 @@ from training.models import ModelConfig, Normalization, PhysicsAwareNet, output_
 from training.simulate import Truth
 
 SCHEDULES = ("onecycle", "cosine", "constant")
+_FULL_SVD_MAX = 20_000_000
+"""Largest fitted matrix of the bridge's fit decomposed in full (IEEE 123's is 4 M)."""
 
 
 @dataclass(frozen=True)
@@ -316,12 +318,28 @@ def _fit_bridge(model: PhysicsAwareNet, xn: np.ndarray, yn: np.ndarray, weight: 
     xm = xn.mean(axis=0)
     fitted = (xn - xm) @ w[:-1]
     rank = model.bridge_in.out_features
-    _, _, vt = np.linalg.svd(fitted, full_matrices=False)
-    v = vt[:rank].T  # (outputs, rank)
+    v = leading_directions(fitted, rank)  # (outputs, rank)
     with torch.no_grad():
         model.bridge_in.weight.copy_(torch.as_tensor((w[:-1] @ v).T, dtype=torch.float32))
         model.bridge_out.weight.copy_(torch.as_tensor(v, dtype=torch.float32))
     return resid.mean(axis=0) - xm @ w[:-1] @ v @ v.T
+
+
+def leading_directions(a: np.ndarray, rank: int, full_max: int | None = None) -> np.ndarray:
+    """(columns, rank): the leading right singular vectors of ``a``, largest first.
+
+    A full SVD up to ``full_max`` elements (:data:`_FULL_SVD_MAX`), so IEEE 123's fit
+    stays what it was; beyond, ARPACK's leading ``rank`` only (from a fixed start).
+    """
+    full_max = _FULL_SVD_MAX if full_max is None else full_max
+    if a.size <= full_max or rank >= min(a.shape) - 1:
+        _, _, vt = np.linalg.svd(a, full_matrices=False)
+        return vt[:rank].T
+    from scipy.sparse.linalg import svds
+
+    v0 = np.random.default_rng(0).standard_normal(min(a.shape))
+    _, sv, vt = svds(a, k=rank, v0=v0)
+    return vt[np.argsort(sv)[::-1]].T
 
 
 def held_out_inputs(ds: Dataset, rows: np.ndarray, seed: int, missing: Missing | None = None,

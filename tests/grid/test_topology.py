@@ -317,6 +317,8 @@ def test_every_node_sees_its_partitions_on_meshed_graphs_at_any_stride(seed, str
         lp = t.linear_path_mask("p2n2", im, "partition").toarray()
         assert (lp == (field & t.partition_field(im).toarray())).all()
         assert t.linear_path_count("p2n2", im, "partition") == 2 * int(lp.sum())
+        # describe's quick count (partition fields off the PMU buses) is the same
+        assert t.linear_path_count("p2n2", im, "partition", exact=False) == 2 * int(lp.sum())
         hm = t.hidden_masks("p2n2")
         ro = t.readout_masks("p2n2")
         act = t.active("p2n2")

@@ -432,3 +432,15 @@ def test_describe_reports_the_construction(small_dir):
     assert r.exit_code == 1
     assert "--reduce must be one of auto, chains, none" in r.output
     assert "--max-layers must be 0 (no cap) or more" in r.output
+
+
+def test_the_bridge_of_a_large_feeder_takes_the_same_leading_directions():
+    from training.train import leading_directions
+
+    rng = np.random.default_rng(3)
+    a = rng.standard_normal((600, 40)) @ (rng.standard_normal((40, 300))
+                                          * np.geomspace(10, 0.01, 300))
+    full = leading_directions(a, 8)
+    sparse = leading_directions(a, 8, full_max=0)
+    assert full.shape == sparse.shape == (300, 8)
+    np.testing.assert_allclose(sparse @ sparse.T, full @ full.T, atol=1e-8)
