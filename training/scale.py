@@ -28,9 +28,9 @@ def scale_row(model_dir: Path, scenario: str = "1", train: bool = True) -> dict[
     """
     from dsse.cmd_train import describe_model_dir
 
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.process_time()
     d = describe_model_dir(model_dir, scenario)
-    describe_s = time.perf_counter() - t0
+    describe_s, describe_cpu_s = time.perf_counter() - t0, time.process_time() - c0
     c = d["construction"]
     p = d["parameters"]["p2n2"]
     row: dict[str, Any] = {
@@ -40,7 +40,7 @@ def scale_row(model_dir: Path, scenario: str = "1", train: bool = True) -> dict[
         "layers": d["layers"], "hop_stride": c["hop_stride"], "reduced": c["reduced"],
         "partitions": len(d["partitions"]), "params_network": p["network"],
         "params_total": p["total"], "params_per_node": round(p["total"] / d["nodes"], 1),
-        "describe_s": round(describe_s, 2),
+        "describe_s": round(describe_s, 2), "describe_cpu_s": round(describe_cpu_s, 2),
     }
     if train and (Path(model_dir) / "truth").exists():
         from training.dataset import Dataset
@@ -48,15 +48,16 @@ def scale_row(model_dir: Path, scenario: str = "1", train: bool = True) -> dict[
         from training.train import QUICK, default_config
         from training.train import train as run
 
-        t1 = time.perf_counter()
+        t1, c1 = time.perf_counter(), time.process_time()
         ds = Dataset.load(model_dir, scenario)
         res = run(ds, replace(default_config("p2n2"), **QUICK))
-        train_s = time.perf_counter() - t1
+        train_s, train_cpu_s = time.perf_counter() - t1, time.process_time() - c1
         with tempfile.TemporaryDirectory() as tmp:
             t2 = time.perf_counter()
             export(res, tmp)
             export_s = time.perf_counter() - t2
-        row.update({"train_quick_s": round(train_s, 1), "export_s": round(export_s, 1),
+        row.update({"train_quick_s": round(train_s, 1), "train_quick_cpu_s": round(train_cpu_s, 1),
+                    "export_s": round(export_s, 1),
                     "nu": res.metrics["nu"], "rmse_pu": res.metrics["rmse_pu"],
                     "params_trained": int(res.model.n_params()),
                     "train_rows": int(min(res.split.train.size, QUICK["train_rows"])),
@@ -69,7 +70,9 @@ COLUMNS = (
     ("buses_kept", "buses kept"), ("layers_paper", "layers (paper)"),
     ("layers", "layers"), ("hop_stride", "stride"), ("params_total", "P2N2 parameters"),
     ("params_per_node", "per node"), ("describe_s", "describe s"),
-    ("train_quick_s", "train --quick s"), ("export_s", "export s"), ("nu", "test ν (p.u.²)"),
+    ("describe_cpu_s", "describe CPU s"), ("train_quick_s", "train --quick s"),
+    ("train_quick_cpu_s", "train --quick CPU s"), ("export_s", "export s"),
+    ("nu", "test ν (p.u.²)"),
 )
 
 
@@ -86,10 +89,12 @@ def _cell(key: str, value: Any) -> str:
 def render(rows: Sequence[dict[str, Any]], command: str) -> str:
     """The Markdown report of :func:`scale_row` results."""
     lines = ["# P2N2 against feeder size", "",
-             f"Made by `{command}`. Wall-clock seconds on this machine (a shared two-core "
-             "host). *layers (paper)*: the paper's construction (one layer per hop of the "
-             "deepest partition); *layers*: what `dsse train` builds (zero-injection chains "
-             "eliminated where that exceeds 40 layers, and a hop stride where even that "
+             f"Made by `{command}`. Wall-clock and CPU seconds of this process on this "
+             "machine (a two-core host shared with other work, so wall-clock times vary "
+             "more than CPU times; describe's exclude Python's start-up). *layers (paper)*: "
+             "the paper's construction (one layer per hop of the deepest partition); "
+             "*layers*: what `dsse train` builds (zero-injection chains eliminated "
+             "where that exceeds 40 layers, and a hop stride where even that "
              "does). Parameters: the network plus its linear path, at one neuron per node "
              "(P2N2's design). `train --quick`: 3 epochs on at most 3,000 snapshots.", ""]
     lines.append("| " + " | ".join(label for _, label in COLUMNS) + " |")

@@ -444,3 +444,19 @@ def test_the_bridge_of_a_large_feeder_takes_the_same_leading_directions():
     sparse = leading_directions(a, 8, full_max=0)
     assert full.shape == sparse.shape == (300, 8)
     np.testing.assert_allclose(sparse @ sparse.T, full @ full.T, atol=1e-8)
+
+
+def test_scale_table_reports_the_construction_of_each_feeder(small_dir, tmp_path):
+    from dsse.cmd_train import describe_model_dir
+    from training.scale import scale_table
+
+    rows = scale_table([small_dir], tmp_path / "scale", train=False, command="dsse scale X")
+    (row,) = rows
+    d = describe_model_dir(small_dir)
+    assert row["nodes"] == 247 and row["layers"] == row["layers_paper"] == 18
+    assert row["buses_kept"] == 120 and row["hop_stride"] == 1 and not row["reduced"]
+    assert row["params_total"] == d["parameters"]["p2n2"]["total"]
+    assert "train_quick_s" not in row
+    md = (tmp_path / "scale.md").read_text()
+    assert "`dsse scale X`" in md and "| ieee123 | 247 | 120 | 120 | 18 | 18 | 1 |" in md
+    assert json.loads((tmp_path / "scale.json").read_text()) == rows
