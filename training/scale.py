@@ -66,7 +66,7 @@ def scale_row(model_dir: Path, scenario: str = "1", train: bool = True) -> dict[
 
 
 COLUMNS = (
-    ("feeder", "feeder"), ("nodes", "nodes"), ("buses", "buses"),
+    ("feeder", "feeder"), ("folder", "folder"), ("nodes", "nodes"), ("buses", "buses"),
     ("buses_kept", "buses kept"), ("layers_paper", "layers (paper)"),
     ("layers", "layers"), ("hop_stride", "stride"), ("params_total", "P2N2 parameters"),
     ("params_per_node", "per node"), ("describe_s", "describe s"),
@@ -79,6 +79,8 @@ COLUMNS = (
 def _cell(key: str, value: Any) -> str:
     if value is None:
         return "—"
+    if key == "folder":
+        return f"`{Path(value).name}`"
     if key == "nu":
         return f"{value:.3g}"
     if isinstance(value, int) and not isinstance(value, bool):

@@ -458,5 +458,6 @@ def test_scale_table_reports_the_construction_of_each_feeder(small_dir, tmp_path
     assert row["params_total"] == d["parameters"]["p2n2"]["total"]
     assert "train_quick_s" not in row
     md = (tmp_path / "scale.md").read_text()
-    assert "`dsse scale X`" in md and "| ieee123 | 247 | 120 | 120 | 18 | 18 | 1 |" in md
+    assert "`dsse scale X`" in md
+    assert f"| ieee123 | `{small_dir.name}` | 247 | 120 | 120 | 18 | 18 | 1 |" in md
     assert json.loads((tmp_path / "scale.json").read_text()) == rows
