@@ -47,6 +47,7 @@ import numpy as np
 import scipy.sparse as sp
 import torch
 import torch.nn.functional as F  # noqa: N812
+from scipy.sparse import csgraph
 from torch import nn
 
 from grid.topology import (
@@ -69,6 +70,10 @@ ACTIVATIONS: dict[str, Callable[[torch.Tensor], torch.Tensor]] = {
 SKIPS = ("none", "field", "partition", "dense")
 _SLICE_COST = 4
 """Products a column slice must save per element it copies to be worth taking."""
+BLOCKED_ABOVE = 1500
+"""Networks of more nodes are laid out in breadth-first blocks (:func:`layout_sides`)."""
+BLOCK_NODES = 256
+"""Nodes of a block of that layout."""
 
 
 class MaskedLinear(nn.Module):
@@ -210,7 +215,12 @@ def layout_sides(topo: Topology) -> np.ndarray:
     the sides laid out 0, 1, 2 every hidden layer splits into row chunks that each read
     a contiguous window: about half the products of one dense layer on a feeder cut in
     two. With a single partition everything is on side 2.
+
+    A network of more than :data:`BLOCKED_ABOVE` nodes is laid out in blocks instead
+    (:func:`_bfs_blocks`).
     """
+    if topo.n_nodes > BLOCKED_ABOVE:
+        return _bfs_blocks(topo)
     parts = topo.partitions
     seen: dict[str, int] = {}
     for p in parts:
@@ -219,6 +229,26 @@ def layout_sides(topo: Topology) -> np.ndarray:
     big = set(parts[0].buses) if len(parts) > 1 else set()
     return np.array([1 if seen.get(b, 0) > 1 else 0 if b in big else 2
                      for b in topo.node_bus], dtype=int)
+
+
+def _bfs_blocks(topo: Topology) -> np.ndarray:
+    """Sides of a large network: blocks of :data:`BLOCK_NODES` nodes in breadth-first order.
+
+    Breadth-first from the first PMU bus, a bus's neighbours within ``s`` hops lie within
+    ``s`` levels of it, so each block of rows reads a window of a few blocks of columns:
+    on a feeder of thousands of nodes a layer costs a fraction of a dense one. Sides are
+    numbered from 2, so :func:`layout_order` puts each block's deepest nodes first.
+    """
+    start = topo.bus_index[topo.pmu_buses[0]] if topo.pmu_buses else 0
+    bus_order = csgraph.breadth_first_order(topo.bus_adjacency, start, directed=False,
+                                            return_predecessors=False)
+    rank = np.full(len(topo.buses), len(topo.buses), dtype=int)
+    rank[bus_order] = np.arange(bus_order.size)
+    node_rank = rank[np.array([topo.bus_index[b] for b in topo.node_bus])]
+    order = np.lexsort((np.arange(node_rank.size), node_rank))
+    pos = np.empty(order.size, dtype=int)
+    pos[order] = np.arange(order.size)
+    return 2 + pos // BLOCK_NODES
 
 
 def layout_order(topo: Topology, arch: str) -> np.ndarray:

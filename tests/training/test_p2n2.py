@@ -461,3 +461,39 @@ def test_scale_table_reports_the_construction_of_each_feeder(small_dir, tmp_path
     assert "`dsse scale X`" in md
     assert f"| ieee123 | `{small_dir.name}` | 247 | 120 | 120 | 18 | 18 | 1 |" in md
     assert json.loads((tmp_path / "scale.json").read_text()) == rows
+
+
+def test_a_large_network_is_laid_out_in_breadth_first_blocks():
+    from training.models import BLOCK_NODES, BLOCKED_ABOVE, Normalization, PhysicsAwareNet
+
+    rng = np.random.default_rng(5)
+    buses = [f"b{i}" for i in range(560)]
+    edges = [(buses[i], buses[int(rng.integers(max(0, i - 6), i))]) for i in range(1, 560)]
+    node_bus = [b for b in buses for _ in range(3)]
+    topo = Topology(buses, edges, node_bus, ["b0", "b300"], "node")
+    assert topo.n_nodes > BLOCKED_ABOVE
+    im = topo.input_mask([(b,) for b in buses])
+    n, n_in = topo.n_nodes, len(buses)
+    norm = Normalization(np.zeros(n_in), np.ones(n_in), np.zeros(2 * n), np.ones(2 * n))
+    model = PhysicsAwareNet(topo, im, ModelConfig(arch="p2n2", width=1, skip="none"), norm)
+    assert model.n_params() == topo.parameter_count("p2n2", im, 1, anchor=True)
+    order, act, hm = model.order.numpy(), topo.active("p2n2"), topo.hidden_masks("p2n2")
+    dense = 0
+    for layer, (chunks, windows) in enumerate(zip(model.hidden, model.hidden_windows,
+                                                  strict=True), start=1):
+        rows, cols = order[act[layer][order]], order[act[layer - 1][order]]
+        full = np.zeros((rows.size, cols.size))
+        r = 0
+        for lin, (a, b) in zip(chunks, windows, strict=True):
+            m = lin.mask.numpy()
+            full[r:r + m.shape[0], a:b] = m
+            r += m.shape[0]
+            dense += m.size
+        assert len(chunks) >= rows.size // BLOCK_NODES
+        np.testing.assert_array_equal(full, hm[layer - 1][rows][:, cols].toarray())
+    # the blocks read windows, a fraction of dense layers
+    assert dense < 0.5 * sum(a * b for a, b in zip(model.n_active[1:], model.n_active[:-1],
+                                                    strict=False))
+    x = torch.randn(4, n_in)
+    vm, va = model(x)
+    assert vm.shape == va.shape == (4, n)
