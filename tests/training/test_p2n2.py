@@ -110,7 +110,7 @@ def test_model_structure_follows_the_topology(ieee123, small_dir, arch, rule):
             full[r:r + m.shape[0], a:b] = m
             r += m.shape[0]
         assert r == rows.size * k
-        node = hm[layer - 1][np.ix_(rows, cols)]
+        node = hm[layer - 1][rows][:, cols].toarray()
         np.testing.assert_array_equal(full, np.kron(node, np.ones((k, k))))
     if arch == "pawnn" or rule == "node":
         # the largest partition and the rest, apart from bus 60: two chunks and a small one
@@ -342,3 +342,158 @@ def test_train_parallel_gives_what_train_gives(small_dir, tmp_path):
     # the rebuilt design exports, and onnxruntime agrees with torch (export checks it)
     onnx_path, _ = export(parallel[0], tmp_path)
     assert onnx_path.is_file()
+
+
+def test_auto_construction_on_ieee123_is_the_papers_network(small_dir):
+    ds = Dataset.load(small_dir, "1")
+    auto = build_model(ds, ModelConfig(arch="p2n2", width=1, skip="partition"))
+    paper = build_model(ds, ModelConfig(arch="p2n2", width=1, skip="partition", reduce="none",
+                                        max_layers=None))
+    assert auto.through is None and auto.n_core == auto.n_nodes == 247
+    assert auto.n_layers == paper.n_layers == 18 and auto.n_active == paper.n_active
+    assert auto.n_params() == paper.n_params()
+    for (ka, va), (kp, vp) in zip(auto.state_dict().items(), paper.state_dict().items(),
+                                  strict=True):
+        assert ka == kp and va.shape == vp.shape
+        if ka.endswith("mask"):
+            assert torch.equal(va, vp), ka
+
+
+@pytest.fixture(scope="module")
+def reduced(small_dir):
+    ds = Dataset.load(small_dir, "1")
+    return train(ds, _tiny(epochs=2, model=ModelConfig(arch="p2n2", width=1, skip="partition",
+                                                       anchor=True, reduce="chains")))
+
+
+def test_reduced_model_reads_eliminated_nodes_through_their_chain_ends(reduced, ieee123):
+    from grid.topology import layout_input_buses as lib
+
+    m = reduced.model
+    cons = m.construction
+    assert m.n_nodes == 247 and m.n_core == 224 and m.n_layers == 17
+    elim = cons.eliminated_nodes
+    assert elim.size == 23 and m.through is not None
+    # every parameter the construction counts is in the model
+    ds = reduced.dataset
+    im = cons.input_mask(lib(ieee123, ds.plan, ds.layout))
+    linear = cons.core.linear_path_count("p2n2", im, "partition")
+    assert m.n_params() == cons.parameter_count("p2n2", im, 1, anchor=True) + linear
+    # the through readout is the physics of the elimination: from the true voltages of
+    # the chain ends it gives the true voltages of the buses between them
+    rows = reduced.split.test
+    vm_t, va_t = ds.targets(rows)
+    y = np.concatenate([vm_t, va_t], axis=1)
+    mean, std = m.out_mean.numpy(), m.out_std.numpy()
+    src = m.core_cols.numpy()[m.through_cols.numpy()]
+    tgt = np.concatenate([elim, 247 + elim])
+    with torch.no_grad():
+        yn = m.through(torch.as_tensor((y - mean)[:, src] / std[src], dtype=torch.float32))
+    ye = yn.numpy() * std[tgt] + mean[tgt]
+    assert np.abs(ye[:, :elim.size] - vm_t[:, elim]).max() < 1e-4
+    assert np.abs(ye[:, elim.size:] - va_t[:, elim]).max() < 0.01
+    # so the estimates of eliminated nodes are as good as those of the nodes kept
+    x = held_out_inputs(ds, rows, 0)
+    vm, _ = predict(m, x)
+    mae = np.abs(vm - vm_t).mean(axis=0)
+    assert mae[elim].mean() < 1.5 * mae[cons.kept_nodes].mean()
+    assert reduced.metrics["nu"] < 2e-5
+
+
+def test_reduced_model_exports_and_onnxruntime_agrees(reduced, tmp_path):
+    from training.export import export, onnx_session
+
+    onnx_path, man_path = export(reduced, tmp_path)  # raises if onnxruntime disagrees
+    man = json.loads(man_path.read_text())
+    assert man["model"]["reduce"] == "chains" and man["topology"]["layers"] == 17
+    assert len(man["outputs"]["nodes"]) == 247
+    x = held_out_inputs(reduced.dataset, reduced.split.test[:50], 0).astype(np.float32)
+    vm_o, _ = onnx_session(onnx_path).run(None, {"x": x})
+    vm_t, _ = predict(reduced.model, x)
+    np.testing.assert_allclose(vm_o, vm_t, atol=1e-5)
+
+
+def test_describe_reports_the_construction(small_dir):
+    from typer.testing import CliRunner
+
+    from dsse.cli import app
+
+    runner = CliRunner()
+    r = runner.invoke(app, ["describe", str(small_dir), "--reduce", "chains", "--json"])
+    assert r.exit_code == 0, r.output
+    d = json.loads(r.output)
+    c = d["construction"]
+    assert c["reduced"] and c["buses_kept"] == 112 and c["buses_eliminated"] == 8
+    assert c["layers_unreduced"] == 18 and d["layers"] == 17 and c["hop_stride"] == 1
+    r = runner.invoke(app, ["describe", str(small_dir), "--reduce", "none", "--max-layers", "6"])
+    assert r.exit_code == 0, r.output
+    assert "hop stride 3: 18 hops deep" in r.output and "layers: 6" in r.output
+    r = runner.invoke(app, ["describe", str(small_dir), "--reduce", "kron", "--max-layers", "-1"])
+    assert r.exit_code == 1
+    assert "--reduce must be one of auto, chains, none" in r.output
+    assert "--max-layers must be 0 (no cap) or more" in r.output
+
+
+def test_the_bridge_of_a_large_feeder_takes_the_same_leading_directions():
+    from training.train import leading_directions
+
+    rng = np.random.default_rng(3)
+    a = rng.standard_normal((600, 40)) @ (rng.standard_normal((40, 300))
+                                          * np.geomspace(10, 0.01, 300))
+    full = leading_directions(a, 8)
+    sparse = leading_directions(a, 8, full_max=0)
+    assert full.shape == sparse.shape == (300, 8)
+    np.testing.assert_allclose(sparse @ sparse.T, full @ full.T, atol=1e-8)
+
+
+def test_scale_table_reports_the_construction_of_each_feeder(small_dir, tmp_path):
+    from dsse.cmd_train import describe_model_dir
+    from training.scale import scale_table
+
+    rows = scale_table([small_dir], tmp_path / "scale", train=False, command="dsse scale X")
+    (row,) = rows
+    d = describe_model_dir(small_dir)
+    assert row["nodes"] == 247 and row["layers"] == row["layers_paper"] == 18
+    assert row["buses_kept"] == 120 and row["hop_stride"] == 1 and not row["reduced"]
+    assert row["params_total"] == d["parameters"]["p2n2"]["total"]
+    assert "train_quick_s" not in row
+    md = (tmp_path / "scale.md").read_text()
+    assert "`dsse scale X`" in md
+    assert f"| ieee123 | `{small_dir.name}` | 247 | 120 | 120 | 18 | 18 | 1 |" in md
+    assert json.loads((tmp_path / "scale.json").read_text()) == rows
+
+
+def test_a_large_network_is_laid_out_in_breadth_first_blocks():
+    from training.models import BLOCK_NODES, BLOCKED_ABOVE, Normalization, PhysicsAwareNet
+
+    rng = np.random.default_rng(5)
+    buses = [f"b{i}" for i in range(560)]
+    edges = [(buses[i], buses[int(rng.integers(max(0, i - 6), i))]) for i in range(1, 560)]
+    node_bus = [b for b in buses for _ in range(3)]
+    topo = Topology(buses, edges, node_bus, ["b0", "b300"], "node")
+    assert topo.n_nodes > BLOCKED_ABOVE
+    im = topo.input_mask([(b,) for b in buses])
+    n, n_in = topo.n_nodes, len(buses)
+    norm = Normalization(np.zeros(n_in), np.ones(n_in), np.zeros(2 * n), np.ones(2 * n))
+    model = PhysicsAwareNet(topo, im, ModelConfig(arch="p2n2", width=1, skip="none"), norm)
+    assert model.n_params() == topo.parameter_count("p2n2", im, 1, anchor=True)
+    order, act, hm = model.order.numpy(), topo.active("p2n2"), topo.hidden_masks("p2n2")
+    dense = 0
+    for layer, (chunks, windows) in enumerate(zip(model.hidden, model.hidden_windows,
+                                                  strict=True), start=1):
+        rows, cols = order[act[layer][order]], order[act[layer - 1][order]]
+        full = np.zeros((rows.size, cols.size))
+        r = 0
+        for lin, (a, b) in zip(chunks, windows, strict=True):
+            m = lin.mask.numpy()
+            full[r:r + m.shape[0], a:b] = m
+            r += m.shape[0]
+            dense += m.size
+        assert len(chunks) >= rows.size // BLOCK_NODES
+        np.testing.assert_array_equal(full, hm[layer - 1][rows][:, cols].toarray())
+    # the blocks read windows, a fraction of dense layers
+    assert dense < 0.5 * sum(a * b for a, b in zip(model.n_active[1:], model.n_active[:-1],
+                                                    strict=False))
+    x = torch.randn(4, n_in)
+    vm, va = model(x)
+    assert vm.shape == va.shape == (4, n)
