@@ -2,8 +2,9 @@
 
 Each measurement of a plan gives *features*: phasors as rectangular parts (so angles
 never wrap), powers as P and Q, magnitudes as they are, tap positions and capacitor and
-switch states as their numbers; zero injections give none (they are constants). A missing measurement's features take a default (the training mean)
-and its *indicator* feature is 1. The input vector is ``[features..., indicators...]``.
+switch states as their numbers; zero injections give none (they are constants). A
+missing measurement's features take a default (the training mean) and its *indicator*
+feature is 1. The input vector is ``[features..., indicators...]``.
 
 The normalisation (means and scales) is baked into the ONNX graph, so this module only
 builds the raw vector; ``manifest.json`` records the layout.
