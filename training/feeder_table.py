@@ -3,7 +3,8 @@
 For each feeder: import (nodes against OpenDSS's own ``YNodeOrder``, loads, transformers,
 regulators, capacitors, switches, loops), a simulated day with its controls, and a
 noiseless scenario-1 snapshot of the simulated step whose taps are farthest from neutral
-estimated by WLS against the power-flow truth. ``dsse feeder-table`` writes the rows as
+estimated by WLS against the power-flow truth. The day runs under field conditions
+(:meth:`training.conditions.Conditions.field`: controls acting, source moving, PV). ``dsse feeder-table`` writes the rows as
 JSON and as the Markdown table the README shows.
 """
 
@@ -73,6 +74,7 @@ def feeder_row(name: str, entry: Path, mid: str | None, out_dir: Path, steps: in
     """Import, simulate and check one feeder (its model folder goes to ``out_dir/name``)."""
     from grid.measurements import load_scenario, make_plan
     from grid.wls import estimate_wls
+    from training.conditions import Conditions
     from training.opendss import import_feeder, write_feeder
     from training.simulate import simulate
     from training.snapshots import truth_states
@@ -88,7 +90,8 @@ def feeder_row(name: str, entry: Path, mid: str | None, out_dir: Path, steps: in
     write_feeder(doc, folder)
     f = Feeder(doc)
     t0 = time.perf_counter()
-    truth = simulate(folder, snapshots=steps, workers=1, progress=False)
+    truth = simulate(folder, snapshots=steps, workers=1, progress=False,
+                     conditions=Conditions.field())
     simulate_s = time.perf_counter() - t0
     meta = truth.metadata
     taps = getattr(truth, "taps", None)

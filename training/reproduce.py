@@ -24,6 +24,7 @@ from typing import Any
 import numpy as np
 
 from grid.feeder import Feeder
+from training.conditions import Conditions
 from training.dataset import Dataset
 from training.evaluate import (
     evaluate_methods,
@@ -65,7 +66,8 @@ def _truth_for(folder: Path, steps: int | None, config: ProfileConfig, progress:
             return t
     except Exception:
         pass
-    return simulate(folder, snapshots=steps, config=config, progress=progress)
+    return simulate(folder, snapshots=steps, config=config, progress=progress,
+                    conditions=Conditions.lab())
 
 
 def _config(arch: str, quick: bool, budget_s: float | None, **over: Any) -> Any:
@@ -123,10 +125,12 @@ def reproduce(
     # the other truths first: every network then trains at once, two at a time
     other = tmp / "seed1"
     write_feeder(doc if work != Path(model_dir) else Feeder.load(work).data, other)
-    t1 = simulate(other, snapshots=steps, config=ProfileConfig(seed=1), progress=progress)
+    t1 = simulate(other, snapshots=steps, config=ProfileConfig(seed=1), progress=progress,
+                  conditions=Conditions.lab())
     var = tmp / "var50"
     write_feeder(Feeder.load(work).data, var)
     t50 = simulate(var, snapshots=steps, config=ProfileConfig(seed=0, sigma=0.5),
+                   conditions=Conditions.lab(),
                    progress=progress)
     timings["simulate_others_s"] = time.perf_counter() - t_start
     chrono = ("1",) if quick else ("1", "2", "3")
