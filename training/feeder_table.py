@@ -4,8 +4,8 @@ For each feeder: import (nodes against OpenDSS's own ``YNodeOrder``, loads, tran
 regulators, capacitors, switches, loops), a simulated day with its controls, and a
 noiseless scenario-1 snapshot of the simulated step whose taps are farthest from neutral
 estimated by WLS against the power-flow truth. The day runs under field conditions
-(:meth:`training.conditions.Conditions.field`: controls acting, source moving, PV). ``dsse feeder-table`` writes the rows as
-JSON and as the Markdown table the README shows.
+(:meth:`training.conditions.Conditions.field`: controls acting, source moving, PV).
+``dsse feeder-table`` writes the rows as JSON and as the Markdown table the README shows.
 """
 
 from __future__ import annotations
