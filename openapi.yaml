@@ -388,6 +388,7 @@ components:
             enum:
             - p2n2
             - wls
+            - p2n2+wls
           type: array
           title: Method Used
         observable:
@@ -470,6 +471,13 @@ components:
             type: array
           type: array
           title: Ignored
+        warnings:
+          items:
+            items:
+              $ref: '#/components/schemas/WarningOut'
+            type: array
+          type: array
+          title: Warnings
         elapsed_ms:
           type: number
           title: Elapsed Ms
@@ -488,6 +496,7 @@ components:
       - model
       - imputed
       - ignored
+      - warnings
       - elapsed_ms
       title: ColumnarBatchOut
       description: 'The estimates of a columnar batch: one entry per row in every list.
@@ -537,7 +546,9 @@ components:
           enum:
           - p2n2
           - wls
+          - p2n2+wls
           title: Method Used
+          description: 'p2n2+wls: auto combined both node by node by inverse variance.'
         observable:
           anyOf:
           - type: boolean
@@ -574,6 +585,12 @@ components:
           type: array
           title: Ignored
           description: Measurements the model does not use.
+        warnings:
+          items:
+            $ref: '#/components/schemas/WarningOut'
+          type: array
+          title: Warnings
+          description: What limits this answer's trust; an answer without sigmas always has one.
         elapsed_ms:
           type: number
           title: Elapsed Ms
@@ -588,6 +605,7 @@ components:
       - model
       - imputed
       - ignored
+      - warnings
       - elapsed_ms
       title: EstimateOut
       description: Every node's voltage phasor and how it was obtained (same as ``dsse estimate``).
@@ -733,6 +751,20 @@ components:
         scenario:
           type: string
           title: Scenario
+        plans:
+          anyOf:
+          - items:
+              type: string
+            type: array
+          - type: 'null'
+          title: Plans
+          description: 'Where the feeder has a model per measurement plan: every plan served.'
+        choice:
+          anyOf:
+          - type: string
+          - type: 'null'
+          title: Choice
+          description: 'Where the feeder has a model per plan: why this one answered the snapshot.'
       type: object
       required:
       - arch
@@ -900,6 +932,29 @@ components:
       - sigma_va_deg
       title: VoltageOut
       description: One node's estimated voltage.
+    WarningOut:
+      properties:
+        code:
+          type: string
+          enum:
+          - input_out_of_range
+          - wls_chi2_failed
+          - uncalibrated
+          title: Code
+          description: 'input_out_of_range: an input outside the model''s training range (with input,
+            feature, value, range [lo, hi], excess_sigmas: training standard deviations beyond it), the
+            sigmas widened; wls_chi2_failed: WLS''s chi-square test failed (with objective, threshold);
+            uncalibrated: the model has no calibration, no sigmas.'
+        message:
+          type: string
+          title: Message
+      additionalProperties: true
+      type: object
+      required:
+      - code
+      - message
+      title: WarningOut
+      description: What limits an answer's trust (``code``, ``message`` and the code's fields).
     WlsOut:
       properties:
         iterations:

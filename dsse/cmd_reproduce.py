@@ -19,11 +19,19 @@ def evaluate(
     model_dir: Annotated[Path, typer.Argument(help="Model folder (feeder.json, p2n2.onnx, "
                                                    "manifest.json).")],
     wls_max: Annotated[int, typer.Option(help="Score WLS on at most this many snapshots.")] = 500,
+    manifest: Annotated[str, typer.Option(help="Which model of the folder: manifest.json or "
+                                          "manifest.<plan>.json.")] = "manifest.json",
+    data: Annotated[Path | None, typer.Option(help="Folder whose truth/ the model was trained "
+                                              "on (default: MODEL_DIR).")] = None,
 ) -> None:
-    """Score the shipped P2N2 (onnxruntime), WLS and the baselines on held-out snapshots."""
+    """Score the shipped P2N2 (onnxruntime), WLS, auto and the baselines on held-out snapshots.
+
+    P2N2 reports its calibrated sigmas' coverage (``coverage_90``); ``auto`` is the
+    service's answer with every model of the folder, on the snapshots WLS is scored on.
+    """
     from training.evaluate import evaluate_shipped
 
-    emit(evaluate_shipped(model_dir, wls_max=wls_max))
+    emit(evaluate_shipped(model_dir, wls_max=wls_max, manifest_name=manifest, data_dir=data))
 
 
 @app.command()

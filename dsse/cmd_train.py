@@ -167,3 +167,28 @@ def train(
                f"snapshots; {res.model.n_params():,d} parameters; best epoch "
                f"{res.best_epoch} of {len(res.history) - 1} in {res.seconds:.0f} s")
     typer.echo(f"wrote {onnx_path} and {man_path}")
+
+
+@app.command()
+@friendly
+def calibrate(
+    model_dir: Annotated[Path, typer.Argument(help="Model folder (manifest and ONNX file).")],
+    data: Annotated[Path | None, typer.Option(
+        help="Folder whose truth/ the model was trained on (default: MODEL_DIR).")] = None,
+    manifest: Annotated[str, typer.Option(help="The manifest's file name.")] = "manifest.json",
+) -> None:
+    """Fit an exported model's per-node sigmas and record its inputs' training range.
+
+    Only the manifest changes (the network is kept as it is): split-conformal sigmas
+    from the validation snapshots of the model's own split, factors for missing meters,
+    and every input's training minimum and maximum for the out-of-range guard.
+    """
+    import numpy as np
+
+    from training.calibrate import calibrate_folder
+
+    cal = calibrate_folder(model_dir, data, manifest)
+    sv = np.asarray(cal["sigma_vm_pu"])
+    typer.echo(f"calibrated {model_dir / manifest} on {cal['rows']} validation snapshots: "
+               f"sigma_vm_pu median {np.median(sv):.3g}, max {sv.max():.3g} p.u.; "
+               f"10 meters missing: x{cal['missing_scale_vm'][-1]:.2f}")

@@ -14,10 +14,19 @@ One JSON shape for every method::
       "model": {"arch", "version", "sha256", "scenario"} | null,
       "imputed": ["ids of measurements the model expected but did not get", ...],
       "ignored": ["ids the model does not use", ...],
+      "warnings": [{"code", "message", ...}, ...],
       "elapsed_ms": 1.23
     }
 
-Standard deviations are null where the method gives none.
+Standard deviations are null where the method gives none; such an answer always carries
+a warning. ``warnings`` says what limits the answer's trust, one entry each, every entry
+with a ``code`` and a ``message``:
+
+    input_out_of_range   an input outside the model's training range (``input``,
+                         ``feature``, ``value``, ``range`` [lo, hi], ``excess_sigmas``:
+                         training standard deviations beyond the range); sigmas widened
+    wls_chi2_failed      WLS's chi-square test failed (``objective``, ``threshold``)
+    uncalibrated         the model has no calibration: no sigmas
 """
 
 from __future__ import annotations
@@ -79,6 +88,7 @@ class Estimate:
         imputed: measurement ids the model expected but did not get.
         ignored: measurement ids the model does not use.
         elapsed_ms: time spent estimating.
+        warnings: what limits the answer's trust (see the module docstring).
         polar: magnitudes and angles (degrees) as the method computed them, where it
             computed those (the network does); ``vm_pu`` and ``va_deg`` are then these,
             and ``v_pu`` their phasors.
@@ -96,6 +106,7 @@ class Estimate:
     imputed: list[str] = field(default_factory=list)
     ignored: list[str] = field(default_factory=list)
     elapsed_ms: float = 0.0
+    warnings: list[dict[str, Any]] = field(default_factory=list)
     polar: tuple[np.ndarray, np.ndarray] | None = field(default=None, repr=False)
 
     @property
@@ -130,8 +141,13 @@ class Estimate:
             "model": self.model,
             "imputed": list(self.imputed),
             "ignored": list(self.ignored),
+            "warnings": list(self.warnings),
             "elapsed_ms": round(float(self.elapsed_ms), 4),
         }
+
+    def warn(self, code: str, message: str, **fields: Any) -> None:
+        """Add a warning entry (``code``, ``message`` and the fields, JSON-ready)."""
+        self.warnings.append({"code": code, "message": message, **fields})
 
     def to_json_bytes(self) -> bytes:
         """``orjson.dumps(self.to_json())``, byte for byte, without building the node dicts.
@@ -157,6 +173,7 @@ class Estimate:
             "model": self.model,
             "imputed": list(self.imputed),
             "ignored": list(self.ignored),
+            "warnings": list(self.warnings),
             "elapsed_ms": round(float(self.elapsed_ms), 4),
         })
         return b"".join((head[:-1], b',"voltages":[', nodes, b"],", tail[1:]))

@@ -26,7 +26,7 @@ positive), naming row and measurement. The answer is columnar too::
      "vm_pu": [[every node of snapshot 0], ...], "va_deg": [[...], ...],
      "sigma_vm_pu": [[...] | null, ...], "sigma_va_deg": [[...] | null, ...],
      "wls": [{...} | null, ...], "model": [{...} | null, ...],
-     "imputed": [[...], ...], "ignored": [[...], ...], "elapsed_ms"}
+     "imputed": [[...], ...], "ignored": [[...], ...], "warnings": [[...], ...], "elapsed_ms"}
 """
 
 from __future__ import annotations
@@ -400,6 +400,7 @@ def columnar_answer(feeder: Feeder, estimates: Sequence[Estimate], elapsed_ms: f
         "model": [e.model for e in estimates],
         "imputed": [list(e.imputed) for e in estimates],
         "ignored": [list(e.ignored) for e in estimates],
+        "warnings": [list(e.warnings) for e in estimates],
         "elapsed_ms": round(elapsed_ms, 4),
     }
     # orjson writes arrays natively and NaN (a non-finite number) as null

@@ -28,6 +28,8 @@ class Metrics:
         unobservable: snapshots that did not make the feeder observable.
         bad_data: measurements WLS removed as bad data.
         rejected: requests refused, by error code.
+        warned: answers carrying a warning, by feeder and warning code (an answer counts
+            once per code).
 
     With :meth:`watch_batchers`, ``/metrics`` also reads the estimate route's P2N2
     inferences and the snapshot rows they stacked, by feeder, when it is scraped.
@@ -53,6 +55,9 @@ class Metrics:
         self.bad_data = Counter(
             "dsse_bad_data_removed_total", "Measurements removed by WLS bad-data detection.",
             ["feeder"], registry=r)
+        self.warned = Counter(
+            "dsse_warned_answers_total", "Answers carrying a warning, by warning code.",
+            ["feeder", "code"], registry=r)
         self.rejected = Counter(
             "dsse_rejected_requests_total", "Requests refused with a 4xx, by error code.",
             ["code"], registry=r)
@@ -69,6 +74,8 @@ class Metrics:
             self.unobservable.labels(feeder).inc()
         if est.wls is not None and est.wls.bad_data_removed:
             self.bad_data.labels(feeder).inc(len(est.wls.bad_data_removed))
+        for code in {w["code"] for w in est.warnings}:
+            self.warned.labels(feeder, code).inc()
 
     def record_estimates(self, feeder: str, requested: str, ests: Sequence[Estimate]) -> None:
         """Count the answered snapshots of a batch (as :meth:`record_estimate` each)."""
@@ -91,6 +98,10 @@ class Metrics:
         removed = sum(len(e.wls.bad_data_removed) for e in ests if e.wls is not None)
         if removed:
             self.bad_data.labels(feeder).inc(removed)
+        codes = collections.Counter(c for e in ests if e.warnings
+                                    for c in {w["code"] for w in e.warnings})
+        for code, n in codes.items():
+            self.warned.labels(feeder, code).inc(n)
 
     def record_failure(self, feeder: str, requested: str, code: str, elapsed_s: float) -> None:
         """Count one snapshot that could not be estimated."""

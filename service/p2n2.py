@@ -6,6 +6,12 @@ node order of the outputs, the scenario it was trained on, and the hashes of the
 feeder and of the ONNX file. Loading checks all of it against the feeder, so a model
 trained on another feeder, or a file changed since export, is refused with the reason.
 
+With a ``calibration`` in the manifest (:mod:`grid.calibration`, written by the
+training's export or ``dsse calibrate``) every answer carries per-node sigmas: the
+calibrated ones, grown for imputed inputs, and widened with an ``input_out_of_range``
+warning for each input outside the training range. Without one an answer carries an
+``uncalibrated`` warning instead.
+
 The network's input ``x`` is float32 ``(batch, input_size)`` exactly as
 :meth:`grid.features.InputLayout.encode` builds it (normalisation is in the graph); its
 outputs ``vm_pu`` and ``va_deg`` are ``(batch, nodes)`` in feeder node order.
@@ -24,6 +30,7 @@ from typing import Any
 import numpy as np
 import onnxruntime as ort
 
+from grid.calibration import Calibration
 from grid.errors import DsseError, InvalidMeasurement, InvalidScenario, ModelError
 from grid.estimate import Estimate
 from grid.features import FEATURES, InputLayout, channels_to_features
@@ -143,6 +150,11 @@ class P2N2Model:
             "sha256": self.sha256,
             "scenario": self.plan.scenario.name,
         }
+        try:
+            self.calibration: Calibration | None = Calibration.from_manifest(
+                self.manifest, feeder.n_nodes, [f for _, f in self.layout.features])
+        except (ValueError, TypeError) as exc:
+            raise ModelError(f"{mpath}: calibration: {exc}") from exc
         self._prepare_encoding()
         self._smoke_test()
 
@@ -500,6 +512,7 @@ class P2N2Model:
         out = prep.out
         finite = (np.isfinite(vm) & np.isfinite(va)).all(axis=1)
         vm, va = vm.astype(float), va.astype(float)
+        sig_vm, sig_va, warnings = self._trust(prep)
         each_ms = (time.perf_counter() - prep.t0) * 1e3 / len(out)
         for row, b in enumerate(prep.ok):
             if not finite[row]:
@@ -509,8 +522,52 @@ class P2N2Model:
             out[b] = Estimate(feeder=self.feeder, v_pu=None, method="p2n2",  # type: ignore[arg-type]
                               model=dict(self.info), imputed=prep.imputed[b],
                               ignored=prep.ignored[b], elapsed_ms=each_ms, reason="P2N2",
-                              polar=(vm[row], va[row]))
+                              polar=(vm[row], va[row]),
+                              sigma_vm_pu=None if sig_vm is None else sig_vm[row],
+                              sigma_va_deg=None if sig_va is None else sig_va[row],
+                              warnings=warnings[row])
         return out
+
+    def _trust(self, prep: _Prepared) -> tuple[np.ndarray | None, np.ndarray | None,
+                                                list[list[dict[str, Any]]]]:
+        """The sigmas of the prepared rows and their warnings (see the module docstring)."""
+        cal = self.calibration
+        n = len(prep.ok)
+        if cal is None:
+            return None, None, [[{"code": "uncalibrated", "message": "the P2N2 model has no "
+                                  "calibration (re-export it or run 'dsse calibrate'): this "
+                                  "answer has no standard deviations"}] for _ in range(n)]
+        counts = np.fromiter((len(prep.imputed[b]) for b in prep.ok), dtype=float, count=n)
+        f_vm, f_va = cal.scale_for_missing(counts)
+        warnings: list[list[dict[str, Any]]] = [[] for _ in range(n)]
+        widen = np.ones(n)
+        shift_pu = np.zeros(n)
+        if cal.lo is not None:
+            x = prep.x[:, :self.layout.n_features].astype(float)
+            excess = cal.excess(x)
+            out = excess > cal.margin_std
+            if out.any():
+                rows, cols = np.nonzero(out)
+                feats = self.layout.features
+                for r, c in zip(rows.tolist(), cols.tolist(), strict=True):
+                    mid, feat = feats[c]
+                    e = float(excess[r, c])
+                    lo, hi = float(cal.lo[c]), float(cal.hi[c])  # type: ignore[index]
+                    warnings[r].append({
+                        "code": "input_out_of_range", "input": mid, "feature": feat,
+                        "value": float(x[r, c]), "range": [lo, hi],
+                        "excess_sigmas": round(e, 3),
+                        "message": f"input {mid!r} ({feat} = {x[r, c]:.6g}) lies {e:.1f} "
+                                   f"training standard deviations outside the range "
+                                   f"[{lo:.6g}, {hi:.6g}] the model was trained on"})
+                    widen[r] = max(widen[r], 1.0 + e)
+                    if cal.voltage[c]:  # type: ignore[index]
+                        shift_pu[r] = max(shift_pu[r], e * float(cal.std[c]))  # type: ignore[index]
+        sv = cal.sigma_vm_pu[None, :] * (f_vm * widen)[:, None]
+        if shift_pu.any():
+            sv = np.sqrt(sv ** 2 + (shift_pu ** 2)[:, None])
+        sa = cal.sigma_va_deg[None, :] * (f_va * widen)[:, None]
+        return sv, sa, warnings
 
     def estimate_batch(self, batch: Sequence[Sequence[Measurement]]) -> list[Estimate]:
         """Estimate many snapshots in one inference, each as :meth:`estimate` would.

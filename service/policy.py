@@ -1,9 +1,23 @@
 """Which estimator answers: P2N2, WLS, or both (``auto``).
 
-``auto``: P2N2 always answers, fast. Where the snapshot makes the feeder observable, WLS
-then runs from P2N2's estimate as its start, and its result is returned when it
-converges and passes the chi-square test; otherwise P2N2's result is, with the reason
-(not observable and which nodes, WLS did not converge, the chi-square test failed).
+``auto``: P2N2 always answers first, fast, with its calibrated per-node sigmas. Where the
+snapshot makes the feeder observable, WLS then runs from P2N2's estimate as its start.
+The answer is the better of what is known, with the reason saying which and why:
+
+- WLS converged and passed the chi-square test, P2N2's inputs inside its training range:
+  both estimates combined node by node by inverse variance (P2N2's calibrated sigmas
+  against WLS's covariance), ``method_used`` ``p2n2+wls``. The combination is never
+  worse than the better of the two where their sigmas are right, and its sigma is the
+  bound for fully correlated errors.
+- some P2N2 input outside its training range (the network extrapolates): its sigmas are
+  widened (:mod:`grid.calibration`); where WLS then weighs more (P2N2's median weight
+  below one half), or failed its chi-square test, WLS answers alone, carrying P2N2's
+  ``input_out_of_range`` warnings (and ``wls_chi2_failed`` if so); else the combination
+  does, with the warnings.
+- WLS's chi-square test failed: P2N2 answers, with a ``wls_chi2_failed`` warning.
+- not observable, WLS did not converge or refused: P2N2 answers.
+
+Without calibrated sigmas (an old model) WLS answers wherever it passes, as before.
 On a feeder without a P2N2 model ``auto`` is WLS. Where P2N2 cannot answer a snapshot
 (none of its inputs given) WLS answers alone from a flat start.
 
@@ -23,6 +37,7 @@ from typing import Literal, Protocol, get_args
 
 import numpy as np
 
+from grid.calibration import inverse_variance
 from grid.errors import ConvergenceError, DsseError, InvalidMeasurement, NotObservableError
 from grid.estimate import Estimate
 from grid.feeder import Feeder
@@ -30,6 +45,8 @@ from grid.measurements import Measurement
 
 Method = Literal["auto", "p2n2", "wls"]
 METHODS: tuple[str, ...] = get_args(Method)
+COMBINED = "p2n2+wls"
+"""``method_used`` of an ``auto`` answer that combines both estimators."""
 
 
 class MethodUnavailable(DsseError):
@@ -122,7 +139,7 @@ async def estimate_p2n2(feeder: Feeder, model: NeuralModel | None,
     (out,) = await model.estimate_many_async([measurements])
     if isinstance(out, Estimate):
         out.reason = "P2N2 (requested)"
-    (out,) = _timed([out], t0)
+    (out,) = _named(_timed([out], t0))
     if isinstance(out, DsseError):
         raise out
     return out
@@ -169,6 +186,7 @@ def estimate_outcomes(feeder: Feeder, model: NeuralModel | None,
             if isinstance(o, Estimate):
                 o.observable = True
                 o.reason = "WLS (requested)" + _chi2_note(o)
+                _warn_chi2(o)
         return outs
     if model is None:
         if method == "p2n2":
@@ -179,6 +197,7 @@ def estimate_outcomes(feeder: Feeder, model: NeuralModel | None,
             if isinstance(o, Estimate):
                 o.observable = True
                 o.reason = "no P2N2 model for this feeder; WLS answered" + _chi2_note(o)
+                _warn_chi2(o)
         return outs
     checked: list[Outcome | None] = []
     for ms in batch:
@@ -196,56 +215,122 @@ def estimate_outcomes(feeder: Feeder, model: NeuralModel | None,
         for o in fast:
             if isinstance(o, Estimate):
                 o.reason = "P2N2 (requested)"
-        return _timed(fast, t0)
+        return _named(_timed(fast, t0))
     # auto: WLS wherever the snapshot passed the model's checks, from P2N2's answer
     starts = [fast[k].v_pu if isinstance(fast[k], Estimate) else None for k in todo]
     wls_outs = _wls_many(feeder, [batch[k] for k in todo], starts)
     outs: list[Outcome] = list(fast)
     for k, w in zip(todo, wls_outs, strict=True):
         outs[k] = _choose(fast[k], w)
-    return _timed(outs, t0)
+    return _named(_timed(outs, t0))
+
+
+def _named(outs: list[Outcome]) -> list[Outcome]:
+    """Where a feeder has a model per plan, each reason names the one that answered."""
+    for o in outs:
+        if isinstance(o, Estimate) and o.model and o.model.get("choice"):
+            o.reason += f"; P2N2 {o.model['choice']}"
+    return outs
 
 
 def _choose(fast: Outcome, w: Outcome) -> Outcome:
-    """The auto policy's choice between P2N2's answer and WLS's outcome."""
+    """The auto policy's answer from P2N2's answer and WLS's outcome (module docstring)."""
     if isinstance(fast, DsseError):
         # P2N2 could not answer (no input of the model given): WLS alone, or its error
         if isinstance(w, Estimate):
             w.observable = True
             w.reason = f"P2N2 cannot answer ({fast}); WLS answered" + _chi2_note(w)
+            _warn_chi2(w)
         return w
+    out_of_range = [x for x in fast.warnings if x.get("code") == "input_out_of_range"]
+    range_note = (f"; {len(out_of_range)} input(s) outside the model's training range, its "
+                  "sigmas widened" if out_of_range else "")
     if isinstance(w, NotObservableError):
         fast.observable = False
-        fast.reason = f"not observable: {_nodes(w.nodes)} cannot be estimated by WLS; P2N2 answered"
+        fast.reason = (f"not observable: {_nodes(w.nodes)} cannot be estimated by WLS; P2N2 "
+                       f"answered{range_note}")
         return fast
     if isinstance(w, ConvergenceError):
         fast.observable = True
-        fast.reason = f"WLS did not converge ({w}); P2N2 answered"
+        fast.reason = f"WLS did not converge ({w}); P2N2 answered{range_note}"
         return fast
     if isinstance(w, DsseError):  # WLS refused the snapshot for another reason
-        fast.reason = f"{_WLS_CANNOT}({w}); P2N2 answered"
+        fast.reason = f"{_WLS_CANNOT}({w}); P2N2 answered{range_note}"
         return fast
     diag = w.wls
     if diag is not None and not diag.converged:
         fast.observable = True
         fast.wls = diag
-        fast.reason = f"WLS did not converge in {diag.iterations} iterations; P2N2 answered"
+        fast.reason = (f"WLS did not converge in {diag.iterations} iterations; P2N2 "
+                       f"answered{range_note}")
         return fast
-    if diag is not None and not diag.chi2_passed:
-        fast.observable = True
-        fast.wls = diag
-        fast.reason = (f"WLS chi-square test failed (J = {diag.objective:.4g} > "
-                       f"{diag.chi2_threshold:.4g}); P2N2 answered")
-        return fast
+    chi2_failed = diag is not None and not diag.chi2_passed
     w.observable = True
     w.model = fast.model
     if not w.ignored:
         w.ignored = []
     iters = f" in {diag.iterations} iterations" if diag is not None else ""
+    have_sigmas = not (fast.sigma_vm_pu is None or fast.sigma_va_deg is None
+                       or w.sigma_vm_pu is None or w.sigma_va_deg is None)
+    if out_of_range and (chi2_failed or not have_sigmas
+                         or _p2n2_weight(fast, w) < 0.5):
+        # the network extrapolates: WLS, which needs no training range, carries the answer
+        w.warnings = list(fast.warnings) + w.warnings
+        _warn_chi2(w)
+        first = out_of_range[0]
+        w.reason = (f"{len(out_of_range)} input(s) outside P2N2's training range (first "
+                    f"{first['input']}, {first['excess_sigmas']:.1f} training standard "
+                    f"deviations out): WLS answered (converged{iters})" + _chi2_note(w))
+        return w
+    if chi2_failed:
+        fast.observable = True
+        fast.wls = diag
+        _warn_chi2(fast)
+        fast.reason = (f"WLS chi-square test failed (J = {diag.objective:.4g} > "  # type: ignore[union-attr]
+                       f"{diag.chi2_threshold:.4g}); P2N2 answered")  # type: ignore[union-attr]
+        return fast
     j = (f" (J = {diag.objective:.4g} <= {diag.chi2_threshold:.4g})" if diag is not None else "")
-    w.reason = (f"observable: WLS from P2N2's estimate converged{iters} and passed the "
-                f"chi-square test{j}")
-    return w
+    passed = f"WLS from P2N2's estimate converged{iters} and passed the chi-square test{j}"
+    if not have_sigmas:
+        w.reason = f"observable: {passed}; P2N2 has no calibrated sigmas, WLS answered"
+        return w
+    return _combined(fast, w, passed + range_note)
+
+
+def _p2n2_weight(fast: Estimate, w: Estimate) -> float:
+    """The median over nodes of P2N2's inverse-variance weight against WLS."""
+    vf, vw = np.square(fast.sigma_vm_pu), np.square(w.sigma_vm_pu)  # type: ignore[arg-type]
+    return float(np.median(vw / (vf + vw)))
+
+
+def _combined(fast: Estimate, w: Estimate, passed: str) -> Estimate:
+    """P2N2's and WLS's answers combined node by node by inverse variance."""
+    vm, sv = inverse_variance(fast.vm_pu, fast.sigma_vm_pu, w.vm_pu,  # type: ignore[arg-type]
+                              w.sigma_vm_pu)  # type: ignore[arg-type]
+    wa, va_w = w.va_deg, fast.va_deg
+    d_va = (va_w - wa + 180.0) % 360.0 - 180.0  # P2N2's angle relative to WLS's
+    d, sa = inverse_variance(d_va, fast.sigma_va_deg, np.zeros_like(wa),  # type: ignore[arg-type]
+                             w.sigma_va_deg)  # type: ignore[arg-type]
+    va = (wa + d + 180.0) % 360.0 - 180.0
+    share = _p2n2_weight(fast, w)
+    return Estimate(
+        feeder=w.feeder, v_pu=None, method=COMBINED, sigma_vm_pu=sv, sigma_va_deg=sa,  # type: ignore[arg-type]
+        observable=True, wls=w.wls, model=fast.model, imputed=fast.imputed,
+        ignored=fast.ignored, warnings=list(fast.warnings) + list(w.warnings),
+        polar=(vm, va),
+        reason=(f"observable: {passed}; P2N2 and WLS combined node by node by inverse "
+                f"variance (P2N2's weight: median {share:.3f}, its calibrated sigmas against "
+                "WLS's covariance)"))
+
+
+def _warn_chi2(est: Estimate) -> None:
+    """A ``wls_chi2_failed`` warning where WLS ran and failed its test."""
+    d = est.wls
+    if d is not None and d.converged and not d.chi2_passed and not any(
+            x.get("code") == "wls_chi2_failed" for x in est.warnings):
+        est.warn("wls_chi2_failed", f"WLS's chi-square test failed (J = {d.objective:.4g} > "
+                 f"{d.chi2_threshold:.4g}): the measurements may hold bad data",
+                 objective=float(d.objective), threshold=float(d.chi2_threshold))
 
 
 def fallback_kind(est: Estimate) -> str | None:

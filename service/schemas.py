@@ -220,13 +220,31 @@ class ModelOut(BaseModel):
     version: str | int | None
     sha256: str
     scenario: str
+    plans: list[str] | None = Field(None, description="Where the feeder has a model per "
+                                    "measurement plan: every plan served.")
+    choice: str | None = Field(None, description="Where the feeder has a model per plan: "
+                               "why this one answered the snapshot.")
+
+
+class WarningOut(BaseModel):
+    """What limits an answer's trust (``code``, ``message`` and the code's fields)."""
+
+    model_config = ConfigDict(extra="allow")
+
+    code: Literal["input_out_of_range", "wls_chi2_failed", "uncalibrated"] = Field(
+        description="input_out_of_range: an input outside the model's training range (with "
+        "input, feature, value, range [lo, hi], excess_sigmas: training standard deviations "
+        "beyond it), the sigmas widened; wls_chi2_failed: WLS's chi-square test failed (with "
+        "objective, threshold); uncalibrated: the model has no calibration, no sigmas.")
+    message: str
 
 
 class EstimateOut(BaseModel):
     """Every node's voltage phasor and how it was obtained (same as ``dsse estimate``)."""
 
     feeder: str
-    method_used: Literal["p2n2", "wls"]
+    method_used: Literal["p2n2", "wls", "p2n2+wls"] = Field(
+        description="p2n2+wls: auto combined both node by node by inverse variance.")
     observable: bool | None = Field(description="Whether the snapshot made the feeder "
                                     "observable; null where not checked (p2n2 asked for).")
     reason: str = Field(description="Why this method answered.")
@@ -236,6 +254,8 @@ class EstimateOut(BaseModel):
     imputed: list[str] = Field(description="Model inputs missing from the snapshot, filled "
                                "with their training defaults.")
     ignored: list[str] = Field(description="Measurements the model does not use.")
+    warnings: list[WarningOut] = Field(description="What limits this answer's trust; an "
+                                       "answer without sigmas always has one.")
     elapsed_ms: float
 
 
@@ -256,7 +276,7 @@ class ColumnarBatchOut(BaseModel):
 
     feeder: str
     nodes: list[NodeOut]
-    method_used: list[Literal["p2n2", "wls"]]
+    method_used: list[Literal["p2n2", "wls", "p2n2+wls"]]
     observable: list[bool | None]
     reason: list[str]
     vm_pu: list[list[float | None]]
@@ -267,6 +287,7 @@ class ColumnarBatchOut(BaseModel):
     model: list[ModelOut | None]
     imputed: list[list[str]]
     ignored: list[list[str]]
+    warnings: list[list[WarningOut]]
     elapsed_ms: float
 
 

@@ -9,6 +9,13 @@ the run's seed):
             the zero injections; unobservable snapshots are counted, not scored
     pawnn   the physics-aware network (admittance mask in every layer)
     p2n2    the pruned physics-aware network
+    auto    the service's answer (``service.policy``, method auto) from the exported and
+            calibrated P2N2 and WLS, on the snapshots WLS is scored on
+
+P2N2 also reports ``coverage_90``: the pooled share of node-phases whose true magnitude
+lies within ±1.645 of its calibrated sigmas (the answer the service gives), with the
+per-node shares' range (``coverage_90_node_min``/``max``) and the share of nodes within
+0.80-0.97 (``coverage_90_nodes_ok``).
 
 Each method reports ``nu`` (the paper's figure: mean over snapshots of the sum over
 nodes of the squared magnitude error, p.u.^2), ``mae_pu``, ``rmse_pu``, ``max_pu``,
@@ -28,6 +35,7 @@ from typing import Any
 import numpy as np
 
 from grid.errors import ConvergenceError, NotObservableError
+from grid.estimate import Estimate
 from grid.util import median_ms
 from training.baselines import MeanBaseline, RidgeBaseline
 from training.dataset import STREAM_TEST, STREAM_TRAIN, Dataset, Split
@@ -110,6 +118,76 @@ def _evaluate_wls(ds: Dataset, rows: np.ndarray, seed: int, max_snapshots: int |
     return out
 
 
+def evaluate_served(ds: Dataset, rows: np.ndarray, seed: int, model: Any,
+                    wls_max: int | None = 500, auto: bool = True) -> dict[str, dict[str, Any]]:
+    """A model as the service runs it: P2N2's coverage and ``auto``'s figures.
+
+    Args:
+        ds: the dataset (the plan of the snapshots).
+        rows: the test rows.
+        seed: the test noise seed.
+        model: the service's model (:class:`service.p2n2.P2N2Model`, or the feeder's
+            :class:`service.registry.PlanModels`, which picks one per snapshot).
+        wls_max: ``auto`` is scored on the first this many rows (WLS runs in it).
+        auto: score ``auto`` too.
+
+    Returns:
+        ``{"p2n2": coverage figures, "auto": metrics and the methods it answered with}``.
+    """
+    from threadpoolctl import threadpool_limits
+
+    from grid.calibration import Z_90, coverage_share
+    from grid.errors import DsseError
+    from service import policy
+
+    vals, sig = test_measurements(ds, rows, seed)
+    batch = [ds.plan.to_measurements(vals[k], sig[k]) for k in range(len(rows))]
+    vm_t, va_t = ds.targets(rows)
+    out: dict[str, dict[str, Any]] = {}
+    ests = model.estimate_many(batch)
+    for e in ests:
+        if isinstance(e, DsseError):
+            raise e
+    out["p2n2"] = {"models": sorted({e.model["scenario"] for e in ests})}
+    if ests and ests[0].sigma_vm_pu is not None:
+        vm = np.stack([e.vm_pu for e in ests])
+        sv = np.stack([e.sigma_vm_pu for e in ests])  # type: ignore[misc]
+        pooled, per_node = coverage_share(vm - vm_t, sv, Z_90)
+        out["p2n2"] |= {"coverage_90": pooled, "coverage_90_node_min": float(per_node.min()),
+                       "coverage_90_node_max": float(per_node.max()),
+                       "coverage_90_nodes_ok": float(((per_node >= 0.8)
+                                                      & (per_node <= 0.97)).mean()),
+                       "warned": sum(bool(e.warnings) for e in ests)}
+    if not auto:
+        return out
+    n = len(rows) if not wls_max else min(wls_max, len(rows))
+    with threadpool_limits(limits=1):
+        outs = policy.estimate_outcomes(ds.feeder, model, batch[:n], "auto")
+    ok = [k for k, o in enumerate(outs) if isinstance(o, Estimate)]
+    if not ok:
+        out["auto"] = {"nu": None, "snapshots": n, "estimated": 0}
+        return out
+    got = [outs[k] for k in ok]
+    vm = np.stack([e.vm_pu for e in got])  # type: ignore[union-attr]
+    va = np.stack([e.va_deg for e in got])  # type: ignore[union-attr]
+    res = {**metrics(vm, vm_t[ok], va, va_t[ok]), "estimated": len(ok), "tried": n}
+    used: dict[str, int] = {}
+    warned: dict[str, int] = {}
+    for e in got:
+        used[e.method] = used.get(e.method, 0) + 1  # type: ignore[union-attr]
+        for code in {w["code"] for w in e.warnings}:  # type: ignore[union-attr]
+            warned[code] = warned.get(code, 0) + 1
+    res["methods"] = used
+    res["warned"] = warned
+    if all(e.sigma_vm_pu is not None for e in got):  # type: ignore[union-attr]
+        sv = np.stack([e.sigma_vm_pu for e in got])  # type: ignore[union-attr]
+        res["coverage_90"] = coverage_share(vm - vm_t[ok], sv, Z_90)[0]
+    p2 = np.stack([ests[k].vm_pu for k in ok])
+    res["p2n2_nu_same_snapshots"] = float(((p2 - vm_t[ok]) ** 2).sum(axis=1).mean())
+    out["auto"] = res
+    return out
+
+
 def _onnx_ms(res: TrainResult, x: np.ndarray) -> float:
     from training.export import INPUT_NAME, export_onnx, onnx_session
 
@@ -122,11 +200,14 @@ def _onnx_ms(res: TrainResult, x: np.ndarray) -> float:
 
 def evaluate_methods(ds: Dataset, split: Split, seed: int, nets: dict[str, TrainResult],
                      wls: bool = True, wls_max: int | None = None,
-                     rows: np.ndarray | None = None) -> dict[str, dict[str, Any]]:
+                     rows: np.ndarray | None = None, served: bool = True,
+                     ) -> dict[str, dict[str, Any]]:
     """Every method on the same test rows (``split.test`` unless ``rows`` is given).
 
     The baselines are fitted on the split's training rows of ``ds`` (whose normalization
-    the networks' training fitted); the networks are evaluated as trained.
+    the networks' training fitted); the networks are evaluated as trained. With
+    ``served``, P2N2 is also exported and calibrated, and scored as the service runs it
+    (its coverage; ``auto`` where ``wls``).
     """
     test = split.test if rows is None else rows
     x = test_inputs(ds, test, seed)
@@ -152,6 +233,20 @@ def evaluate_methods(ds: Dataset, split: Split, seed: int, nets: dict[str, Train
         out[arch] = {**metrics(vm, vm_t, va, va_t), "ms_per_snapshot": _onnx_ms(res, x),
                      "params": int(res.model.n_params()),
                      "train_seconds": round(res.seconds, 1), "best_epoch": res.best_epoch}
+    if served and "p2n2" in nets:
+        from service.p2n2 import P2N2Model
+        from training.export import export
+
+        with tempfile.TemporaryDirectory() as tmp:
+            _, man = export(nets["p2n2"], tmp)
+            model = P2N2Model(tmp, ds.feeder, manifest_path=man)
+            got = evaluate_served(ds, test, seed, model, wls_max, auto=wls)
+        out["p2n2"].update(got.get("p2n2", {}))
+        if "auto" in got:
+            out["auto"] = got["auto"]
+            w = out.get("wls", {})
+            if w.get("nu") is not None and w.get("estimated") == w.get("tried"):
+                out["auto"]["wls_nu_same_snapshots"] = w["nu"]
     return out
 
 
@@ -258,12 +353,22 @@ def summary_rows(results: dict[str, Any], methods: Sequence[str]) -> list[list[s
     return rows
 
 
-def evaluate_shipped(model_dir: str | Path, wls_max: int | None = 500) -> dict[str, Any]:
-    """Score a model folder's P2N2 (through onnxruntime), WLS and the baselines.
+def evaluate_shipped(model_dir: str | Path, wls_max: int | None = 500,
+                     manifest_name: str = "manifest.json",
+                     data_dir: str | Path | None = None) -> dict[str, Any]:
+    """Score a model folder's P2N2 (through onnxruntime), WLS, ``auto`` and the baselines.
 
     The held-out snapshots are the test rows of the split the model was trained with
     (kind and seed from its manifest), drawn with the test noise stream, so the figures
-    are comparable with those of ``dsse reproduce``.
+    are comparable with those of ``dsse reproduce``. ``auto`` is the service's answer
+    (with every plan model of the folder, as the service loads them) on the snapshots
+    WLS is scored on.
+
+    Args:
+        model_dir: the model folder.
+        wls_max: WLS and ``auto`` on at most this many test snapshots.
+        manifest_name: which of the folder's models (``manifest.<plan>.json``).
+        data_dir: the folder whose truth the model was trained on (default ``model_dir``).
 
     Raises:
         DsseError: no manifest, or no truth and the feeder cannot be simulated.
@@ -276,18 +381,19 @@ def evaluate_shipped(model_dir: str | Path, wls_max: int | None = 500) -> dict[s
     from training.export import INPUT_NAME, onnx_session
 
     model_dir = Path(model_dir)
-    man_path = model_dir / "manifest.json"
+    man_path = model_dir / manifest_name
     if not man_path.is_file():
-        raise DsseError(f"no manifest.json in {model_dir}: train or reproduce first")
+        raise DsseError(f"no {manifest_name} in {model_dir}: train or reproduce first")
     man = json.loads(man_path.read_text())
     training = man.get("training", {}) or {}
     repro = man.get("reproduce", {}) or {}
     kind = repro.get("split") or training.get("split") or "random"
     seed = int(repro.get("seed", training.get("seed", 0)))
+    data = Path(data_dir) if data_dir is not None else model_dir
     try:
-        truth = Truth.load(model_dir, mmap=False)
+        truth = Truth.load(data, mmap=False)
     except DsseError:
-        truth = simulate(model_dir, progress=True)
+        truth = simulate(data, progress=True)
     ds = Dataset.load(model_dir, Scenario.from_dict(man["scenario"]), truth=truth)
     ids = [i["id"] for i in man["inputs"]]
     if ids != list(ds.layout.ids):
@@ -314,4 +420,19 @@ def evaluate_shipped(model_dir: str | Path, wls_max: int | None = 500) -> dict[s
     vm, va = RidgeBaseline.fit(xn_tr, tr_vm, tr_va).predict(ds.normalize(x))
     out["ridge"] = metrics(vm, vm_t, va, va_t)
     out["wls"] = evaluate_wls(ds, test, seed, wls_max)
+    from service.p2n2 import P2N2Model
+    from service.registry import load_entry
+
+    # P2N2: this manifest's model; auto: the feeder's models as the service loads them
+    alone = P2N2Model(model_dir, ds.feeder, manifest_path=man_path)
+    served = evaluate_served(ds, test, seed, alone, wls_max, auto=False)
+    entry = load_entry(model_dir, max_measurements=1_000_000)
+    if entry.model is None:
+        raise DsseError(f"{model_dir}: the service cannot load it: {entry.reason}")
+    served["auto"] = evaluate_served(ds, test, seed, entry.model, wls_max)["auto"]
+    out["p2n2"].update(served.get("p2n2", {}))
+    if "auto" in served:
+        out["auto"] = served["auto"]
+        if out["wls"].get("nu") is not None:
+            out["auto"]["wls_nu_same_snapshots"] = out["wls"]["nu"]
     return out

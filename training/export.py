@@ -11,7 +11,12 @@ output normalisation. The manifest::
      "input_size", "outputs": {"nodes": [...]},
      "onnx": {"file", "sha256", "input": "x", "outputs": ["vm_pu", "va_deg"], "opset"},
      "training_data_sha256", "metrics": {...}, "params", "version",
-     "model": {...}, "training": {...}, "topology": {...}}
+     "model": {...}, "training": {...}, "topology": {...},
+     "calibration": {...}}
+
+Every input also keeps its training range (``min``, ``max`` per feature), and
+``calibration`` the per-node sigmas fitted on the validation snapshots
+(:mod:`training.calibrate`, :mod:`grid.calibration`).
 """
 
 from __future__ import annotations
@@ -193,7 +198,8 @@ def manifest(res: TrainResult, onnx_path: Path, extra: dict[str, Any] | None = N
 
 def export(res: TrainResult, out_dir: str | Path, onnx_name: str | None = None,
            manifest_name: str | None = None, check_rows: int = 256,
-           extra: dict[str, Any] | None = None) -> tuple[Path, Path]:
+           extra: dict[str, Any] | None = None, calibrate: bool = True,
+           ) -> tuple[Path, Path]:
     """Export a trained model: ONNX file and manifest beside it.
 
     Args:
@@ -204,6 +210,7 @@ def export(res: TrainResult, out_dir: str | Path, onnx_name: str | None = None,
             otherwise, when None.
         check_rows: test snapshots on which onnxruntime must match torch.
         extra: keys added to the manifest.
+        calibrate: fit the per-node sigmas and record the inputs' training range.
 
     Raises:
         ModelError: the graph is invalid or onnxruntime disagrees with torch.
@@ -220,6 +227,11 @@ def export(res: TrainResult, out_dir: str | Path, onnx_name: str | None = None,
         raise ModelError(f"{onnx_path}: onnxruntime differs from torch by {diff:.3g}")
     doc = manifest(res, onnx_path, extra)
     doc["onnx"]["parity_max_abs"] = diff
+    if calibrate and res.split.val.size:
+        from training.calibrate import apply
+        from training.calibrate import calibrate as fit
+
+        apply(doc, *fit(res.dataset, res.split, res.config.seed, onnx_path))
     name = manifest_name or ("manifest.json" if arch == "p2n2" else f"{arch}.manifest.json")
     man_path = out / name
     man_path.write_text(json.dumps(doc, indent=1) + "\n")

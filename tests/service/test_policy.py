@@ -1,4 +1,4 @@
-"""The estimator policy: auto picks WLS where it can vouch for its answer, P2N2 otherwise."""
+"""The estimator policy: auto combines P2N2 and WLS where both vouch for their answers."""
 
 from __future__ import annotations
 
@@ -35,12 +35,29 @@ def served(request: pytest.FixtureRequest, make_client: Callable[..., TestClient
     return make_client(models_dir=models)
 
 
-def test_auto_picks_wls_on_an_observable_snapshot(served: TestClient,
-                                                  snapshot: Callable[..., dict[str, Any]]) -> None:
-    doc = served.post(URL, json=snapshot("1", 4242)).json()
-    assert doc["method_used"] == "wls", doc["reason"]
+def _calibrated(served: TestClient, body: dict[str, Any]) -> bool:
+    """Whether the served model gives sigmas (the trained one; the stand-in has none)."""
+    doc = served.post(URL, params={"method": "p2n2"}, json=body).json()
+    return doc["voltages"][0]["sigma_vm_pu"] is not None
+
+
+def _auto_method(served: TestClient, body: dict[str, Any]) -> str:
+    """What auto answers an observable snapshot with: the combination where P2N2 has sigmas."""
+    return "p2n2+wls" if _calibrated(served, body) else "wls"
+
+
+def test_auto_on_an_observable_snapshot(served: TestClient,
+                                        snapshot: Callable[..., dict[str, Any]]) -> None:
+    body = snapshot("1", 4242)
+    doc = served.post(URL, json=body).json()
+    assert doc["method_used"] == _auto_method(served, body), doc["reason"]
     assert doc["observable"] is True
     assert doc["reason"].startswith("observable: WLS from P2N2's estimate converged")
+    if doc["method_used"] == "p2n2+wls":
+        assert "combined node by node by inverse variance" in doc["reason"]
+        assert doc["warnings"] == []
+    else:
+        assert "no calibrated sigmas" in doc["reason"]
     assert doc["wls"]["converged"] and doc["wls"]["chi2_passed"]
     assert doc["model"]["arch"] == "p2n2"  # P2N2 gave the start
     assert all(v["sigma_vm_pu"] is not None for v in doc["voltages"])
@@ -84,10 +101,11 @@ def test_auto_accepts_measurements_the_model_does_not_know(
 
 def test_metrics_count_choices_and_fallbacks(served: TestClient,
                                              snapshot: Callable[..., dict[str, Any]]) -> None:
+    method = _auto_method(served, snapshot("1", 4242))
     served.post(URL, json=snapshot("1", 4242))
     served.post(URL, json=snapshot("3", 4242))
     text = served.get("/metrics").text
-    assert 'dsse_auto_choices_total{feeder="ieee123",method="wls"}' in text
+    assert f'dsse_auto_choices_total{{feeder="ieee123",method="{method}"}}' in text
     assert 'dsse_auto_fallbacks_total{feeder="ieee123",reason="not_observable"}' in text
     assert 'dsse_unobservable_snapshots_total{feeder="ieee123"}' in text
     assert 'dsse_estimate_duration_seconds_count{feeder="ieee123",method="p2n2",status="ok"}' \
@@ -101,7 +119,8 @@ def test_auto_batch_equals_single_calls(served: TestClient,
     r = served.post(URL + "/batch", json={"snapshots": bodies})
     assert r.status_code == 200, r.text
     many = r.json()["estimates"]
-    assert [e["method_used"] for e in many] == ["wls", "p2n2", "wls"]
+    method = _auto_method(served, bodies[0])
+    assert [e["method_used"] for e in many] == [method, "p2n2", method]
     for body, est in zip(bodies, many, strict=True):
         one = served.post(URL, json=body).json()
         one.pop("elapsed_ms")

@@ -1,0 +1,86 @@
+"""Calibration math: split-conformal sigmas, missing-meter factors, the guard, combining."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from grid.calibration import (
+    Z_90,
+    Calibration,
+    conformal_quantile,
+    coverage_share,
+    fit_calibration,
+    inverse_variance,
+)
+
+
+def test_conformal_quantile_is_the_finite_sample_rank() -> None:
+    a = np.arange(1.0, 20.0)  # n = 19: ceil(20 * 0.9) = 18th smallest
+    assert conformal_quantile(a) == 18.0
+    assert conformal_quantile(np.arange(1.0, 5.0)) == 4.0  # ceil(5 * 0.9) = 5 > n: the largest
+    cols = np.stack([a, 10 * a], axis=1)
+    assert conformal_quantile(cols, axis=0).tolist() == [18.0, 180.0]
+
+
+def test_sigmas_cover_ninety_percent_of_fresh_residuals_per_node() -> None:
+    rng = np.random.default_rng(3)
+    scale = np.array([1e-5, 1e-4, 3e-4, 1e-3])
+    # heavy-tailed residuals: the conformal quantile needs no Gaussian assumption
+    cal = fit_calibration(rng.standard_t(4, (4000, 4)) * scale,
+                          rng.standard_t(4, (4000, 4)) * scale)
+    pooled, per_node = coverage_share(rng.standard_t(4, (20000, 4)) * scale,
+                                      cal.sigma_vm_pu, Z_90)
+    assert 0.89 <= pooled <= 0.91
+    assert np.all((per_node > 0.885) & (per_node < 0.915))
+    assert np.allclose(cal.sigma_vm_pu / scale, cal.sigma_vm_pu[0] / scale[0], rtol=0.1)
+
+
+def test_missing_meter_factors_grow_and_extrapolate() -> None:
+    rng = np.random.default_rng(4)
+    base = rng.normal(0, 1e-4, (3000, 5))
+    missing = [(k, rng.normal(0, 1e-4 * (1 + 0.1 * k), (3000, 5)),
+                rng.normal(0, 1e-3, (3000, 5))) for k in (1, 2, 3)]
+    cal = fit_calibration(base, rng.normal(0, 1e-3, (3000, 5)), missing)
+    assert cal.missing_scale_vm[0] == 1.0
+    assert np.all(np.diff(cal.missing_scale_vm) >= 0)
+    assert cal.missing_scale_vm[3] == pytest.approx(1.3, rel=0.05)
+    f_vm, _ = cal.scale_for_missing(np.array([0, 3, 5]))
+    slope = cal.missing_scale_vm[3] - cal.missing_scale_vm[2]
+    assert f_vm[0] == 1.0 and f_vm[1] == cal.missing_scale_vm[3]
+    assert f_vm[2] == pytest.approx(cal.missing_scale_vm[3] + 2 * slope)
+
+
+def test_guard_measures_the_excess_in_training_standard_deviations() -> None:
+    n = 3
+    cal = Calibration(np.full(n, 1e-4), np.full(n, 1e-2), np.ones(1), np.ones(1),
+                      lo=np.array([0.9, -1.0]), hi=np.array([1.1, 1.0]),
+                      std=np.array([0.01, 0.5]), voltage=np.array([True, False]))
+    x = np.array([[1.0, 0.0], [1.18, -2.0], [0.85, 1.2]])
+    e = cal.excess(x)
+    assert e[0].tolist() == [0.0, 0.0]
+    assert e[1] == pytest.approx([8.0, 2.0])
+    assert e[2] == pytest.approx([5.0, 0.4])
+
+
+def test_manifest_round_trip_and_refusal() -> None:
+    cal = fit_calibration(np.random.default_rng(0).normal(0, 1e-4, (100, 2)),
+                          np.random.default_rng(1).normal(0, 1e-2, (100, 2)))
+    inputs = [{"id": "v", "features": ["v_re_pu", "v_im_pu"], "min": [0.9, -0.1],
+               "max": [1.1, 0.1], "std": [0.01, 0.01]}]
+    doc = {"calibration": cal.to_json(), "inputs": inputs}
+    back = Calibration.from_manifest(doc, 2)
+    assert back is not None and np.allclose(back.sigma_vm_pu, cal.sigma_vm_pu)
+    assert back.voltage.tolist() == [True, True]  # type: ignore[union-attr]
+    assert Calibration.from_manifest({"inputs": inputs}, 2) is None
+    with pytest.raises(ValueError, match="3 values"):
+        Calibration.from_manifest(doc, 3)
+
+
+def test_inverse_variance_prefers_the_precise_estimate() -> None:
+    a, b = np.array([1.00, 1.00]), np.array([1.02, 1.00])
+    x, s = inverse_variance(a, np.array([1e-4, 1e-3]), b, np.array([1e-3, 1e-3]))
+    assert x[0] == pytest.approx(1.00 + 0.02 / 101)
+    assert x[1] == pytest.approx(1.00)
+    assert s[1] == pytest.approx(1e-3)  # fully correlated: no gain claimed
+    assert 1e-4 <= s[0] <= 1e-3

@@ -1,0 +1,74 @@
+"""A small feeder end to end: train, export with calibration, and the sigmas cover the truth."""
+
+from __future__ import annotations
+
+import json
+from dataclasses import replace
+
+import numpy as np
+import pytest
+
+from tests.feeders import write_generated_feeder
+from training.dataset import Dataset, Missing
+from training.models import ModelConfig
+from training.train import TrainConfig, train
+
+STEPS = 1200
+pytestmark = pytest.mark.slow  # a simulated feeder and a trained network (under a minute)
+
+
+@pytest.fixture(scope="module")
+def small(tmp_path_factory):
+    """A generated feeder (PMU at m3), its first STEPS steps, a tiny P2N2 exported."""
+    from training.export import export
+    from training.opendss import import_feeder, write_feeder
+    from training.simulate import simulate
+
+    root = tmp_path_factory.mktemp("calib")
+    dss = write_generated_feeder(root / "dss")
+    folder = root / "gen"
+    write_feeder(import_feeder(dss, ["m3"], name="gen"), folder)
+    simulate(folder, snapshots=STEPS, workers=1, progress=False)
+    ds = Dataset.load(folder, "1")
+    cfg = TrainConfig(model=ModelConfig(arch="p2n2", width=1, skip="field"), epochs=3,
+                      batch_size=64, patience=10, skip_draws=2, skip_lr_scale=0.0,
+                      max_seconds=60, missing=Missing(share=0.3, max_count=3))
+    res = train(ds, replace(cfg, seed=1))
+    export(res, folder)
+    return folder, res
+
+
+def test_export_writes_a_calibration_and_training_ranges(small) -> None:
+    folder, res = small
+    man = json.loads((folder / "manifest.json").read_text())
+    cal = man["calibration"]
+    n = res.dataset.feeder.n_nodes
+    assert cal["rows"] == res.split.val.size
+    assert len(cal["sigma_vm_pu"]) == n and min(cal["sigma_vm_pu"]) > 0
+    assert cal["missing_scale_vm"][0] == 1.0 and len(cal["missing_scale_vm"]) >= 2
+    for item in man["inputs"]:
+        assert len(item["min"]) == len(item["features"])
+        assert all(lo <= m <= hi for lo, m, hi in zip(item["min"], item["mean"], item["max"],
+                                                      strict=True))
+
+
+def test_served_sigmas_cover_the_test_snapshots(small) -> None:
+    from grid.calibration import Z_90, coverage_share
+    from service.p2n2 import P2N2Model
+    from training.evaluate import test_measurements
+
+    folder, res = small
+    ds, rows = res.dataset, res.split.test
+    model = P2N2Model(folder, ds.feeder)
+    vals, sig = test_measurements(ds, rows, res.config.seed)
+    ests = model.estimate_batch([ds.plan.to_measurements(vals[k], sig[k])
+                                 for k in range(len(rows))])
+    vm = np.stack([e.vm_pu for e in ests])
+    sv = np.stack([e.sigma_vm_pu for e in ests])
+    vm_t, _ = ds.targets(rows)
+    pooled, per_node = coverage_share(vm - vm_t, sv, Z_90)
+    # 120 test snapshots: the pooled share within a few points of 90 %, most nodes near it
+    assert 0.85 <= pooled <= 0.95, pooled
+    assert np.median(per_node) == pytest.approx(0.9, abs=0.06)
+    # the calibration's own figure is not the test's: a sigma half as large misses
+    assert coverage_share(vm - vm_t, sv / 2, Z_90)[0] < 0.75
