@@ -132,8 +132,12 @@ def train(
         help="torch threads (1 is fastest on a shared 2-core machine).")] = 1,
     budget_s: Annotated[float | None, typer.Option(
         "--budget-s", help="Stop training after this many seconds (default 200).")] = None,
+    as_plan: Annotated[bool, typer.Option(
+        "--as-plan", help="Export as one more plan's model beside the folder's default "
+        "(p2n2.<scenario>.onnx + manifest.<scenario>.json): the service picks it for "
+        "snapshots of that plan.")] = False,
 ) -> None:
-    """Train P2N2 or PAWNN on the simulated truth and export ONNX + manifest."""
+    """Train P2N2 or PAWNN on the simulated truth and export ONNX + manifest (calibrated)."""
     from dataclasses import replace
 
     from training.dataset import SPLITS, Dataset
@@ -160,7 +164,10 @@ def train(
     from training.train import train as run
 
     res = run(ds, cfg, progress=True, desc=f"train {arch} {ds.plan.scenario.name}")
-    onnx_path, man_path = export(res, out or model_dir)
+    name = ds.plan.scenario.name
+    onnx_path, man_path = export(res, out or model_dir,
+                                 onnx_name=f"{arch}.{name}.onnx" if as_plan else None,
+                                 manifest_name=f"manifest.{name}.json" if as_plan else None)
     m = res.metrics
     typer.echo(f"{arch} {ds.plan.scenario.name}: nu {m['nu']:.3g} pu^2, rmse {m['rmse_pu']:.3g} "
                f"pu, angle mae {m['va_mae_deg']:.3g} deg on {m['snapshots']} {m['split']} "

@@ -49,7 +49,7 @@ PAPER_NU = {"1": {"wls": 0.0019, "pawnn": 0.0345, "p2n2": 0.0346},
 PAPER_S = {"1": {"wls": 2.7299, "pawnn": 0.0198, "p2n2": 0.0173},
            "2": {"wls": 2.8212, "pawnn": 0.0189, "p2n2": 0.0171},
            "3": {"wls": None, "pawnn": 0.0172, "p2n2": 0.0156}}
-METHODS = ("mean", "ridge", "wls", "pawnn", "p2n2")
+METHODS = ("mean", "ridge", "wls", "pawnn", "p2n2", "auto")
 QUICK_STEPS = 2500
 
 
@@ -209,6 +209,12 @@ def reproduce(
 
     if ship and not quick:
         export(s1, model_dir, extra={"reproduce": {"split": "random", "seed": seed}})
+        # the other plans' models beside it: the service picks one per snapshot
+        for sc in ("2", "3"):
+            name = trained[sc]["p2n2"].dataset.plan.scenario.name
+            export(trained[sc]["p2n2"], model_dir, onnx_name=f"p2n2.{name}.onnx",
+                   manifest_name=f"manifest.{name}.json",
+                   extra={"reproduce": {"split": "random", "seed": seed}})
 
     from grid.topology import Topology
 
@@ -338,6 +344,8 @@ def render_readme(results: dict[str, Any]) -> str:
             f"{r['p2n2']['ms_per_snapshot']:.3f} ms |")
     lines += ["", "## Every method, every figure", ""]
     lines += _method_table(sc)
+    lines += ["", "## Calibrated sigmas and the service's answer (auto)", ""]
+    lines += _trust_lines(sc)
     lines += ["", "## Chronological split (train on January-November, test on December)", ""]
     lines += _method_table(results["chronological"])
     lines += ["", "## Operating points from a profile seed no model saw (seed 1)", ""]
@@ -362,6 +370,28 @@ def render_readme(results: dict[str, Any]) -> str:
         lines.append(f"![{f}]({f})")
     lines += ["", "## What differs from the paper, and why", "", DIFFERENCES, ""]
     return "\n".join(lines)
+
+
+def _trust_lines(block: dict[str, Any]) -> list[str]:
+    """P2N2's coverage and auto against the better of P2N2 and WLS, per scenario."""
+    out = ["`coverage_90`: the share of node-phases whose true magnitude lies within ±1.645 "
+           "of P2N2's calibrated sigmas (split conformal on the validation snapshots). "
+           "`auto` is the service's answer on the snapshots WLS is scored on, beside P2N2 "
+           "on the same snapshots.", "",
+           "| scenario | coverage_90 | per node (min–max) | auto ν | P2N2 ν (same) | WLS ν "
+           "| auto / min | auto answered with |", "|---|---|---|---|---|---|---|---|"]
+    for s, r in block.items():
+        p, a, w = r.get("p2n2", {}), r.get("auto", {}), r.get("wls", {})
+        if p.get("coverage_90") is None:
+            continue
+        best = [v for v in (a.get("p2n2_nu_same_snapshots"), w.get("nu")) if v is not None]
+        ratio = "–" if a.get("nu") is None or not best else f"{a['nu'] / min(best):.3f}"
+        used = ", ".join(f"{k} {v}" for k, v in sorted(a.get("methods", {}).items()))
+        out.append(f"| {s} | {p['coverage_90']:.3f} | {_fmt(p.get('coverage_90_node_min'))}–"
+                   f"{_fmt(p.get('coverage_90_node_max'))} | {_fmt(a.get('nu'))} | "
+                   f"{_fmt(a.get('p2n2_nu_same_snapshots'))} | {_fmt(w.get('nu'))} | {ratio} | "
+                   f"{used} |")
+    return out
 
 
 def _goal_lines(results: dict[str, Any]) -> list[str]:
