@@ -155,6 +155,15 @@ class P2N2Model:
                 self.manifest, feeder.n_nodes, [f for _, f in self.layout.features])
         except (ValueError, TypeError) as exc:
             raise ModelError(f"{mpath}: calibration: {exc}") from exc
+        cal = self.calibration
+        if cal is not None:
+            self._sigma_vm = cal.sigma_vm_pu.copy()
+            self._sigma_va = cal.sigma_va_deg.copy()
+            self._sigma_vm.flags.writeable = self._sigma_va.flags.writeable = False
+            if cal.lo is not None:
+                # float32 bounds of the guard: the encoded inputs are float32
+                self._hi_margin = (cal.hi + cal.margin_std * cal.std).astype(np.float32)  # type: ignore[operator]
+                self._lo_margin = (cal.lo - cal.margin_std * cal.std).astype(np.float32)  # type: ignore[operator]
         self._prepare_encoding()
         self._smoke_test()
 
@@ -538,12 +547,18 @@ class P2N2Model:
                                   "calibration (re-export it or run 'dsse calibrate'): this "
                                   "answer has no standard deviations"}] for _ in range(n)]
         counts = np.fromiter((len(prep.imputed[b]) for b in prep.ok), dtype=float, count=n)
-        f_vm, f_va = cal.scale_for_missing(counts)
         warnings: list[list[dict[str, Any]]] = [[] for _ in range(n)]
+        x = prep.x[:, :self.layout.n_features]
+        outside = cal.lo is not None and bool(
+            (x > self._hi_margin).any() or (x < self._lo_margin).any())
+        if not outside and not counts.any():  # the common case: the calibrated sigmas
+            return (np.broadcast_to(self._sigma_vm, (n, self.feeder.n_nodes)),
+                    np.broadcast_to(self._sigma_va, (n, self.feeder.n_nodes)), warnings)
+        f_vm, f_va = cal.scale_for_missing(counts)
         widen = np.ones(n)
         shift_pu = np.zeros(n)
-        if cal.lo is not None:
-            x = prep.x[:, :self.layout.n_features].astype(float)
+        if outside:
+            x = x.astype(float)
             excess = cal.excess(x)
             out = excess > cal.margin_std
             if out.any():
