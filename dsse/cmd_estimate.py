@@ -77,12 +77,18 @@ def _policy() -> Any | None:
 
 
 def _model(model_dir: Path, feeder: Any) -> Any | None:
-    """The folder's P2N2 model, or None where it has none."""
+    """The folder's P2N2 model (one per plan, as the service loads them), or None."""
     if not (model_dir / "manifest.json").is_file():
         return None
     from service.p2n2 import P2N2Model
 
-    return P2N2Model(model_dir, feeder)
+    model = P2N2Model(model_dir, feeder)
+    others = sorted(model_dir.glob("manifest.*.json"))
+    if not others:
+        return model
+    from service.registry import PlanModels
+
+    return PlanModels([model, *(P2N2Model(model_dir, feeder, manifest_path=p) for p in others)])
 
 
 @app.command()

@@ -32,6 +32,14 @@ def test_results_document(quick_run):
         # even a few epochs on a month of data learn far more than the mean
         assert by["p2n2"]["nu"] < by["mean"]["nu"] / 50, sc
         assert by["p2n2"]["params"] < by["pawnn"]["params"]
+        # P2N2 as the service runs it: calibrated sigmas covering the test snapshots
+        assert 0.8 < by["p2n2"]["coverage_90"] < 0.97, sc
+        assert by["auto"]["nu"] > 0 and by["auto"]["estimated"] == by["auto"]["tried"]
+    auto1 = res["scenarios"]["1"]["auto"]
+    assert auto1["methods"].get("p2n2+wls", 0) > auto1["tried"] / 2
+    assert auto1["nu"] <= 1.05 * min(auto1["p2n2_nu_same_snapshots"],
+                                      res["scenarios"]["1"]["wls"]["nu"])
+    assert set(res["scenarios"]["3"]["auto"]["methods"]) == {"p2n2"}  # unobservable
     assert res["scenarios"]["3"]["wls"]["nu"] is None
     assert res["scenarios"]["3"]["wls"]["unobservable"] == res["scenarios"]["3"]["wls"]["tried"]
     assert res["scenarios"]["1"]["wls"]["unobservable"] == 0
