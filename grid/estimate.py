@@ -26,6 +26,8 @@ with a ``code`` and a ``message``:
                          ``feature``, ``value``, ``range`` [lo, hi], ``excess_sigmas``:
                          training standard deviations beyond the range); sigmas widened
     wls_chi2_failed      WLS's chi-square test failed (``objective``, ``threshold``)
+    estimates_disagree   auto's P2N2 and WLS answers differ beyond their sigmas
+                         (``median_z``); WLS answered
     uncalibrated         the model has no calibration: no sigmas
 """
 

@@ -14,6 +14,8 @@ The answer is the better of what is known, with the reason saying which and why:
   below one half), or failed its chi-square test, WLS answers alone, carrying P2N2's
   ``input_out_of_range`` warnings (and ``wls_chi2_failed`` if so); else the combination
   does, with the warnings.
+- the two disagree beyond their sigmas (:data:`DISAGREE_Z`): WLS answers, with an
+  ``estimates_disagree`` warning.
 - WLS's chi-square test failed: P2N2 answers, with a ``wls_chi2_failed`` warning.
 - not observable, WLS did not converge or refused: P2N2 answers.
 
@@ -294,7 +296,30 @@ def _choose(fast: Outcome, w: Outcome) -> Outcome:
     if not have_sigmas:
         w.reason = f"observable: {passed}; P2N2 has no calibrated sigmas, WLS answered"
         return w
+    z = _disagreement(fast, w)
+    if z > DISAGREE_Z:
+        # one of them is wrong; WLS's measurements passed their test, the network is suspect
+        w.warnings = list(fast.warnings) + w.warnings
+        w.warn("estimates_disagree", f"P2N2 and WLS disagree by {z:.1f} combined standard "
+               "deviations (median over nodes): P2N2 may be extrapolating",
+               median_z=round(z, 3))
+        w.reason = (f"observable: {passed}; P2N2 disagrees with it by {z:.1f} combined sigmas "
+                    "(median over nodes): WLS answered")
+        return w
     return _combined(fast, w, passed + range_note)
+
+
+DISAGREE_Z = 4.0
+"""``auto`` answers with WLS alone, warning ``estimates_disagree``, where the median over
+nodes of ``|vm_p2n2 - vm_wls| / sqrt(σ_p2n2² + σ_wls²)`` exceeds this: the two cannot both
+be right. WLS's error is mostly common to every node, so the median is about one normal
+draw; beyond 4 in 1 of 16,000 snapshots that are fine."""
+
+
+def _disagreement(fast: Estimate, w: Estimate) -> float:
+    """Median over nodes of the magnitude difference in combined standard deviations."""
+    s = np.sqrt(np.square(fast.sigma_vm_pu) + np.square(w.sigma_vm_pu))  # type: ignore[arg-type]
+    return float(np.median(np.abs(fast.vm_pu - w.vm_pu) / s))
 
 
 def _p2n2_weight(fast: Estimate, w: Estimate) -> float:

@@ -231,11 +231,14 @@ class WarningOut(BaseModel):
 
     model_config = ConfigDict(extra="allow")
 
-    code: Literal["input_out_of_range", "wls_chi2_failed", "uncalibrated"] = Field(
+    code: Literal["input_out_of_range", "wls_chi2_failed", "estimates_disagree",
+                  "uncalibrated"] = Field(
         description="input_out_of_range: an input outside the model's training range (with "
         "input, feature, value, range [lo, hi], excess_sigmas: training standard deviations "
         "beyond it), the sigmas widened; wls_chi2_failed: WLS's chi-square test failed (with "
-        "objective, threshold); uncalibrated: the model has no calibration, no sigmas.")
+        "objective, threshold); estimates_disagree: auto's P2N2 and WLS differ by more than "
+        "4 combined sigmas (median over nodes; with median_z), WLS answered; uncalibrated: "
+        "the model has no calibration, no sigmas.")
     message: str
 
 
