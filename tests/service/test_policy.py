@@ -209,3 +209,50 @@ def test_choice_when_wls_refuses_the_snapshot(ieee123: Feeder) -> None:
     assert out.reason == ("WLS cannot estimate this snapshot (vm-1-a: no such meter); "
                           "P2N2 answered")
     assert policy.fallback_kind(out) == "wls_error"
+
+
+def _sig(feeder: Feeder, vm: float, s_vm: float, method: str, **kw: Any) -> Estimate:
+    n = feeder.n_nodes
+    return Estimate(feeder=feeder, v_pu=np.full(n, vm, complex), method=method,
+                    sigma_vm_pu=np.full(n, s_vm), sigma_va_deg=np.full(n, 0.01), **kw)
+
+
+def test_choice_combines_by_inverse_variance(ieee123: Feeder) -> None:
+    fast = _sig(ieee123, 1.0, 1e-4, "p2n2", model={"arch": "p2n2"})
+    out = policy._choose(fast, _sig(ieee123, 1.002, 1e-3, "wls", wls=_diag()))
+    assert out.method == "p2n2+wls" and out.warnings == []
+    assert np.allclose(out.vm_pu, 1.0 + 0.002 / 101)
+    assert "P2N2's weight: median 0.990" in out.reason
+    assert out.wls is not None and out.model == {"arch": "p2n2"}
+
+
+def test_choice_wls_when_the_estimates_disagree(ieee123: Feeder) -> None:
+    fast = _sig(ieee123, 1.0, 1e-4, "p2n2")
+    out = policy._choose(fast, _sig(ieee123, 1.01, 1e-3, "wls", wls=_diag()))
+    assert out.method == "wls"
+    (warn,) = out.warnings
+    assert warn["code"] == "estimates_disagree" and warn["median_z"] > policy.DISAGREE_Z
+    assert "disagrees with it by" in out.reason
+
+
+def test_choice_wls_when_an_input_is_out_of_range(ieee123: Feeder) -> None:
+    far = {"code": "input_out_of_range", "input": "pmu-149-va", "excess_sigmas": 20.0}
+    fast = _sig(ieee123, 1.0, 0.05, "p2n2", warnings=[far])  # sigmas widened by the guard
+    out = policy._choose(fast, _sig(ieee123, 1.08, 2e-3, "wls", wls=_diag(passed=False)))
+    assert out.method == "wls"
+    assert [w["code"] for w in out.warnings] == ["input_out_of_range", "wls_chi2_failed"]
+    assert out.reason.startswith("1 input(s) outside P2N2's training range (first "
+                                 "pmu-149-va, 20.0 training standard deviations out)")
+    # barely out, its widened sigmas still far below WLS's: the combination answers
+    near = dict(far, excess_sigmas=3.2)
+    fast = _sig(ieee123, 1.0, 4e-4, "p2n2", warnings=[near])
+    out = policy._choose(fast, _sig(ieee123, 1.0, 2e-3, "wls", wls=_diag()))
+    assert out.method == "p2n2+wls" and out.warnings == [near]
+
+
+def test_choice_chi2_failed_warns(ieee123: Feeder) -> None:
+    fast = _sig(ieee123, 1.0, 1e-4, "p2n2")
+    out = policy._choose(fast, _sig(ieee123, 1.0, 1e-3, "wls", wls=_diag(passed=False)))
+    assert out is fast
+    assert [w["code"] for w in out.warnings] == ["wls_chi2_failed"]
+    assert out.warnings[0]["objective"] == 120.0
