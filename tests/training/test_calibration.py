@@ -26,6 +26,10 @@ def small(tmp_path_factory):
 
     root = tmp_path_factory.mktemp("calib")
     dss = write_generated_feeder(root / "dss")
+    # a feeder without switched state: the capacitor's state is no network input (yet)
+    text = dss.read_text()
+    dss.write_text("\n".join(ln for ln in text.splitlines()
+                             if not ln.lower().startswith("new capacitor")) + "\n")
     folder = root / "gen"
     write_feeder(import_feeder(dss, ["m3"], name="gen"), folder)
     simulate(folder, snapshots=STEPS, workers=1, progress=False)
