@@ -201,8 +201,12 @@ def train(
     max_layers: Annotated[int | None, typer.Option(
         help="Most hidden layers before connections span several hops (0: no cap; "
              "default 40).")] = None,
+    as_plan: Annotated[bool, typer.Option(
+        "--as-plan", help="Export as one more plan's model beside the folder's default "
+        "(p2n2.<scenario>.onnx + manifest.<scenario>.json): the service picks it for "
+        "snapshots of that plan.")] = False,
 ) -> None:
-    """Train P2N2 or PAWNN on the simulated truth and export ONNX + manifest."""
+    """Train P2N2 or PAWNN on the simulated truth and export ONNX + manifest (calibrated)."""
     from dataclasses import replace
 
     from training.dataset import SPLITS, Dataset
@@ -236,7 +240,10 @@ def train(
     from training.train import train as run
 
     res = run(ds, cfg, progress=True, desc=f"train {arch} {ds.plan.scenario.name}")
-    onnx_path, man_path = export(res, out or model_dir)
+    name = ds.plan.scenario.name
+    onnx_path, man_path = export(res, out or model_dir,
+                                 onnx_name=f"{arch}.{name}.onnx" if as_plan else None,
+                                 manifest_name=f"manifest.{name}.json" if as_plan else None)
     m = res.metrics
     typer.echo(f"{arch} {ds.plan.scenario.name}: nu {m['nu']:.3g} pu^2, rmse {m['rmse_pu']:.3g} "
                f"pu, angle mae {m['va_mae_deg']:.3g} deg on {m['snapshots']} {m['split']} "
@@ -271,3 +278,28 @@ def scale(
                    f"{r['describe_s']} s" + (f", train --quick {r['train_quick_s']} s, nu "
                                              f"{r['nu']:.3g}" if "nu" in r else ""))
     typer.echo(f"wrote {out.with_suffix('.md')} and {out.with_suffix('.json')}")
+
+
+@app.command()
+@friendly
+def calibrate(
+    model_dir: Annotated[Path, typer.Argument(help="Model folder (manifest and ONNX file).")],
+    data: Annotated[Path | None, typer.Option(
+        help="Folder whose truth/ the model was trained on (default: MODEL_DIR).")] = None,
+    manifest: Annotated[str, typer.Option(help="The manifest's file name.")] = "manifest.json",
+) -> None:
+    """Fit an exported model's per-node sigmas and record its inputs' training range.
+
+    Only the manifest changes (the network is kept as it is): split-conformal sigmas
+    from the validation snapshots of the model's own split, factors for missing meters,
+    and every input's training minimum and maximum for the out-of-range guard.
+    """
+    import numpy as np
+
+    from training.calibrate import calibrate_folder
+
+    cal = calibrate_folder(model_dir, data, manifest)
+    sv = np.asarray(cal["sigma_vm_pu"])
+    typer.echo(f"calibrated {model_dir / manifest} on {cal['rows']} validation snapshots: "
+               f"sigma_vm_pu median {np.median(sv):.3g}, max {sv.max():.3g} p.u.; "
+               f"10 meters missing: x{cal['missing_scale_vm'][-1]:.2f}")
