@@ -99,7 +99,15 @@ paths:
               schema:
                 $ref: '#/components/schemas/ErrorOut'
         '503':
-          description: The feeder (or the service) is not ready.
+          description: 'The feeder (or the service) is not ready (code feeder_unavailable), or the service
+            is at capacity (code overloaded: the estimation queue, DSSE_MAX_QUEUE, is full; send again
+            after Retry-After seconds).'
+          headers:
+            Retry-After:
+              description: 'With code overloaded: seconds to wait before sending again.'
+              schema:
+                type: integer
+                minimum: 1
           content:
             application/json:
               schema:
@@ -195,7 +203,15 @@ paths:
               schema:
                 $ref: '#/components/schemas/ErrorOut'
         '503':
-          description: The feeder (or the service) is not ready.
+          description: 'The feeder (or the service) is not ready (code feeder_unavailable), or the service
+            is at capacity (code overloaded: the estimation queue, DSSE_MAX_QUEUE, is full; send again
+            after Retry-After seconds).'
+          headers:
+            Retry-After:
+              description: 'With code overloaded: seconds to wait before sending again.'
+              schema:
+                type: integer
+                minimum: 1
           content:
             application/json:
               schema:
@@ -233,7 +249,15 @@ paths:
               schema:
                 $ref: '#/components/schemas/ErrorOut'
         '503':
-          description: The feeder (or the service) is not ready.
+          description: 'The feeder (or the service) is not ready (code feeder_unavailable), or the service
+            is at capacity (code overloaded: the estimation queue, DSSE_MAX_QUEUE, is full; send again
+            after Retry-After seconds).'
+          headers:
+            Retry-After:
+              description: 'With code overloaded: seconds to wait before sending again.'
+              schema:
+                type: integer
+                minimum: 1.0
           content:
             application/json:
               schema:
@@ -289,7 +313,15 @@ paths:
               schema:
                 $ref: '#/components/schemas/ErrorOut'
         '503':
-          description: The feeder (or the service) is not ready.
+          description: 'The feeder (or the service) is not ready (code feeder_unavailable), or the service
+            is at capacity (code overloaded: the estimation queue, DSSE_MAX_QUEUE, is full; send again
+            after Retry-After seconds).'
+          headers:
+            Retry-After:
+              description: 'With code overloaded: seconds to wait before sending again.'
+              schema:
+                type: integer
+                minimum: 1
           content:
             application/json:
               schema:

@@ -1,6 +1,9 @@
 """``dsse serve`` and ``dsse openapi``: run the estimation service, write its schema.
 
 Only the service's dependencies are imported here (no torch, no OpenDSS).
+
+With ``--workers N`` each worker binds its own ``SO_REUSEPORT`` socket
+(:mod:`dsse.serve_workers`), so that connections are spread over the workers.
 """
 
 from __future__ import annotations
@@ -8,7 +11,7 @@ from __future__ import annotations
 import json
 import os
 from pathlib import Path
-from typing import Annotated
+from typing import Annotated, Any
 
 import typer
 
@@ -44,8 +47,18 @@ def serve(
     except ValueError as exc:  # pydantic's ValidationError: a DSSE_* variable is malformed
         fail(f"invalid settings: {exc}")
         return
-    uvicorn.run(APP_FACTORY, factory=True, host=host, port=port, workers=workers,
-                log_level=settings.log_level, access_log=False, proxy_headers=False)
+    options: dict[str, Any] = {"factory": True, "host": host, "port": port,
+                               "log_level": settings.log_level, "access_log": False,
+                               "proxy_headers": False}
+    if workers == 1:
+        uvicorn.run(APP_FACTORY, **options)
+        return
+    from dsse.serve_workers import port_free, run_workers
+
+    problem = port_free(host, port)
+    if problem:
+        fail(f"cannot listen on {host}:{port}: {problem}")
+    run_workers(uvicorn.Config(APP_FACTORY, workers=workers, **options))
 
 
 @app.command()

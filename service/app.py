@@ -22,6 +22,7 @@ from starlette.concurrency import run_in_threadpool
 from threadpoolctl import threadpool_limits
 
 from service.errors import install_handlers
+from service.executor import EstimationPool
 from service.latest import LatestEstimates
 from service.metrics import Metrics
 from service.middleware import RequestContextMiddleware
@@ -77,6 +78,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         import scipy.linalg  # noqa: F401
 
         threadpool_limits(limits=1, user_api="blas")
+        app.state.pool = EstimationPool(settings.estimate_threads, settings.max_queue)
         app.state.registry = await run_in_threadpool(
             Registry.load, settings.models_dir, settings.max_measurements, settings.onnx_threads,
             settings.onnx_batch_threads)
@@ -86,12 +88,14 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         gc.freeze()
         yield
         app.state.registry = None
+        app.state.pool.shutdown()
 
     app = FastAPI(title="dsse", version=_version(), description=DESCRIPTION, lifespan=lifespan)
     app.state.settings = settings
     app.state.metrics = Metrics()
     app.state.latest = LatestEstimates()
     app.state.registry = None
+    app.state.pool = None
     install_handlers(app)
     app.include_router(estimate.router)
     app.include_router(feeders.router)
@@ -110,6 +114,8 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         return {e.name: e.model.batcher for e in entries if e.model is not None}
 
     app.state.metrics.watch_batchers(batchers)
+    app.state.metrics.watch_pool(
+        lambda: app.state.pool.waiting if app.state.pool is not None else 0)
     # the last added is the outermost: request context around the direct routes
     app.add_middleware(DirectRoutes, routes=[r for r in estimate.router.routes
                                              if isinstance(r, RequestOnlyRoute)],

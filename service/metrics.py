@@ -6,7 +6,7 @@ import collections
 from collections.abc import Callable, Iterator, Mapping, Sequence
 from typing import Any
 
-from prometheus_client import CollectorRegistry, Counter, Histogram, generate_latest
+from prometheus_client import CollectorRegistry, Counter, Gauge, Histogram, generate_latest
 from prometheus_client.core import CounterMetricFamily, Metric
 
 from grid.estimate import Estimate
@@ -28,6 +28,9 @@ class Metrics:
         unobservable: snapshots that did not make the feeder observable.
         bad_data: measurements WLS removed as bad data.
         rejected: requests refused, by error code.
+        overloaded: estimate requests refused with a 503 because the estimation queue
+            was full, by feeder and reason.
+        queue_waiting: estimates waiting for the estimation pool (read when scraped).
 
     With :meth:`watch_batchers`, ``/metrics`` also reads the estimate route's P2N2
     inferences and the snapshot rows they stacked, by feeder, when it is scraped.
@@ -56,6 +59,17 @@ class Metrics:
         self.rejected = Counter(
             "dsse_rejected_requests_total", "Requests refused with a 4xx, by error code.",
             ["code"], registry=r)
+        self.overloaded = Counter(
+            "dsse_overload_rejected_requests", "Estimate requests refused with 503 and "
+            "Retry-After (back-pressure), by feeder and reason.", ["feeder", "reason"],
+            registry=r)
+        self.queue_waiting = Gauge(
+            "dsse_estimate_queue_waiting", "Estimates waiting for the estimation pool.",
+            registry=r)
+
+    def watch_pool(self, pending: Callable[[], int]) -> None:
+        """Read the estimation pool's waiting jobs when scraped."""
+        self.queue_waiting.set_function(lambda: float(pending()))
 
     def record_estimate(self, feeder: str, requested: str, est: Estimate) -> None:
         """Count one answered snapshot."""

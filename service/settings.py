@@ -30,6 +30,11 @@ class Settings(BaseSettings):
         onnx_batch_threads: intra-op threads of its session for batches of
             ``service.p2n2.BATCH_SESSION_MIN_ROWS`` rows or more (the machine's cores,
             at most four, by default).
+        estimate_threads: threads of the process's estimation pool, which runs WLS,
+            ``auto`` and batches (:mod:`service.executor`); one by default, as the GIL
+            lets one run at a time: use ``dsse serve --workers`` for more cores.
+        max_queue: estimates that may wait for the pool beyond those running; a request
+            finding it full is answered 503 with ``Retry-After``.
         log_level: level of the service's logs.
         echo_endpoint: also serve ``POST /echo`` (parses the body, answers bytes); for
             benchmarks only.
@@ -47,6 +52,8 @@ class Settings(BaseSettings):
     max_batch: int = Field(default=1000, gt=0)
     onnx_threads: int = Field(default=1, ge=1)
     onnx_batch_threads: int = Field(default_factory=lambda: min(os.cpu_count() or 1, 4), ge=1)
+    estimate_threads: int = Field(default=1, ge=1)
+    max_queue: int = Field(default=64, ge=0)
     log_level: LogLevel = "info"
     echo_endpoint: bool = False
     ui_vmin_pu: float = Field(default=0.95, gt=0)

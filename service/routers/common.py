@@ -28,13 +28,23 @@ _ERROR_TEXT = {
     415: "The body is not declared as application/json.",
     422: "The request or its measurements cannot be used (every problem named), or the "
          "snapshot cannot be estimated by the method asked for (e.g. not observable).",
-    503: "The feeder (or the service) is not ready.",
+    503: "The feeder (or the service) is not ready (code feeder_unavailable), or the "
+         "service is at capacity (code overloaded: the estimation queue, DSSE_MAX_QUEUE, is "
+         "full; send again after Retry-After seconds).",
 }
+_HEADERS = {503: {"Retry-After": {
+    "description": "With code overloaded: seconds to wait before sending again.",
+    "schema": {"type": "integer", "minimum": 1}}}}
 
 
 def error_responses(*codes: int) -> dict[int | str, dict[str, Any]]:
     """OpenAPI ``responses`` entries for these error statuses."""
-    return {c: {"model": ErrorOut, "description": _ERROR_TEXT[c]} for c in codes}
+    out: dict[int | str, dict[str, Any]] = {}
+    for c in codes:
+        out[c] = {"model": ErrorOut, "description": _ERROR_TEXT[c]}
+        if c in _HEADERS:
+            out[c]["headers"] = _HEADERS[c]
+    return out
 
 
 def json_body(schema_name: str, description: str) -> dict[str, Any]:

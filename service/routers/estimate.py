@@ -3,8 +3,10 @@
 The hot path: read the body within its limit, decode it with orjson, check it with the
 snapshot parser, estimate, and answer ``Estimate.to_json_bytes()``. P2N2 runs on the
 event loop, its inference awaited from the model's batcher where one is slow enough to
-be worth stacking with concurrent requests' (:mod:`service.batching`); WLS and batches
-run in the thread pool so that a long one does not stall other requests.
+be worth stacking with concurrent requests' (:mod:`service.batching`); WLS, ``auto`` and
+batches run on the process's estimation pool (:mod:`service.executor`: a few threads
+behind a bounded queue, 503 with ``Retry-After`` when it is full) so that a long one does
+not stall other requests and many at once do not fight for the GIL.
 
 Both routes are :class:`~service.routers.common.RequestOnlyRoute`: documented from their
 declared dependencies (the bearer token, the feeder path, the method query), but the
@@ -14,12 +16,11 @@ endpoints run those checks themselves, as plain functions, first thing.
 from __future__ import annotations
 
 import time
-from collections.abc import Sequence
-from typing import Any
+from collections.abc import Callable, Sequence
+from typing import Any, TypeVar
 
 import orjson
 from fastapi import APIRouter, Depends, Request
-from starlette.concurrency import run_in_threadpool
 from starlette.responses import Response
 
 from grid.errors import DsseError, InvalidMeasurement
@@ -35,6 +36,7 @@ from service.columnar import (
 )
 from service.deps import FeederName, authorize, feeder_entry, require_token
 from service.errors import ApiError, dsse_error_status
+from service.executor import Overloaded
 from service.metrics import Metrics
 from service.registry import FeederEntry
 from service.routers.common import (
@@ -53,6 +55,7 @@ router = APIRouter(prefix="/v1/feeders/{feeder}", tags=["estimate"],
 
 _ERRORS = error_responses(400, 401, 404, 413, 415, 422, 503)
 _JSON = "application/json"
+T = TypeVar("T")
 
 
 async def _parameters(feeder: FeederName, method: MethodQuery = None) -> None:
@@ -89,8 +92,8 @@ async def estimate(request: Request) -> Response:
         if chosen == "p2n2":
             est = await policy.estimate_p2n2(entry.feeder, entry.model, measurements)  # type: ignore
         else:
-            est = await run_in_threadpool(policy.estimate, entry.feeder, entry.model,
-                                          measurements, chosen)
+            est = await _pool_run(request, entry.name, chosen, policy.estimate, entry.feeder,
+                                  entry.model, measurements, chosen)
     except DsseError as exc:
         metrics.record_failure(entry.name, chosen, dsse_error_status(exc)[1],
                                time.perf_counter() - t0)
@@ -121,7 +124,19 @@ async def estimate_batch(request: Request) -> Response:
     check_json_content_type(request)
     raw = await read_body(request, settings.max_body_bytes)
     # Megabytes of JSON: decode, check and estimate off the event loop.
-    return await run_in_threadpool(_batch, request, entry, raw, method)
+    return await _pool_run(request, entry.name, method or "", _batch, request, entry, raw,
+                           method)
+
+
+async def _pool_run(request: Request, feeder: str, method: str, fn: Callable[..., T],
+                    *args: Any) -> T:
+    """``fn(*args)`` on the app's estimation pool; a full queue is counted and refused."""
+    try:
+        return await request.app.state.pool.run(feeder, fn, *args)  # type: ignore[no-any-return]
+    except Overloaded:
+        request.state.estimate_method = method
+        request.app.state.metrics.overloaded.labels(feeder, "queue_full").inc()
+        raise
 
 
 def _batch(request: Request, entry: FeederEntry, raw: bytes, method: str | None) -> Response:

@@ -1,0 +1,147 @@
+"""The service under concurrent load, over real sockets: a uvicorn server in a thread.
+
+Answers do not depend on the load; a full estimation queue is refused with a 503 that
+carries ``Retry-After`` and the error schema, and is counted in ``/metrics``.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import json
+import re
+import socket
+import threading
+import time
+from collections.abc import Iterator
+from contextlib import contextmanager
+from pathlib import Path
+from typing import Any
+
+import httpx
+import pytest
+import uvicorn
+
+from tests.conftest import ROOT
+
+BODY = (ROOT / "examples" / "snapshot-scenario1.json").read_bytes()
+URL = "/v1/feeders/ieee123/estimate"
+
+
+@contextmanager
+def live_server(**settings: Any) -> Iterator[str]:
+    """A real uvicorn server of the app in a thread; yields its base URL."""
+    from service.app import create_app
+    from service.settings import Settings
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    app = create_app(Settings(log_level="warning", **settings))
+    server = uvicorn.Server(uvicorn.Config(app, host="127.0.0.1", port=port,
+                                           log_level="warning", access_log=False))
+    thread = threading.Thread(target=server.run, daemon=True)
+    thread.start()
+    deadline = time.monotonic() + 60
+    while not server.started:
+        if not thread.is_alive() or time.monotonic() > deadline:
+            raise RuntimeError("the test server did not start")
+        time.sleep(0.05)
+    try:
+        yield f"http://127.0.0.1:{port}"
+    finally:
+        server.should_exit = True
+        thread.join(30)
+
+
+async def _post_many(base: str, n: int, method: str) -> list[httpx.Response]:
+    limits = httpx.Limits(max_connections=n, max_keepalive_connections=n)
+    async with httpx.AsyncClient(base_url=base, limits=limits, timeout=60) as c:
+        return list(await asyncio.gather(*(
+            c.post(f"{URL}?method={method}", content=BODY,
+                   headers={"content-type": "application/json"}) for _ in range(n))))
+
+
+def _without_elapsed(raw: bytes) -> dict[str, Any]:
+    doc = json.loads(raw)
+    assert doc.pop("elapsed_ms") > 0
+    return doc
+
+
+@pytest.mark.parametrize("method", ["auto", "wls"])
+def test_an_answer_is_the_same_alone_and_among_16_concurrent(standin_models: Path,
+                                                             method: str) -> None:
+    with live_server(models_dir=standin_models) as base:
+        (alone,) = asyncio.run(_post_many(base, 1, method))
+        crowd = asyncio.run(_post_many(base, 16, method))
+    assert alone.status_code == 200, alone.text
+    assert [r.status_code for r in crowd] == [200] * 16
+    expected = _without_elapsed(alone.content)
+    assert expected["method_used"] == "wls"  # WLS answered: the pool did run it
+    for r in crowd:
+        # the answer's bytes, elapsed time aside: orjson writes floats shortest-exact
+        assert json.dumps(_without_elapsed(r.content)) == json.dumps(expected)
+
+
+def test_a_full_queue_is_refused_with_503_retry_after_and_counted(standin_models: Path
+                                                                   ) -> None:
+    with live_server(models_dir=standin_models, max_queue=0, estimate_threads=1) as base:
+        for _ in range(5):  # one thread, no queue: of 16 at once, most find it busy
+            answers = asyncio.run(_post_many(base, 16, "auto"))
+            refused = [r for r in answers if r.status_code == 503]
+            if refused:
+                break
+        ok = [r for r in answers if r.status_code == 200]
+        assert refused and ok, [r.status_code for r in answers]
+        assert len(ok) + len(refused) == 16
+        for r in refused:
+            err = r.json()["error"]
+            assert err["code"] == "overloaded"
+            assert "DSSE_MAX_QUEUE" in err["details"][0]
+            assert int(r.headers["retry-after"]) >= 1
+        metrics = httpx.get(base + "/metrics").text
+        # the probes stay open while the pool is busy
+        assert httpx.get(base + "/healthz").status_code == 200
+        asyncio.run(_post_many(base, 1, "p2n2"))
+    m = re.search(r'^dsse_overload_rejected_requests_total\{feeder="ieee123",'
+                  r'reason="queue_full"\} (\S+)$', metrics, re.M)
+    assert m, metrics
+    assert float(m[1]) >= len(refused)
+
+
+def test_p2n2_is_not_queued_behind_the_pool(standin_models: Path) -> None:
+    """P2N2 requests run on the event loop: a full pool does not refuse them."""
+    with live_server(models_dir=standin_models, max_queue=0, estimate_threads=1) as base:
+
+        async def mixed() -> list[httpx.Response]:
+            async with httpx.AsyncClient(base_url=base, timeout=60) as c:
+                h = {"content-type": "application/json"}
+                return list(await asyncio.gather(
+                    *(c.post(f"{URL}?method=wls", content=BODY, headers=h) for _ in range(8)),
+                    *(c.post(f"{URL}?method=p2n2", content=BODY, headers=h)
+                      for _ in range(8))))
+
+        answers = asyncio.run(mixed())
+    assert [r.status_code for r in answers[8:]] == [200] * 8
+
+
+def test_the_pool_refuses_beyond_its_bound_and_recovers() -> None:
+    from service.executor import EstimationPool, Overloaded
+
+    pool = EstimationPool(threads=1, max_queue=1)
+    gate = threading.Event()
+    first = pool.submit("f", gate.wait, 10)
+    second = pool.submit("f", lambda: 2)
+    with pytest.raises(Overloaded) as info:
+        pool.submit("f", lambda: 3)
+    assert info.value.status == 503
+    assert info.value.headers["Retry-After"].isdigit()
+    assert pool.rejected == 1
+    assert pool.waiting == 1
+    gate.set()
+    assert first.result(10) is True
+    assert second.result(10) == 2
+    assert pool.submit("f", lambda: 4).result(10) == 4
+    assert pool.pending == 0
+    pool.shutdown()
+    with pytest.raises(ValueError, match="threads"):
+        EstimationPool(threads=0)
