@@ -81,6 +81,7 @@ class Load:
     p50_ms: float
     p99_ms: float
     generator: str
+    non2xx: int = 0  # of the errors, answers other than 2xx/3xx (the rest: socket errors)
 
 
 # --- the server ------------------------------------------------------------------------------
@@ -109,23 +110,34 @@ def _models_for(model_dir: Path, tmp: Path) -> tuple[Path, str]:
 
 
 @contextmanager
-def serve(models: Path, log: Path) -> Iterator[tuple[str, int]]:
-    """``dsse serve`` in a subprocess; yields (base URL, server pid)."""
+def serve(models: Path, log: Path, workers: int = 1, **settings: str
+          ) -> Iterator[tuple[str, int]]:
+    """``dsse serve`` in a subprocess; yields (base URL, server pid).
+
+    Args:
+        models: the models folder.
+        log: file for the server's output.
+        workers: worker processes (``--workers``).
+        settings: ``DSSE_*`` variables, by lower-case name without the prefix.
+    """
     port = _free_port()
     env = {k: v for k, v in os.environ.items() if not k.startswith("DSSE_")}
     env.update(DSSE_ECHO_ENDPOINT="true", DSSE_MAX_BATCH=str(BATCH))
+    env.update({f"DSSE_{k.upper()}": v for k, v in settings.items()})
     cmd = [sys.executable, "-c", "from dsse.cli import main; main()", "serve",
-           "--models", str(models), "--host", "127.0.0.1", "--port", str(port), "--workers", "1"]
+           "--models", str(models), "--host", "127.0.0.1", "--port", str(port),
+           "--workers", str(workers)]
     with log.open("wb") as out:
         proc = subprocess.Popen(cmd, env=env, stdout=out, stderr=subprocess.STDOUT)
     base = f"http://127.0.0.1:{port}"
     try:
-        deadline = time.monotonic() + 120
+        deadline = time.monotonic() + 300
         while True:
             if proc.poll() is not None:
                 raise RuntimeError(f"the server exited with {proc.returncode}; see {log}")
-            try:
-                if httpx.get(base + "/readyz", timeout=1).status_code == 200:
+            try:  # every worker listening on its own socket, and ready
+                if (listeners(port) >= workers
+                        and httpx.get(base + "/readyz", timeout=1).status_code == 200):
                     break
             except httpx.HTTPError:
                 pass
@@ -140,6 +152,32 @@ def serve(models: Path, log: Path) -> Iterator[tuple[str, int]]:
         except subprocess.TimeoutExpired:
             proc.kill()
             proc.wait()
+
+
+def listeners(port: int) -> int:
+    """TCP sockets listening on a loopback port (Linux /proc/net/tcp)."""
+    want = f":{port:04X}"
+    n = 0
+    for line in Path("/proc/net/tcp").read_text().splitlines()[1:]:
+        local, state = line.split()[1], line.split()[3]
+        n += local.endswith(want) and state == "0A"
+    return n
+
+
+def worker_pids(pid: int) -> list[int]:
+    """The server's worker processes: itself, or its children that listen (uvicorn's)."""
+    children = [int(c) for t in Path(f"/proc/{pid}/task").iterdir()
+                for c in (t / "children").read_text().split()]
+    # the supervisor's children include multiprocessing's resource tracker
+    workers = [c for c in children if "multiprocessing.resource_tracker" not in
+               Path(f"/proc/{c}/cmdline").read_bytes().decode(errors="replace")]
+    return workers or [pid]
+
+
+def cpu_s(pid: int) -> float:
+    """User + system CPU seconds of a process."""
+    fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
 
 
 def rss_mib(pid: int) -> float:
@@ -175,7 +213,8 @@ def load_wrk(url: str, body: Path, duration_s: float, connections: int = CONNECT
     sock = re.search(r"Socket errors: connect (\d+), read (\d+), write (\d+), timeout (\d+)", out)
     errors = (int(bad[1]) if bad else 0) + (sum(int(x) for x in sock.groups()) if sock else 0)
     rps = float(re.search(r"Requests/sec:\s+([\d.]+)", out)[1])  # type: ignore[index]
-    return Load(n, errors, rps, _wrk_ms(lat["50"]), _wrk_ms(lat["99"]), "wrk")
+    return Load(n, errors, rps, _wrk_ms(lat["50"]), _wrk_ms(lat["99"]), "wrk",
+                int(bad[1]) if bad else 0)
 
 
 def load_httpx(url: str, body: bytes, duration_s: float, limit: int = 0) -> Load:

@@ -201,8 +201,16 @@ def train(
     max_layers: Annotated[int | None, typer.Option(
         help="Most hidden layers before connections span several hops (0: no cap; "
              "default 40).")] = None,
+    scheduler: Annotated[str | None, typer.Option(
+        help="Dask scheduler address: train on one of its workers (which must see "
+        "MODEL_DIR at the same path), export here.")] = None,
 ) -> None:
-    """Train P2N2 or PAWNN on the simulated truth and export ONNX + manifest."""
+    """Train P2N2 or PAWNN on the simulated truth and export ONNX + manifest.
+
+    With ``--scheduler`` the training runs as one task on the Dask cluster, as
+    ``dsse simulate --scheduler`` sends its chunks there: one ``dsse train`` per feeder
+    spreads many feeders over the cluster's workers.
+    """
     from dataclasses import replace
 
     from training.dataset import SPLITS, Dataset
@@ -232,19 +240,24 @@ def train(
         cfg = replace(cfg, model=replace(cfg.model, max_layers=max_layers or None))
     if budget_s is not None:
         cfg = replace(cfg, max_seconds=budget_s if budget_s > 0 else None)
-    ds = Dataset.load(model_dir, scenario)
-    from training.train import train as run
+    if scheduler:
+        res = _train_on_cluster(scheduler, model_dir, scenario, cfg, arch)
+    else:
+        ds = Dataset.load(model_dir, scenario)
+        from training.train import train as run
 
-    res = run(ds, cfg, progress=True, desc=f"train {arch} {ds.plan.scenario.name}")
+        res = run(ds, cfg, progress=True, desc=f"train {arch} {ds.plan.scenario.name}")
     onnx_path, man_path = export(res, out or model_dir)
     m = res.metrics
-    typer.echo(f"{arch} {ds.plan.scenario.name}: nu {m['nu']:.3g} pu^2, rmse {m['rmse_pu']:.3g} "
+    name = res.dataset.plan.scenario.name
+    typer.echo(f"{arch} {name}: nu {m['nu']:.3g} pu^2, rmse {m['rmse_pu']:.3g} "
                f"pu, angle mae {m['va_mae_deg']:.3g} deg on {m['snapshots']} {m['split']} "
                f"snapshots; {res.model.n_params():,d} parameters; best epoch "
                f"{res.best_epoch} of {len(res.history) - 1} in {res.seconds:.0f} s; "
                f"{res.model.n_layers} layers on {res.model.n_core:,d} of "
                f"{res.model.n_nodes:,d} nodes")
-    typer.echo(f"wrote {onnx_path} and {man_path}")
+    where = f" on the Dask cluster at {scheduler}" if scheduler else ""
+    typer.echo(f"wrote {onnx_path} and {man_path}{where}")
 
 
 @app.command()
@@ -271,3 +284,21 @@ def scale(
                    f"{r['describe_s']} s" + (f", train --quick {r['train_quick_s']} s, nu "
                                              f"{r['nu']:.3g}" if "nu" in r else ""))
     typer.echo(f"wrote {out.with_suffix('.md')} and {out.with_suffix('.json')}")
+
+
+def _train_on_cluster(scheduler: str, model_dir: Path, scenario: str, cfg: Any,
+                      arch: str) -> Any:
+    """Train on a worker of the Dask cluster at ``scheduler``; the result rebuilt here.
+
+    The worker loads the truth from ``model_dir`` and sends back the weights, the history
+    and the normalization, as a worker process of :func:`training.train.train_parallel`
+    does; the result equals what training here gives.
+    """
+    from distributed import Client
+
+    from training.train import TrainJob, _result_of, _run_job
+
+    job = TrainJob(str(Path(model_dir).resolve()), scenario, cfg, f"train {arch} {scenario}")
+    with Client(scheduler) as client:
+        payload = client.submit(_run_job, job, pure=False).result()
+    return _result_of(job, payload, None)

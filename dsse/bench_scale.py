@@ -1,0 +1,159 @@
+"""``dsse bench --only load``: ``auto`` under concurrent load, a second worker, liveness.
+
+Real servers (``dsse serve`` in subprocesses: one with one worker, one with two) driven
+by wrk (required for this group) with the scenario-1 snapshot, ``method=auto``. Rounds
+alternate between the loads so that each sees the same share of a noisy machine; each
+figure is the median over rounds.
+
+Figures::
+
+    load_auto_rps_c1, load_auto_rps_c16        one worker, 1 and 16 connections
+    load_auto_c16_vs_c1                        the ratio (goal >= 0.9)
+    load_auto_p50_ms_c16, load_auto_p99_ms_c16
+    load_auto_rps_c16_workers2                 two workers, 16 connections
+    load_workers2_vs_1                         the ratio (goal >= 1.6 on two cores)
+    load_workers2_cpu_share                    each worker's share of the CPU time the
+                                               two spent in those rounds (both serve)
+    http_healthz_p99_under_load_ms             /healthz (and /readyz) from a second client
+    http_readyz_p99_under_load_ms              while wrk runs auto at 16 connections
+    load_auto_non2xx_c16                       non-2xx answers (503: queue full) in those
+                                               runs; load_auto_socket_errors_c16 wrk's
+                                               socket errors (timeouts, 2 s)
+    load_cpus, load_loadavg_start              what the machine had
+"""
+
+from __future__ import annotations
+
+import os
+import shutil
+import statistics
+import tempfile
+import threading
+import time
+from pathlib import Path
+from typing import Any
+
+import httpx
+
+from dsse.bench import bench
+from dsse.bench_http import (
+    FEEDER,
+    _compact,
+    _models_for,
+    _snapshots,
+    cpu_s,
+    load_wrk,
+    serve,
+    worker_pids,
+)
+
+ROUNDS = 3
+ROUND_S = 5.0
+PROBE_EVERY_S = 0.01
+
+
+def _probe(url: str, stop: threading.Event, out: list[float]) -> None:
+    """GET ``url`` on one keep-alive connection until ``stop``; latencies in ms."""
+    with httpx.Client(timeout=10) as c:
+        while not stop.is_set():
+            t0 = time.perf_counter()
+            r = c.get(url)
+            out.append((time.perf_counter() - t0) * 1e3)
+            if r.status_code != 200:
+                raise RuntimeError(f"{url} answered {r.status_code} under load")
+            time.sleep(PROBE_EVERY_S)
+
+
+def _p99(xs: list[float]) -> float:
+    return statistics.quantiles(xs, n=100)[98]
+
+
+def probes_under_load(base: str, url: str, body: Path, seconds: float
+                      ) -> tuple[dict[str, list[float]], Any]:
+    """Probe /healthz and /readyz from two threads while wrk drives ``url`` (16 conns)."""
+    stop = threading.Event()
+    lat: dict[str, list[float]] = {"healthz": [], "readyz": []}
+    threads = [threading.Thread(target=_probe, args=(f"{base}/{k}", stop, v))
+               for k, v in lat.items()]
+    result: dict[str, Any] = {}
+
+    def drive() -> None:
+        result["load"] = load_wrk(url, body, seconds, connections=16)
+
+    driver = threading.Thread(target=drive)
+    driver.start()
+    time.sleep(0.5)  # the load running first
+    for t in threads:
+        t.start()
+    driver.join()
+    stop.set()
+    for t in threads:
+        t.join()
+    return lat, result["load"]
+
+
+@bench("load")
+def bench_load(model_dir: Path) -> dict[str, Any]:
+    """``auto`` at 1 and 16 connections, with one and two workers; probes under load."""
+    if not shutil.which("wrk"):
+        return {"load_skipped": "wrk is not installed (apt-get install wrk)"}
+    model_dir = Path(model_dir)
+    tmp = Path(tempfile.mkdtemp(prefix="dsse-bench-load-"))
+    try:
+        models, which = _models_for(model_dir, tmp)
+        body = tmp / "snapshot.json"
+        body.write_bytes(_compact(_snapshots(model_dir, 1)[0]))
+        path = f"/v1/feeders/{FEEDER}/estimate?method=auto"
+        out: dict[str, Any] = {"load_model": which, "load_cpus": os.cpu_count(),
+                               "load_loadavg_start": round(os.getloadavg()[0], 2)}
+        with serve(models, tmp / "one.log") as (one, _), \
+                serve(models, tmp / "two.log", workers=2) as (two, two_pid):
+            reason = httpx.post(one + path, content=body.read_bytes(),
+                                headers={"content-type": "application/json"}).json()["reason"]
+            for base in (one, two):  # warm-up
+                load_wrk(base + path, body, 2, connections=16)
+            c1, c16, w2 = [], [], []
+            workers = worker_pids(two_pid)
+            cpu = dict.fromkeys(workers, 0.0)
+            for _ in range(ROUNDS):
+                c1.append(load_wrk(one + path, body, ROUND_S, connections=1))
+                c16.append(load_wrk(one + path, body, ROUND_S, connections=16))
+                before = {p: cpu_s(p) for p in workers}
+                w2.append(load_wrk(two + path, body, ROUND_S, connections=16))
+                for p in workers:
+                    cpu[p] += cpu_s(p) - before[p]
+            lat, under = probes_under_load(one, one + path, body, 2 * ROUND_S)
+        rps1 = statistics.median(r.rps for r in c1)
+        rps16 = statistics.median(r.rps for r in c16)
+        rps_w2 = statistics.median(r.rps for r in w2)
+        total_cpu = sum(cpu.values()) or 1.0
+        out.update({
+            "load_auto_reason": reason,
+            "load_auto_rps_c1": round(rps1, 1),
+            "load_auto_rps_c16": round(rps16, 1),
+            "load_auto_c16_vs_c1": round(rps16 / rps1, 3),
+            "load_auto_p50_ms_c1": round(statistics.median(r.p50_ms for r in c1), 2),
+            "load_auto_p50_ms_c16": round(statistics.median(r.p50_ms for r in c16), 2),
+            "load_auto_p99_ms_c16": round(statistics.median(r.p99_ms for r in c16), 2),
+            "load_auto_rps_c16_workers2": round(rps_w2, 1),
+            "load_workers2_vs_1": round(rps_w2 / rps16, 3),
+            "load_workers2_processes": len(workers),
+            "load_workers2_cpu_share": [round(c / total_cpu, 3) for c in cpu.values()],
+            "load_auto_non2xx_c16": sum(r.non2xx for r in c16 + w2) + under.non2xx,
+            "load_auto_socket_errors_c16": sum(r.errors - r.non2xx for r in c16 + w2 + [under]),
+            "load_auto_rps_under_probes": round(under.rps, 1),
+            "http_healthz_p99_under_load_ms": round(_p99(lat["healthz"]), 2),
+            "http_healthz_p50_under_load_ms": round(statistics.median(lat["healthz"]), 2),
+            "http_readyz_p99_under_load_ms": round(_p99(lat["readyz"]), 2),
+            "http_probes_under_load": sum(len(v) for v in lat.values()),
+            "load_loadavg_end": round(os.getloadavg()[0], 2),
+        })
+        out["load_goals_met"] = {
+            "auto_c16_at_least_0.9_of_c1": out["load_auto_c16_vs_c1"] >= 0.9,
+            "workers2_at_least_1.6": out["load_workers2_vs_1"] >= 1.6,
+            "probes_p99_50ms": max(out["http_healthz_p99_under_load_ms"],
+                                   out["http_readyz_p99_under_load_ms"]) <= 50,
+        }
+        return out
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
