@@ -1,0 +1,22 @@
+# The service's settings (service/settings.py), one DSSE_* variable per key.
+# DSSE_API_TOKEN is a secret: create it with
+#   kubectl create secret generic dsse-token --from-literal=DSSE_API_TOKEN=...
+apiVersion: v1
+kind: ConfigMap
+metadata:
+  name: dsse-settings
+  labels:
+    app.kubernetes.io/name: dsse
+data:
+  DSSE_MODELS_DIR: /app/models
+  DSSE_LOG_LEVEL: info
+  DSSE_MAX_BODY_BYTES: "33554432"
+  DSSE_MAX_MEASUREMENTS: "10000"
+  DSSE_MAX_BATCH: "1000"
+  DSSE_ONNX_THREADS: "1"
+  DSSE_ONNX_BATCH_THREADS: "1"
+  DSSE_ESTIMATE_THREADS: "1"
+  # Estimates waiting beyond the one running: at ~6 ms each, 64 is under half a second
+  # of queue; a fuller pod answers 503 with Retry-After and the Service sends the
+  # client's retry to a pod with room.
+  DSSE_MAX_QUEUE: "64"
