@@ -13,6 +13,12 @@ Figures (group ``http``)::
     http_p2n2_rps, http_p2n2_p50_ms, http_p2n2_p99_ms   P2N2, 8 concurrent connections
     http_echo_rps, http_p2n2_vs_echo                    the bare route, and the ratio
                                                         (medians of alternating rounds)
+    http_bare_echo_rps, http_p2n2_vs_bare_echo          a bare FastAPI + orjson echo app in
+                                                        a process of its own, no middleware
+                                                        (dsse.bench_echo), same request and
+                                                        answer sizes, in the same rounds
+    p2n2_request_us                                     where a P2N2 request's time goes,
+                                                        timed in-process step by step
     http_p2n2_mean_batch                                snapshots per inference the
                                                         server's batcher ran (/metrics)
     http_wls_p50_ms, http_auto_p50_ms                   one connection, one request after
@@ -178,6 +184,38 @@ def cpu_s(pid: int) -> float:
     """User + system CPU seconds of a process."""
     fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
     return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+
+
+@contextmanager
+def serve_bare_echo(log: Path) -> Iterator[str]:
+    """The bare echo app (:mod:`dsse.bench_echo`) under uvicorn in a subprocess; its URL."""
+    port = _free_port()
+    cmd = [sys.executable, "-m", "uvicorn", "dsse.bench_echo:app", "--host", "127.0.0.1",
+           "--port", str(port), "--log-level", "warning", "--no-access-log"]
+    with log.open("wb") as out:
+        proc = subprocess.Popen(cmd, stdout=out, stderr=subprocess.STDOUT)
+    base = f"http://127.0.0.1:{port}"
+    try:
+        deadline = time.monotonic() + 60
+        while True:
+            if proc.poll() is not None:
+                raise RuntimeError(f"the bare echo app exited with {proc.returncode}; see {log}")
+            try:
+                httpx.post(base + "/echo", content=b"{}", timeout=1).raise_for_status()
+                break
+            except httpx.HTTPError:
+                pass
+            if time.monotonic() > deadline:
+                raise RuntimeError(f"the bare echo app did not start; see {log}")
+            time.sleep(0.2)
+        yield base
+    finally:
+        proc.terminate()
+        try:
+            proc.wait(10)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait()
 
 
 def rss_mib(pid: int) -> float:
@@ -372,6 +410,44 @@ def _mean_batch(metrics_text: str) -> float | None:
     return round(found["dsse_p2n2_batched_rows_total"] / calls, 2) if calls else None
 
 
+def request_breakdown_us(models: Path, raw: bytes, repeats: int = 400) -> dict[str, float]:
+    """Median µs of each step of a P2N2 estimate request, timed in this process.
+
+    The steps the estimate route runs for ``method=p2n2`` beyond receiving the body:
+    decode (orjson), the snapshot's header fields, parse and validate the measurements,
+    the model's check of them, feature building (encode), the ONNX inference (one row),
+    building the estimate, and the answer's JSON.
+    """
+    import orjson
+
+    from grid.util import median_ms
+    from service.registry import Registry
+    from service.routers.common import snapshot_header
+
+    entry = Registry.load(models, 10_000).entries[FEEDER]
+    model, parser = entry.model, entry.parser
+    assert model is not None and parser is not None
+    body = orjson.loads(raw)
+    ms = parser.parse(body)
+    prep = model._prepare([ms])
+    vm, va = model._run(prep.x)
+    (est,) = model._finish(prep, vm, va)
+    steps: dict[str, Any] = {
+        "decode_json": lambda: orjson.loads(raw),
+        "snapshot_header": lambda: snapshot_header(body, FEEDER),
+        "parse_validate": lambda: parser.parse(body),
+        "model_check": lambda: model.check(ms, allow_unknown=False),
+        "encode_features": lambda: model._prepare([ms]),
+        "onnx_inference": lambda: model._run(prep.x),
+        "build_estimate": lambda: model._finish(model._prepare([ms]), vm, va),
+        "answer_json": lambda: est.to_json_bytes(),
+    }
+    out = {k: round(median_ms(fn, repeats, warmup=20) * 1e3, 1) for k, fn in steps.items()}
+    out["build_estimate"] = round(out["build_estimate"] - out["encode_features"], 1)
+    out["sum"] = round(sum(out.values()), 1)
+    return out
+
+
 @bench("http")
 def bench_http(model_dir: Path) -> dict[str, Any]:
     """The service's figures over HTTP (see the module docstring)."""
@@ -383,19 +459,24 @@ def bench_http(model_dir: Path) -> dict[str, Any]:
         body = tmp / "snapshot.json"
         body.write_bytes(_compact(snaps[0]))
         out: dict[str, Any] = {"http_model": which, "http_connections": CONNECTIONS}
-        with serve(models, tmp / "server.log") as (base, _pid):
+        with serve(models, tmp / "server.log") as (base, _pid), \
+                serve_bare_echo(tmp / "bare.log") as bare_base:
             est = f"{base}/v1/feeders/{FEEDER}/estimate"
             answer = httpx.post(est + "?method=p2n2", content=body.read_bytes(),
                                 headers={"content-type": "application/json"})
             answer.raise_for_status()
             echo_url = f"{base}/echo?bytes={len(answer.content)}"
+            bare_url = f"{bare_base}/echo?bytes={len(answer.content)}"
             load(est + "?method=p2n2", body, WARMUP_S)
             load(echo_url, body, WARMUP_S)
-            p2n2_runs, echo_runs = [], []
+            load(bare_url, body, WARMUP_S)
+            p2n2_runs, echo_runs, bare_runs = [], [], []
             for _ in range(ROUNDS):
                 p2n2_runs.append(load(est + "?method=p2n2", body, ROUND_S))
                 echo_runs.append(load(echo_url, body, ROUND_S))
+                bare_runs.append(load(bare_url, body, ROUND_S))
             p2n2, echo = _median_load(p2n2_runs), _median_load(echo_runs)
+            bare = _median_load(bare_runs)
             mean_batch = _mean_batch(httpx.get(base + "/metrics").text)
             wls_ms, wls_reason = sequential_p50_ms(est + "?method=wls", body, 30)
             auto_ms, auto_reason = sequential_p50_ms(est + "?method=auto", body, 30)
@@ -411,8 +492,13 @@ def bench_http(model_dir: Path) -> dict[str, Any]:
                     raise RuntimeError(f"{run.errors} of {run.requests} batches failed")
                 batch_ms, batch_by = run.p50_ms, "wrk"
             json_times, json_server_ms = _post_times(est + "/batch", batch_json, 4)
+        breakdown = request_breakdown_us(models, body.read_bytes())
         out.update({
             "http_load_generator": p2n2.generator,
+            "http_p2n2_us_per_request": round(1e6 / p2n2.rps, 1),
+            "http_bare_echo_us_per_request": round(1e6 / bare.rps, 1),
+            "http_p2n2_beyond_bare_echo_us": round(1e6 / p2n2.rps - 1e6 / bare.rps, 1),
+            "p2n2_request_us": breakdown,
             "http_p2n2_requests": p2n2.requests,
             "http_p2n2_errors": p2n2.errors,
             "http_p2n2_rps": round(p2n2.rps, 1),
@@ -421,6 +507,10 @@ def bench_http(model_dir: Path) -> dict[str, Any]:
             "http_echo_rps": round(echo.rps, 1),
             "http_echo_errors": echo.errors,
             "http_p2n2_vs_echo": round(p2n2.rps / echo.rps, 3),
+            "http_bare_echo_rps": round(bare.rps, 1),
+            "http_bare_echo_errors": bare.errors,
+            "http_p2n2_vs_bare_echo": round(p2n2.rps / bare.rps, 3),
+            "http_echo_vs_bare_echo": round(echo.rps / bare.rps, 3),
             "http_p2n2_mean_batch": mean_batch,
             "http_request_bytes": body.stat().st_size,
             "http_answer_bytes": len(answer.content),
@@ -439,6 +529,7 @@ def bench_http(model_dir: Path) -> dict[str, Any]:
         })
         out["http_goals_met"] = {
             "p2n2_half_of_echo": out["http_p2n2_vs_echo"] >= 0.5,
+            "p2n2_0.6_of_bare_echo": out["http_p2n2_vs_bare_echo"] >= 0.6,
             "p2n2_1000_rps_p99_10ms": p2n2.rps >= 1000 and p2n2.p99_ms <= 10,
             "wls_p50_10ms": wls_ms is not None and wls_ms <= 10,
             "batch_1000_100ms": out["http_batch_1000_ms"] <= 100,

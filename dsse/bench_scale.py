@@ -1,4 +1,7 @@
-"""``dsse bench --only load``: ``auto`` under concurrent load, a second worker, liveness.
+"""``dsse bench --only load`` and ``--only feeders``: the service at scale.
+
+Group ``load``: ``auto`` under concurrent load, a second worker, liveness under load.
+Group ``feeders`` (opt-in, minutes): 100 feeders in one server (:func:`bench_feeders`).
 
 Real servers (``dsse serve`` in subprocesses: one with one worker, one with two) driven
 by wrk (required for this group) with the scenario-1 snapshot, ``method=auto``. Rounds
@@ -30,6 +33,7 @@ import statistics
 import tempfile
 import threading
 import time
+from contextlib import ExitStack
 from pathlib import Path
 from typing import Any
 
@@ -43,6 +47,7 @@ from dsse.bench_http import (
     _snapshots,
     cpu_s,
     load_wrk,
+    rss_mib,
     serve,
     worker_pids,
 )
@@ -50,6 +55,7 @@ from dsse.bench_http import (
 ROUNDS = 3
 ROUND_S = 5.0
 PROBE_EVERY_S = 0.01
+MANY = 100  # feeders in one server (group feeders)
 
 
 def _probe(url: str, stop: threading.Event, out: list[float]) -> None:
@@ -155,5 +161,101 @@ def bench_load(model_dir: Path) -> dict[str, Any]:
                                    out["http_readyz_p99_under_load_ms"]) <= 50,
         }
         return out
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
+
+
+def make_feeder_copies(src: Path, root: Path, count: int, prefix: str = "feeder") -> list[str]:
+    """``count`` renamed copies of the model folder ``src`` under ``root``: their names.
+
+    Each copy's ``feeder.json`` names it ``{prefix}-{k:03d}`` and its manifest is re-keyed
+    to that feeder (its name and content hash); the ONNX file is the same bytes.
+    """
+    import json
+
+    from grid.feeder import Feeder
+
+    doc = json.loads((src / "feeder.json").read_text())
+    manifest = (json.loads((src / "manifest.json").read_text())
+                if (src / "manifest.json").is_file() else None)
+    names = []
+    for k in range(count):
+        name = f"{prefix}-{k:03d}"
+        dst = root / name
+        dst.mkdir(parents=True)
+        doc["name"] = name
+        (dst / "feeder.json").write_text(json.dumps(doc))
+        if manifest is not None:
+            manifest["feeder"] = name
+            manifest["feeder_sha256"] = Feeder(doc).sha256
+            (dst / "manifest.json").write_text(json.dumps(manifest))
+            shutil.copy(src / manifest["onnx"]["file"], dst / manifest["onnx"]["file"])
+        names.append(name)
+    return names
+
+
+@bench("feeders", opt_in=True)
+def bench_feeders(model_dir: Path) -> dict[str, Any]:
+    """100 feeders in one server: start-up, memory per feeder, one feeder's latency.
+
+    Copies of the model folder, renamed (:func:`make_feeder_copies`), served by one
+    ``dsse serve`` worker, against a server of one copy in the same run: the start-up
+    time to ready, the RSS after warm-up (memory per feeder: the difference over 99),
+    and the median latency of P2N2 and ``auto`` requests for the first feeder (wrk, one
+    connection, rounds alternating between the two servers).
+    """
+    import json
+
+    if not shutil.which("wrk"):
+        return {"feeders_skipped": "wrk is not installed (apt-get install wrk)"}
+    model_dir = Path(model_dir)
+    tmp = Path(tempfile.mkdtemp(prefix="dsse-bench-feeders-"))
+    try:
+        one_root, many_root = tmp / "one", tmp / "many"
+        (name,) = make_feeder_copies(model_dir, one_root, 1)
+        make_feeder_copies(model_dir, many_root, MANY)
+        snap = _snapshots(model_dir, 1)[0]
+        snap["feeder"] = name
+        body = tmp / "snapshot.json"
+        body.write_bytes(_compact(snap))
+        with ExitStack() as stack:
+            t0 = time.perf_counter()
+            one, one_pid = stack.enter_context(serve(one_root, tmp / "one.log"))
+            one_start_s = time.perf_counter() - t0
+            t0 = time.perf_counter()
+            many, many_pid = stack.enter_context(serve(many_root, tmp / "many.log"))
+            many_start_s = time.perf_counter() - t0
+            ready = json.loads(httpx.get(many + "/readyz").text)
+            served = sum(f["available"] for f in ready["feeders"])
+            lat: dict[str, dict[str, list[float]]] = {"one": {}, "many": {}}
+            for base in (one, many):  # warm-up
+                for method in ("p2n2", "auto"):
+                    load_wrk(f"{base}/v1/feeders/{name}/estimate?method={method}", body, 1,
+                             connections=1)
+            for _ in range(ROUNDS):
+                for key, base in (("one", one), ("many", many)):
+                    for method in ("p2n2", "auto"):
+                        url = f"{base}/v1/feeders/{name}/estimate?method={method}"
+                        run = load_wrk(url, body, 3, connections=1)
+                        if run.errors:
+                            raise RuntimeError(f"{run.errors} requests to {url} failed")
+                        lat[key].setdefault(method, []).append(run.p50_ms)
+            rss_one, rss_many = rss_mib(one_pid), rss_mib(many_pid)
+        med = {k: {m: statistics.median(v) for m, v in d.items()} for k, d in lat.items()}
+        return {
+            "feeders_served": served,
+            "feeders_start_s_1": round(one_start_s, 1),
+            "feeders_start_s_100": round(many_start_s, 1),
+            "feeders_start_s_per_feeder": round((many_start_s - one_start_s) / (MANY - 1), 3),
+            "feeders_rss_mib_1": round(rss_one, 1),
+            "feeders_rss_mib_100": round(rss_many, 1),
+            "feeders_mib_per_feeder": round((rss_many - rss_one) / (MANY - 1), 2),
+            "feeders_p2n2_p50_ms_1": round(med["one"]["p2n2"], 3),
+            "feeders_p2n2_p50_ms_100": round(med["many"]["p2n2"], 3),
+            "feeders_p2n2_100_vs_1": round(med["many"]["p2n2"] / med["one"]["p2n2"], 3),
+            "feeders_auto_p50_ms_1": round(med["one"]["auto"], 3),
+            "feeders_auto_p50_ms_100": round(med["many"]["auto"], 3),
+            "feeders_auto_100_vs_1": round(med["many"]["auto"] / med["one"]["auto"], 3),
+        }
     finally:
         shutil.rmtree(tmp, ignore_errors=True)

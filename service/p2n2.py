@@ -14,6 +14,7 @@ outputs ``vm_pu`` and ``va_deg`` are ``(batch, nodes)`` in feeder node order.
 from __future__ import annotations
 
 import json
+import threading
 import time
 import weakref
 from collections.abc import Iterable, Sequence
@@ -84,6 +85,41 @@ class _Encoding:
     imputed: tuple[str, ...]
     ignored: tuple[str, ...]
 
+
+
+_SESSIONS: weakref.WeakValueDictionary[tuple[str, int], ort.InferenceSession] = \
+    weakref.WeakValueDictionary()
+_SESSIONS_LOCK = threading.Lock()
+
+
+def _shared_session(path: Path, sha256: str, threads: int) -> ort.InferenceSession:
+    """The onnxruntime session of the graph with this SHA-256 and thread count.
+
+    Models whose ONNX files are the same bytes (feeders of one design, copies) share one
+    session, as long as one of them lives: onnxruntime's ``run`` may be called from
+    several threads at once, and the graph holds no state between calls.
+
+    Raises:
+        ModelError: onnxruntime cannot load the file.
+    """
+    key = (sha256, threads)
+    with _SESSIONS_LOCK:
+        sess = _SESSIONS.get(key)
+        if sess is not None:
+            return sess
+        opts = ort.SessionOptions()
+        opts.intra_op_num_threads = threads
+        opts.inter_op_num_threads = 1
+        opts.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
+        opts.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
+        opts.log_severity_level = 3
+        try:
+            sess = ort.InferenceSession(str(path), sess_options=opts,
+                                        providers=["CPUExecutionProvider"])
+        except Exception as exc:  # onnxruntime raises its own untyped errors
+            raise ModelError(f"{path}: onnxruntime cannot load it: {exc}") from exc
+        _SESSIONS[key] = sess
+        return sess
 
 class P2N2Model:
     """A trained P2N2 network for one feeder, ready to estimate.
@@ -189,17 +225,7 @@ class P2N2Model:
         return plan, layout
 
     def _open_session(self, threads: int) -> ort.InferenceSession:
-        opts = ort.SessionOptions()
-        opts.intra_op_num_threads = threads
-        opts.inter_op_num_threads = 1
-        opts.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
-        opts.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
-        opts.log_severity_level = 3
-        try:
-            sess = ort.InferenceSession(str(self.onnx_path), sess_options=opts,
-                                        providers=["CPUExecutionProvider"])
-        except Exception as exc:  # onnxruntime raises its own untyped errors
-            raise ModelError(f"{self.onnx_path}: onnxruntime cannot load it: {exc}") from exc
+        sess = _shared_session(self.onnx_path, self.sha256, threads)
         problems = []
         ins = sess.get_inputs()
         if len(ins) != 1 or ins[0].name != self.input_name:
