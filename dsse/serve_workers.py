@@ -36,11 +36,19 @@ def reuse_port_socket(host: str, port: int) -> socket.socket:
 
 
 def port_free(host: str, port: int) -> str:
-    """Why the workers could not listen on (host, port); "" when they can."""
-    try:
-        reuse_port_socket(host, port).close()
-    except OSError as exc:
-        return exc.strerror or str(exc)
+    """Why the workers should not listen on (host, port); "" when they can.
+
+    The port must be free: bound without ``SO_REUSEPORT``, so that a server already
+    listening there (another ``dsse serve --workers`` too, whose sockets would otherwise
+    admit ours into their group and share its connections) is found.
+    """
+    family = socket.AF_INET6 if ":" in host else socket.AF_INET
+    with socket.socket(family, socket.SOCK_STREAM) as sock:
+        sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+        try:
+            sock.bind((host, port))
+        except OSError as exc:
+            return exc.strerror or str(exc)
     return ""
 
 
