@@ -1,5 +1,5 @@
 # Scale on CPU: an estimate is CPU work, and a pod at its one core is at its rate.
-# 1,000 feeders posting every 2 s with method auto need 6 pods at the bench's rate
+# 1,000 feeders posting every 2 s with method auto need 5 pods at ~170 auto/s a pod
 # (README, "Scaling out"); maxReplicas leaves room for a slower node or a burst.
 apiVersion: autoscaling/v2
 kind: HorizontalPodAutoscaler
