@@ -1,7 +1,7 @@
-"""``dsse bench --only load`` and ``--only feeders``: the service at scale.
+"""``dsse bench --only load`` and ``--only many_feeders``: the service at scale.
 
 Group ``load``: ``auto`` under concurrent load, a second worker, liveness under load.
-Group ``feeders`` (opt-in, minutes): 100 feeders in one server (:func:`bench_feeders`).
+Group ``many_feeders`` (opt-in, minutes): 100 feeders in one server (:func:`bench_feeders`).
 
 Real servers (``dsse serve`` in subprocesses: one with one worker, one with two) driven
 by wrk (required for this group) with the scenario-1 snapshot, ``method=auto``. Rounds
@@ -55,7 +55,7 @@ from dsse.bench_http import (
 ROUNDS = 3
 ROUND_S = 5.0
 PROBE_EVERY_S = 0.01
-MANY = 100  # feeders in one server (group feeders)
+MANY = 100  # feeders in one server (group many_feeders)
 
 
 def _probe(url: str, stop: threading.Event, out: list[float]) -> None:
@@ -194,8 +194,8 @@ def make_feeder_copies(src: Path, root: Path, count: int, prefix: str = "feeder"
     return names
 
 
-@bench("feeders", opt_in=True)
-def bench_feeders(model_dir: Path) -> dict[str, Any]:
+@bench("many_feeders", opt_in=True)
+def bench_many_feeders(model_dir: Path) -> dict[str, Any]:
     """100 feeders in one server: start-up, memory per feeder, one feeder's latency.
 
     Copies of the model folder, renamed (:func:`make_feeder_copies`), served by one
@@ -207,7 +207,7 @@ def bench_feeders(model_dir: Path) -> dict[str, Any]:
     import json
 
     if not shutil.which("wrk"):
-        return {"feeders_skipped": "wrk is not installed (apt-get install wrk)"}
+        return {"many_feeders_skipped": "wrk is not installed (apt-get install wrk)"}
     model_dir = Path(model_dir)
     tmp = Path(tempfile.mkdtemp(prefix="dsse-bench-feeders-"))
     try:
@@ -243,19 +243,19 @@ def bench_feeders(model_dir: Path) -> dict[str, Any]:
             rss_one, rss_many = rss_mib(one_pid), rss_mib(many_pid)
         med = {k: {m: statistics.median(v) for m, v in d.items()} for k, d in lat.items()}
         return {
-            "feeders_served": served,
-            "feeders_start_s_1": round(one_start_s, 1),
-            "feeders_start_s_100": round(many_start_s, 1),
-            "feeders_start_s_per_feeder": round((many_start_s - one_start_s) / (MANY - 1), 3),
-            "feeders_rss_mib_1": round(rss_one, 1),
-            "feeders_rss_mib_100": round(rss_many, 1),
-            "feeders_mib_per_feeder": round((rss_many - rss_one) / (MANY - 1), 2),
-            "feeders_p2n2_p50_ms_1": round(med["one"]["p2n2"], 3),
-            "feeders_p2n2_p50_ms_100": round(med["many"]["p2n2"], 3),
-            "feeders_p2n2_100_vs_1": round(med["many"]["p2n2"] / med["one"]["p2n2"], 3),
-            "feeders_auto_p50_ms_1": round(med["one"]["auto"], 3),
-            "feeders_auto_p50_ms_100": round(med["many"]["auto"], 3),
-            "feeders_auto_100_vs_1": round(med["many"]["auto"] / med["one"]["auto"], 3),
+            "many_feeders_served": served,
+            "many_feeders_start_s_1": round(one_start_s, 1),
+            "many_feeders_start_s_100": round(many_start_s, 1),
+            "many_feeders_start_s_per_feeder": round((many_start_s - one_start_s) / (MANY - 1), 3),
+            "many_feeders_rss_mib_1": round(rss_one, 1),
+            "many_feeders_rss_mib_100": round(rss_many, 1),
+            "many_feeders_mib_per_feeder": round((rss_many - rss_one) / (MANY - 1), 2),
+            "many_feeders_p2n2_p50_ms_1": round(med["one"]["p2n2"], 3),
+            "many_feeders_p2n2_p50_ms_100": round(med["many"]["p2n2"], 3),
+            "many_feeders_p2n2_100_vs_1": round(med["many"]["p2n2"] / med["one"]["p2n2"], 3),
+            "many_feeders_auto_p50_ms_1": round(med["one"]["auto"], 3),
+            "many_feeders_auto_p50_ms_100": round(med["many"]["auto"], 3),
+            "many_feeders_auto_100_vs_1": round(med["many"]["auto"] / med["one"]["auto"], 3),
         }
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
