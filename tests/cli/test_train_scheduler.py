@@ -25,7 +25,8 @@ def test_train_on_a_dask_cluster_gives_the_local_model(tmp_path: Path) -> None:
     data = tmp_path / "ieee123"
     data.mkdir()
     shutil.copy(MODEL_DIR / "feeder.json", data / "feeder.json")
-    simulate(data, snapshots=240, workers=1, progress=False)
+    # in worker processes: this process's OpenDSS engine keeps the circuit other tests loaded
+    simulate(data, snapshots=240, workers=2, chunk_size=120, progress=False)
     args = ["train", str(data), "--quick", "--epochs", "1", "--width", "1"]
     runner = CliRunner()
     local = runner.invoke(app, [*args, "--out", str(tmp_path / "local")])
