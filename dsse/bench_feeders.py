@@ -3,7 +3,7 @@
 For each feeder folder under ``DSSE_BENCH_FEEDERS`` (default ``data/feeders``, written by
 ``dsse feeder-table``; IEEE 123 reference, EPRI ckt5 and IEEE 8500 among them): the
 median time of one WLS estimate of a noisy scenario-1 snapshot (covariance included up
-to 3,000 nodes; the sparse formulation's standard deviations cost a solve per voltage
+to 1,000 nodes; the sparse formulation's standard deviations cost a solve per voltage
 column, so larger feeders are timed without and with them once) beside the median of
 one OpenDSS power flow of the same feeder at the same point, and WLS milliseconds
 against the node count.
@@ -20,9 +20,10 @@ from typing import Any
 import numpy as np
 
 from dsse.bench import bench
+from grid.errors import DsseError
 
 REPEATS = 5
-_COV_MAX_NODES = 3000
+_COV_MAX_NODES = 1000
 
 
 def _one(folder: Path) -> dict[str, Any]:
@@ -44,7 +45,10 @@ def _one(folder: Path) -> dict[str, Any]:
                             np.random.default_rng(7))
     ms = plan.to_measurements(vals[0], sig[0])
     pf_ms = []
-    for _ in range(REPEATS):
+    p0 = np.array([ld.kw for ld in f.loads])
+    q0 = np.array([ld.kvar for ld in f.loads])
+    for k in range(REPEATS):  # a power flow that has work to do: the loads moved
+        pf.set_loads(p0 * (1.0 + 0.02 * (k + 1)), q0 * (1.0 + 0.02 * (k + 1)))
         t0 = time.perf_counter()
         dss.Solution.Solve()
         pf_ms.append((time.perf_counter() - t0) * 1e3)
@@ -72,7 +76,11 @@ def bench_feeders(model_dir: Path) -> dict[str, Any]:
     rows = {}
     for folder in sorted(p for p in root.iterdir() if (p / "feeder.json").is_file()) \
             if root.is_dir() else []:
-        rows[folder.name] = _one(folder)
+        try:
+            rows[folder.name] = _one(folder)
+        except DsseError as exc:  # a feeder that fails says why, the others are measured
+            rows[folder.name] = {"nodes": 0, "error": str(exc)}
     table = sorted(rows.items(), key=lambda kv: kv[1]["nodes"])
     return {"feeders_wls": dict(table),
-            "feeders_wls_ms_by_nodes": [[r["nodes"], r["wls_ms_median"]] for _, r in table]}
+            "feeders_wls_ms_by_nodes": [[r["nodes"], r["wls_ms_median"]] for _, r in table
+                                        if "wls_ms_median" in r]}

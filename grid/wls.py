@@ -134,11 +134,11 @@ _DENSE_MAX = 4000  # "auto": reduced states up to this size are factorized dense
 # inverse of the admittance matrix, cubic in the node count
 _DENSE_NODES = 1500
 _STIFF_PU = 1e4  # "auto": a series element above this admittance (p.u.) asks for "sparse"
-_KIRCHHOFF_SIGMA = 3e-7
+_KIRCHHOFF_SIGMA = 1e-8  # relative weight of a Kirchhoff row in the augmented system
 # the sparse formulation's node standard deviations cost a solve per voltage column; above
 # this many nodes they are left out (the normalized residuals and chi-square test stay)
-_SPARSE_SIGMA_MAX_NODES = 3000  # relative weight of a Kirchhoff row in the augmented system
-_AUG_PIVOT_TOL = 1e-14  # a smaller pivot of the equilibrated augmented LU: examine it
+_SPARSE_SIGMA_MAX_NODES = 1000
+_AUG_PIVOT_TOL = 1e-18  # a smaller pivot of the equilibrated augmented LU: examine it
 # Once the update is this small the gain is kept (chord steps). The gradient is still
 # recomputed every iteration, so the fixed point is the same; near the solution Gauss-
 # Newton's steps shrink about quadratically, so the kept gain (used for the covariances
