@@ -94,7 +94,7 @@ import threading
 import time
 import weakref
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from functools import cached_property, lru_cache
 from itertools import chain, pairwise
 from typing import Any, Protocol
@@ -436,6 +436,19 @@ Factor = _DenseCholesky | _SparseLU
 
 
 @dataclass
+class _Rows:
+    """Where a layout's measurements sit: the estimator's rows before any numbers."""
+
+    lin: list[dict[int, complex]] = field(default_factory=list)  # phasor rows over nodes
+    lin_meas: list[int] = field(default_factory=list)
+    zi_buses: set[str] = field(default_factory=set)
+    power_meas: list[int] = field(default_factory=list)
+    power_load: list[int] = field(default_factory=list)
+    vm_meas: list[int] = field(default_factory=list)
+    vm_node: list[int] = field(default_factory=list)
+
+
+@dataclass
 class _Snapshot:
     """One snapshot's numbers in the estimator's row layout."""
 
@@ -501,33 +514,31 @@ class WlsEstimator:
 
     # --- structure ---------------------------------------------------------------------
 
-    def _build(self, layout: Sequence[MeasurementLike]) -> None:
+    def _classify(self, layout: Sequence[MeasurementLike]) -> _Rows:
+        """Place every measurement of the layout on the feeder, gathering every problem.
+
+        Raises:
+            InvalidMeasurement: measurements the estimator cannot place on the feeder.
+        """
         f = self.feeder
-        net = self.net
         problems: list[str] = []
-        lin: list[dict[int, complex]] = []
-        lin_meas: list[int] = []
-        zi_buses: set[str] = set()
-        power_meas: list[int] = []
-        power_load: list[int] = []
-        vm_meas: list[int] = []
-        vm_node: list[int] = []
+        out = _Rows()
         for k, m in enumerate(layout):
             if m.kind in ("voltage_phasor", "voltage_magnitude"):
                 node = f.node_index.get(f"{m.bus}.{m.phase}")
                 if node is None:
                     problems.append(f"measurement {m.id!r}: no node {m.bus}.{m.phase}")
                 elif m.kind == "voltage_phasor":
-                    lin.append({node: 1.0 + 0j})
-                    lin_meas.append(k)
+                    out.lin.append({node: 1.0 + 0j})
+                    out.lin_meas.append(k)
                 else:
-                    vm_meas.append(k)
-                    vm_node.append(node)
+                    out.vm_meas.append(k)
+                    out.vm_node.append(node)
             elif m.kind == "current_phasor":
                 row = self._current_row(m, problems)
                 if row is not None:
-                    lin.append(row)
-                    lin_meas.append(k)
+                    out.lin.append(row)
+                    out.lin_meas.append(k)
             elif m.kind == "zero_injection":
                 if str(m.bus) not in f.bus_nodes:
                     problems.append(f"measurement {m.id!r}: unknown bus {m.bus!r}")
@@ -535,20 +546,29 @@ class WlsEstimator:
                     problems.append(f"measurement {m.id!r}: bus {m.bus} has a load or the "
                                     "source, it cannot be a zero-injection bus")
                 else:
-                    zi_buses.add(str(m.bus))
+                    out.zi_buses.add(str(m.bus))
             elif m.kind == "power":
                 ld = f.load_by_name.get(str(m.element).lower())
                 if ld is None:
                     problems.append(f"measurement {m.id!r}: unknown load {m.element!r}")
                 else:
-                    power_meas.append(k)
-                    power_load.append(f.loads.index(ld))
+                    out.power_meas.append(k)
+                    out.power_load.append(f.loads.index(ld))
             elif m.kind in DISCRETE_KINDS:
                 continue  # the state: already in the admittance this estimator uses
             else:
                 problems.append(f"measurement {m.id!r}: WLS cannot use type {m.kind!r}")
         if problems:
             raise InvalidMeasurement(problems)
+        return out
+
+    def _build(self, layout: Sequence[MeasurementLike]) -> None:
+        f = self.feeder
+        net = self.net
+        rows = self._classify(layout)
+        lin, lin_meas, zi_buses = rows.lin, rows.lin_meas, rows.zi_buses
+        power_meas, power_load = rows.power_meas, rows.power_load
+        vm_meas, vm_node = rows.vm_meas, rows.vm_node
 
         # reduced state u = [V_source, I, j_free]
         n, ne, ns = net.n, net.ne, len(net.src)
@@ -1098,51 +1118,10 @@ class SparseWlsEstimator(WlsEstimator):
     def _build(self, layout: Sequence[MeasurementLike]) -> None:
         f = self.feeder
         net = self.net
-        problems: list[str] = []
-        lin_rows: list[dict[int, complex]] = []
-        lin_meas: list[int] = []
-        zi_buses: set[str] = set()
-        power_meas: list[int] = []
-        power_load: list[int] = []
-        vm_meas: list[int] = []
-        vm_node: list[int] = []
-        for k, m in enumerate(layout):
-            if m.kind in ("voltage_phasor", "voltage_magnitude"):
-                node = f.node_index.get(f"{m.bus}.{m.phase}")
-                if node is None:
-                    problems.append(f"measurement {m.id!r}: no node {m.bus}.{m.phase}")
-                elif m.kind == "voltage_phasor":
-                    lin_rows.append({node: 1.0 + 0j})
-                    lin_meas.append(k)
-                else:
-                    vm_meas.append(k)
-                    vm_node.append(node)
-            elif m.kind == "current_phasor":
-                row = self._current_row(m, problems)
-                if row is not None:
-                    lin_rows.append(row)
-                    lin_meas.append(k)
-            elif m.kind == "zero_injection":
-                if str(m.bus) not in f.bus_nodes:
-                    problems.append(f"measurement {m.id!r}: unknown bus {m.bus!r}")
-                elif str(m.bus) == f.source_bus or any(ld.bus == m.bus for ld in f.loads):
-                    problems.append(f"measurement {m.id!r}: bus {m.bus} has a load or the "
-                                    "source, it cannot be a zero-injection bus")
-                else:
-                    zi_buses.add(str(m.bus))
-            elif m.kind == "power":
-                ld = f.load_by_name.get(str(m.element).lower())
-                if ld is None:
-                    problems.append(f"measurement {m.id!r}: unknown load {m.element!r}")
-                else:
-                    power_meas.append(k)
-                    power_load.append(f.loads.index(ld))
-            elif m.kind in DISCRETE_KINDS:
-                continue
-            else:
-                problems.append(f"measurement {m.id!r}: WLS cannot use type {m.kind!r}")
-        if problems:
-            raise InvalidMeasurement(problems)
+        rows = self._classify(layout)
+        lin_rows, lin_meas, zi_buses = rows.lin, rows.lin_meas, rows.zi_buses
+        power_meas, power_load = rows.power_meas, rows.power_load
+        vm_meas, vm_node = rows.vm_meas, rows.vm_node
         n, ne = net.n, net.ne
         self.nu = n + ne
         self.n_state_full = 2 * self.nu

@@ -36,7 +36,7 @@ import networkx as nx
 import numpy as np
 
 from grid.errors import FeederCompileError, FeederError
-from grid.feeder import FORMAT_V2, PHASES, Feeder
+from grid.feeder import FORMAT_V2, PHASES, Feeder, FeederState
 
 _INCLUDE = re.compile(r"^\s*(redirect|compile|buscoords|set\s+buscoords\s*=)\s*\(?\s*([^\s)!]+)",
                       re.IGNORECASE)
@@ -1001,6 +1001,14 @@ class PowerFlow:
             out[k] = bool(dss.CktElement.Enabled()) and not (
                 dss.CktElement.IsOpen(1, 0) or dss.CktElement.IsOpen(2, 0))
         return out
+
+    def set_state(self, state: FeederState) -> None:
+        """Put the compiled feeder in a discrete state: taps, capacitors and switches."""
+        self.set_taps(state.taps)
+        self.set_capacitor_states(state.capacitors)
+        dss = _dss()
+        for sw, closed in zip(self.feeder.switches, state.switches, strict=True):
+            dss.Text.Command(f"{'Close' if closed else 'Open'} {sw.name} 1")
 
     def reset_controls(self) -> None:
         """Clear every RegControl's and CapControl's pending actions and timers.

@@ -26,14 +26,7 @@ def solved(f: Feeder, changes: dict) -> tuple[np.ndarray, list]:
     st = f.state_with(changes)
     pf = PowerFlow(f)
     dss.Text.Command("Set Tolerance=1e-12")
-    for r, t in zip(f.regulators, st.taps, strict=True):
-        dss.Transformers.Name(r.transformer.split(".", 1)[1])
-        dss.Transformers.Wdg(r.winding)
-        dss.Transformers.Tap(r.tap_pu(t))
-    dss.Capacitors.Name("c1")
-    dss.Capacitors.States([1 if st.capacitors[0] else 0])
-    for s, closed in zip(f.switches, st.switches, strict=True):
-        dss.Text.Command(f"{'Close' if closed else 'Open'} {s.name} 1")
+    pf.set_state(st)
     pf.solve()
     v = pf.voltages_v() / f.v_base_v
     lp, lq = pf.load_powers()

@@ -31,12 +31,7 @@ def test_snapshot_with_states_is_estimated_at_that_state(field_client):
     st = f.state_with({"crega": 8, "ltc": -2, "c1": 0})
     pf = PowerFlow(f)
     dss.Text.Command("Set Tolerance=1e-12")
-    for r, t in zip(f.regulators, st.taps, strict=True):
-        dss.Transformers.Name(r.transformer.split(".", 1)[1])
-        dss.Transformers.Wdg(r.winding)
-        dss.Transformers.Tap(r.tap_pu(t))
-    dss.Capacitors.Name("c1")
-    dss.Capacitors.States([0])
+    pf.set_state(st)
     pf.solve()
     v = pf.voltages_v() / f.v_base_v
     lp, lq = pf.load_powers()

@@ -97,14 +97,7 @@ def test_y_v_equals_i_at_each_state(field, changes):
     st = f.state_with(changes)
     pf = PowerFlow(f)
     dss.Text.Command("Set Tolerance=1e-12")
-    for r, t in zip(f.regulators, st.taps, strict=True):
-        dss.Transformers.Name(r.transformer.split(".", 1)[1])
-        dss.Transformers.Wdg(r.winding)
-        dss.Transformers.Tap(r.tap_pu(t))
-    dss.Capacitors.Name("c1")
-    dss.Capacitors.States([1 if st.capacitors[0] else 0])
-    for s, closed in zip(f.switches, st.switches, strict=True):
-        dss.Text.Command(f"{'Close' if closed else 'Open'} {s.name} 1")
+    pf.set_state(st)
     pf.solve()
     v, inj = pf.voltages_v(), pf.injections_a()
     assert backward_error(f.ybus_s_at(st), v, inj) < 1e-9
