@@ -268,6 +268,26 @@ class _Network:
                                   for i in self.src])
 
     @cached_property
+    def split_pairs(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """The phase-split rows' element pairs and their (P, Q) exponents.
+
+        Consecutive elements of every load of several elements whose model has known
+        exponents; the same for every measurement set of the feeder.
+        """
+        split_a: list[int] = []
+        split_b: list[int] = []
+        split_k: list[tuple[int, int]] = []
+        for k, ld in enumerate(self.feeder.loads):
+            elems = self.load_elements[k]
+            if len(elems) > 1 and ld.model in LOAD_EXPONENTS:
+                for a, b in pairwise(elems):
+                    split_a.append(a)
+                    split_b.append(b)
+                    split_k.append(LOAD_EXPONENTS[ld.model])
+        return (np.asarray(split_a, dtype=int), np.asarray(split_b, dtype=int),
+                np.asarray(split_k, dtype=float).reshape(-1, 2))
+
+    @cached_property
     def _dense_impedance(self) -> tuple[np.ndarray, np.ndarray, list[int]]:
         return self._impedance()
 
@@ -620,19 +640,8 @@ class WlsEstimator:
         self.vm_meas = np.asarray(vm_meas, dtype=int)
         self.vm_node = np.asarray(vm_node, dtype=int)
         self.tv_vm = tv[self.vm_node]
-        split_a: list[int] = []
-        split_b: list[int] = []
-        split_k: list[tuple[int, int]] = []
-        for k, ld in enumerate(f.loads):
-            elems = net.load_elements[k]
-            if len(elems) > 1 and ld.model in LOAD_EXPONENTS:
-                for a, b in pairwise(elems):
-                    split_a.append(a)
-                    split_b.append(b)
-                    split_k.append(LOAD_EXPONENTS[ld.model])
-        self.split_a = np.asarray(split_a, dtype=int)
-        self.split_b = np.asarray(split_b, dtype=int)
-        self.split_k = np.asarray(split_k, dtype=float).reshape(-1, 2)
+        self.split_a, self.split_b, self.split_k = net.split_pairs
+        split_a = self.split_a
         self.split_els = np.concatenate([self.split_a, self.split_b])
         self.split_idx = np.arange(len(self.split_els))
         self.split_col = self.el_cols[self.split_els]
@@ -1165,19 +1174,8 @@ class SparseWlsEstimator(WlsEstimator):
         self.pw_count = np.asarray([len(g) for g in groups], dtype=float)
         self.vm_meas = np.asarray(vm_meas, dtype=int)
         self.vm_node = np.asarray(vm_node, dtype=int)
-        split_a: list[int] = []
-        split_b: list[int] = []
-        split_k: list[tuple[int, int]] = []
-        for k, ld in enumerate(f.loads):
-            elems = net.load_elements[k]
-            if len(elems) > 1 and ld.model in LOAD_EXPONENTS:
-                for a, b in pairwise(elems):
-                    split_a.append(a)
-                    split_b.append(b)
-                    split_k.append(LOAD_EXPONENTS[ld.model])
-        self.split_a = np.asarray(split_a, dtype=int)
-        self.split_b = np.asarray(split_b, dtype=int)
-        self.split_k = np.asarray(split_k, dtype=float).reshape(-1, 2)
+        self.split_a, self.split_b, self.split_k = net.split_pairs
+        split_a = self.split_a
         n_nl = 2 * len(power_meas) + len(vm_node) + 2 * len(split_a)
         self.n_rows = self.n_lin_rows + n_nl
         self.row_meas = np.concatenate([
