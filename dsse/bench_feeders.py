@@ -38,12 +38,9 @@ def _one(folder: Path) -> dict[str, Any]:
     f = Feeder.load(folder)
     pf = PowerFlow(f)
     pf.solve()
-    v = pf.voltages_v() / f.v_base_v
-    lp, lq = pf.load_powers()
     plan = make_plan(f, load_scenario("1"))
-    vals, sig = plan.sample(v[None], pf.branch_currents_a()[None], lp[None], lq[None],
-                            np.random.default_rng(7))
-    ms = plan.to_measurements(vals[0], sig[0])
+    _v, vals, sig = pf.sample(plan, np.random.default_rng(7))
+    ms = plan.to_measurements(vals, sig)
     pf_ms = []
     p0 = np.array([ld.kw for ld in f.loads])
     q0 = np.array([ld.kvar for ld in f.loads])

@@ -1010,6 +1010,25 @@ class PowerFlow:
         for sw, closed in zip(self.feeder.switches, state.switches, strict=True):
             dss.Text.Command(f"{'Close' if closed else 'Open'} {sw.name} 1")
 
+    def sample(self, plan: Any, rng: np.random.Generator | None = None,
+               state: FeederState | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """A plan's measurements of the solved point: (node voltages p.u., values, sigmas).
+
+        Args:
+            plan: the measurement plan (:class:`grid.measurements.MeasurementPlan`).
+            rng: noise generator; None draws none.
+            state: the discrete state the point was solved in (its tap, capacitor and
+                switch measurements); the feeder's imported state when None.
+        """
+        v = self.voltages_v() / self.feeder.v_base_v
+        lp, lq = self.load_powers()
+        st = state or self.feeder.default_state
+        states = {"taps": np.array([st.taps]), "capacitors": np.array([st.capacitors]),
+                  "switches": np.array([st.switches])}
+        vals, sig = plan.sample(v[None], self.branch_currents_a()[None], lp[None], lq[None],
+                                rng, states=states)
+        return v, vals[0], sig[0]
+
     def reset_controls(self) -> None:
         """Clear every RegControl's and CapControl's pending actions and timers.
 

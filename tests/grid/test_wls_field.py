@@ -28,14 +28,9 @@ def solved(f: Feeder, changes: dict) -> tuple[np.ndarray, list]:
     dss.Text.Command("Set Tolerance=1e-12")
     pf.set_state(st)
     pf.solve()
-    v = pf.voltages_v() / f.v_base_v
-    lp, lq = pf.load_powers()
     plan = make_plan(f, load_scenario("1"))
-    vals, sig = plan.sample(v[None], pf.branch_currents_a()[None], lp[None], lq[None], None,
-                            states={"taps": np.array([st.taps]),
-                                    "capacitors": np.array([st.capacitors]),
-                                    "switches": np.array([st.switches])})
-    return v, plan.to_measurements(vals[0], sig[0])
+    v, vals, sig = pf.sample(plan, state=st)
+    return v, plan.to_measurements(vals, sig)
 
 
 def errors(est_v: np.ndarray, v: np.ndarray) -> tuple[float, float]:
@@ -84,12 +79,9 @@ def test_sparse_and_reduced_agree_on_a_feeder_both_take(field):
     pf = PowerFlow(f)
     dss.Text.Command("Set Tolerance=1e-12")
     pf.solve()
-    v = pf.voltages_v() / f.v_base_v
-    lp, lq = pf.load_powers()
     plan = make_plan(f, load_scenario("1"))
-    rng = np.random.default_rng(3)
-    vals, sig = plan.sample(v[None], pf.branch_currents_a()[None], lp[None], lq[None], rng)
-    ms = plan.to_measurements(vals[0], sig[0])
+    _v, vals, sig = pf.sample(plan, np.random.default_rng(3))
+    ms = plan.to_measurements(vals, sig)
     red = estimate_wls(f, ms, formulation="reduced")
     spa = estimate_wls(f, ms, formulation="sparse")
     # the sparse system holds Kirchhoff's law to a relative 1e-8 (not exactly): against

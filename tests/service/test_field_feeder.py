@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import numpy as np
 import pytest
 
 from tests.feeders import write_field_feeder
@@ -33,13 +32,9 @@ def test_snapshot_with_states_is_estimated_at_that_state(field_client):
     dss.Text.Command("Set Tolerance=1e-12")
     pf.set_state(st)
     pf.solve()
-    v = pf.voltages_v() / f.v_base_v
-    lp, lq = pf.load_powers()
     plan = make_plan(f, load_scenario("1"))
-    vals, sig = plan.sample(v[None], pf.branch_currents_a()[None], lp[None], lq[None], None,
-                            states={"taps": np.array([st.taps]),
-                                    "capacitors": np.array([st.capacitors])})
-    body = {"measurements": plan.snapshot_json(vals[0], sig[0])}
+    v, vals, sig = pf.sample(plan, state=st)
+    body = {"measurements": plan.snapshot_json(vals, sig)}
     assert {"tap_position", "capacitor_state", "switch_state"} <= {
         m["type"] for m in body["measurements"]}
     r = client.post("/v1/feeders/field/estimate", json=body)

@@ -56,11 +56,9 @@ def test_wls_is_the_power_flow_truth(public):
     pf = PowerFlow(f)
     dss.Text.Command("Set Tolerance=1e-10")
     pf.solve()
-    v = pf.voltages_v() / f.v_base_v
-    lp, lq = pf.load_powers()
     plan = make_plan(f, load_scenario("1"))
-    vals, sig = plan.sample(v[None], pf.branch_currents_a()[None], lp[None], lq[None], None)
-    est = estimate_wls(f, plan.to_measurements(vals[0], sig[0]), covariance=False)
+    v, vals, sig = pf.sample(plan)
+    est = estimate_wls(f, plan.to_measurements(vals, sig), covariance=False)
     assert np.abs(np.abs(est.v_pu) - np.abs(v)).max() < 1e-6
     assert np.abs(np.degrees(np.angle(est.v_pu * np.conj(v)))).max() < 1e-4
 
@@ -70,12 +68,9 @@ def test_wls_converges_on_noisy_snapshots(public, seed):
     _name, f = public
     pf = PowerFlow(f)
     pf.solve()
-    v = pf.voltages_v() / f.v_base_v
-    lp, lq = pf.load_powers()
     plan = make_plan(f, load_scenario("1"))
-    vals, sig = plan.sample(v[None], pf.branch_currents_a()[None], lp[None], lq[None],
-                            np.random.default_rng(seed))
-    est = estimate_wls(f, plan.to_measurements(vals[0], sig[0]), covariance=False)
+    v, vals, sig = pf.sample(plan, np.random.default_rng(seed))
+    est = estimate_wls(f, plan.to_measurements(vals, sig), covariance=False)
     assert est.wls.iterations <= 10
     # pseudo loads of 10 % sigma and two PMUs: errors of the order of the noise
     assert np.abs(np.abs(est.v_pu) - np.abs(v)).max() < 0.03
