@@ -115,6 +115,7 @@ from grid.measurements import (
     MeasurementBlock,
     feeder_state,
 )
+from grid import _wls_kernels
 from grid.util import OwnerCache
 
 KW_PER_PU = S_BASE_VA / 1e3  # 1 p.u. of power is 1000 kW
@@ -125,6 +126,7 @@ voltage band (model 4 with OpenDSS's default CVR factors). Model 8 (ZIP) needs
 coefficients feeder.json does not keep: its elements get no phase-split rows."""
 FACTORIZATIONS = ("auto", "dense", "sparse")
 FORMULATIONS = ("auto", "reduced", "sparse")
+GAINS = ("structured", "exact")
 _PHASE_DEG = {"a": 0.0, "b": -120.0, "c": 120.0}
 _CACHE_SIZE = 64
 _RANK_TOL = 1e-9
@@ -150,6 +152,7 @@ _UNOBSERVABLE_SIGMA_PU = 0.1  # a node whose sigma would exceed this cannot be e
 # direction: those sit at round-off (~1e-16), while directions the measurements see only
 # weakly (IEEE 123 without loads S28a and S29a: ~3e-12) are value-dependent.
 _EXACT_NULL = 1e-14
+_PQ_ROT = np.array([1.0, -1j])  # Re(rot * x) is x's real part, then its imaginary part
 
 
 @dataclass(frozen=True)
@@ -179,6 +182,12 @@ class WlsOptions:
             Kirchhoff's law as constraints, :class:`SparseWlsEstimator`) or ``auto``
             (reduced up to 1,500 nodes without regulators or stiff series elements,
             sparse otherwise).
+        gain: the reduced formulation's Gauss-Newton gain: ``structured`` (a block
+            diagonal part per load plus the dense measurement rows, inverted in small
+            pieces; the gradient stays exact, so the estimate is the same) or ``exact``
+            (the dense gain, factorized as ``factorization`` says). ``structured``
+            falls back to ``exact`` where it does not apply or observability is in
+            doubt.
     """
 
     max_iterations: int = 30
@@ -193,12 +202,15 @@ class WlsOptions:
     covariance: bool = True
     factorization: str = "auto"
     formulation: str = "auto"
+    gain: str = "structured"
 
     def __post_init__(self) -> None:
         if self.factorization not in FACTORIZATIONS:
             raise ValueError(f"factorization must be one of {', '.join(FACTORIZATIONS)}")
         if self.formulation not in FORMULATIONS:
             raise ValueError(f"formulation must be one of {', '.join(FORMULATIONS)}")
+        if self.gain not in GAINS:
+            raise ValueError(f"gain must be one of {', '.join(GAINS)}")
         if self.max_iterations < 1 or self.tolerance_pu <= 0:
             raise ValueError("max_iterations must be >= 1 and tolerance_pu > 0")
 
@@ -452,6 +464,188 @@ class _SparseLU:
 Factor = _DenseCholesky | _SparseLU
 
 
+# --- the structured chord gain ------------------------------------------------------------
+
+
+@dataclass
+class _Partition:
+    """How one set of active rows splits the reduced state for :class:`_StructuredGain`.
+
+    ``b``: the currents of the single-element loads with an active power measurement, a
+    2 x 2 block each (its real and imaginary part); ``a``: the rest (source voltages,
+    free injections, the currents of other loads).
+    """
+
+    b_idx: np.ndarray  # real state indices of the b coordinates (every Re part, then every Im)
+    a_idx: np.ndarray  # real state indices of the a coordinates (pairs: Re, Im)
+    a_cplx: np.ndarray  # complex columns of u holding the a coordinates
+    blk_rows: np.ndarray  # the block rows: active power rows (positions among nonlinear rows)
+    row_blk: np.ndarray  # each block row's b block, or -1
+    ent_keep: np.ndarray  # the entries on block rows
+    ent_pos: np.ndarray  # each kept entry's position in blk_rows
+    ent_on_b: np.ndarray  # kept entries whose element is a b block (a mask)
+    ent_a_col: np.ndarray  # per kept entry: a-local complex column of its element, or -1
+    agg: sp.csr_matrix  # block rows x kept entries: sums a row's entries
+    ent_dtv_a: np.ndarray  # the kept entries' element-voltage rows over the a columns
+    nblk: int  # b blocks
+    on_rows: np.ndarray  # block rows that have a b block
+    blk_of: np.ndarray  # ... and its block
+    sel: np.ndarray  # (on_rows, nblk) 0/1: which block each of those rows is on
+    n_nodes: int
+    tv_sq: np.ndarray  # (3 nodes, nblk): a^2, b^2, ab of the node rows over the b blocks
+    tv_b32: np.ndarray  # node-voltage rows (every Re row, then every Im) over b, float32
+    tv_a: np.ndarray  # ... over the a coordinates
+
+
+class _StructuredGain:
+    """A Gauss-Newton gain with the feeder's structure, factorized in small pieces.
+
+    The reduced gain is dense because every load's power depends on every current
+    through the element voltages (``conj(I) dU``); in a pseudo-measured load's row
+    those couplings are a small share (a load current times a feeder impedance). This
+    gain keeps the dense rows (phasors, magnitudes, the near-exact phase splits) exactly,
+    and every power row's dependence on its own load's current and on the few ``a``
+    coordinates, and drops a power row's dependence on the *other* single-element loads'
+    currents. What is left over the ``b`` coordinates is block diagonal ``B`` (2 x 2 a
+    load) plus the k dense rows ``D``::
+
+        G = [[B + D_b^T D_b, G_ba], [G_ab, G_aa]]
+
+    ``(B + D_b^T D_b)^-1 = B^-1 - K^T K`` (Woodbury: ``K = L_M^-1 D_b B^-1`` with
+    ``L_M L_M^T = I + D_b B^-1 D_b^T``, k x k) and the ``a`` part is solved through its
+    Schur complement ``S``. A factorization costs O(n k^2) and a solve O(n k), where
+    the dense gain costs O(n^3) and O(n^2).
+
+    It is Gauss-Newton's chord gain: the gradient stays exact, so the iteration
+    converges to the same WLS estimate, and the dropped couplings show only in the rate
+    and in the covariances taken from it (relative differences below 1e-3 on IEEE 123).
+
+    Raises:
+        numpy.linalg.LinAlgError: a block or a Schur complement is not positive
+            definite (the caller then lets the exact gain decide).
+    """
+
+    def __init__(self, part: _Partition, d: np.ndarray, hb0: np.ndarray, hb1: np.ndarray,
+                 ha: np.ndarray) -> None:
+        self.part = part
+        self.d = d
+        self.ha = ha
+        n = part.nblk
+        h0, h1 = hb0[part.on_rows], hb1[part.on_rows]
+        self.h0, self.h1 = h0, h1
+        inv = np.empty((n, 3))
+        min_pivot = _wls_kernels.block_inverse(h0, h1, part.blk_of, n, inv)
+        if min_pivot < 0:
+            raise np.linalg.LinAlgError("a load's power rows do not determine its current")
+        self.inv = inv
+        self.i00, self.i01, self.i11 = inv[:, 0], inv[:, 1], inv[:, 2]
+        d_b = d[:, part.b_idx]
+        d_a = d[:, part.a_idx]
+        self.d_b, self.d_a = d_b, d_a
+        kb = self.apply_binv(d_b)
+        self.kb = kb
+        lm = np.linalg.cholesky(np.eye(len(d_b)) + kb @ d_b.T)
+        self.kt = sla.blas.dtrsm(1.0, lm, kb, lower=1)
+        g_ab = d_a.T @ d_b
+        _wls_kernels.add_block_coupling(ha, part.on_rows, part.blk_of, h0, h1, n, g_ab)
+        g_aa = d_a.T @ d_a + ha.T @ ha
+        self.g_ab = g_ab
+        self.x = self.apply_binv(g_ab).T - self.kt.T @ (self.kt @ g_ab.T)  # G_bb^-1 G_ba
+        s = g_aa - g_ab @ self.x
+        self.ls = np.linalg.cholesky((s + s.T) / 2)
+        piv = np.diagonal(self.ls) ** 2 / np.maximum(np.diagonal(g_aa), 1e-300)
+        self.min_pivot = min(min_pivot, float(piv.min())) if len(piv) else min_pivot
+
+    def apply_binv(self, a: np.ndarray) -> np.ndarray:
+        """``A B^-1`` for rows ``a`` over the b coordinates (Re parts, then Im parts)."""
+        out = np.empty_like(a)
+        _wls_kernels.apply_binv(a, self.inv, out)
+        return out
+
+    def solve(self, rhs: np.ndarray) -> np.ndarray:
+        """``G^-1 rhs`` over the real reduced state."""
+        part = self.part
+        g_b = rhs[part.b_idx]
+        n = len(self.i00)
+        g0, g1 = g_b[:n], g_b[n:]
+        y_b = np.concatenate([g0 * self.i00 + g1 * self.i01, g0 * self.i01 + g1 * self.i11])
+        y_b -= self.kt.T @ (self.kt @ g_b)
+        x_a = sla.cho_solve((self.ls, True), rhs[part.a_idx] - self.g_ab @ y_b,
+                            check_finite=False)
+        out = np.empty_like(rhs)
+        out[part.b_idx] = y_b - self.x @ x_a
+        out[part.a_idx] = x_a
+        return out
+
+    def _hb_times(self, m: np.ndarray) -> np.ndarray:
+        """The block rows' b part times ``m`` (b coordinates x columns), block rows out."""
+        part = self.part
+        out = np.zeros((len(part.blk_rows),) + m.shape[1:])
+        b = part.blk_of
+        h0 = self.h0 if m.ndim == 1 else self.h0[:, None]
+        h1 = self.h1 if m.ndim == 1 else self.h1[:, None]
+        out[part.on_rows] = h0 * m[b] + h1 * m[part.nblk + b]
+        return out
+
+    def block_rows_times(self, dx: np.ndarray) -> np.ndarray:
+        """The block rows (of this gain) times a real state update."""
+        return self._hb_times(dx[self.part.b_idx]) + self.ha @ dx[self.part.a_idx]
+
+    def node_covariance(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """``Cov(Re V), Cov(Im V), Cov(Re V, Im V)`` of every node.
+
+        Node voltages are complex-linear in the state (``V = T u``), so over a b block
+        the Re and Im rows are ``[a, b]`` and ``[-b, a]`` with ``a, b`` fixed by the
+        layout: their ``B^-1`` part is three products with the layout's ``a^2, b^2, ab``.
+        The Woodbury and Schur parts come from one product in single precision (the
+        PMUs' information is a small share of a node's prior variance, so nothing is
+        lost to cancellation there).
+        """
+        part = self.part
+        nn = part.n_nodes
+        k = self.kt.shape[0]
+        c = part.tv_sq @ np.stack([self.i00, self.i11, self.i01], axis=1)  # (3 nn, 3)
+        a2, b2, ab = c[:nn], c[nn:2 * nn], c[2 * nn:]
+        crr = a2[:, 0] + 2 * ab[:, 2] + b2[:, 1]
+        cii = b2[:, 0] - 2 * ab[:, 2] + a2[:, 1]
+        cri = -ab[:, 0] + (a2[:, 2] - b2[:, 2]) + ab[:, 1]
+        ktx = np.hstack([self.kt.T, self.x]).astype(np.float32)
+        r = (part.tv_b32 @ ktx).astype(np.float64)
+        p = r[:, :k]
+        q = sla.solve_triangular(self.ls, (r[:, k:] - part.tv_a).T, lower=True,
+                                 check_finite=False)
+        pr, pi = p[:nn], p[nn:]
+        qr, qi = q[:, :nn], q[:, nn:]
+        crr += np.einsum("ij,ij->i", qr.T, qr.T) - np.einsum("ij,ij->i", pr, pr)
+        cii += np.einsum("ij,ij->i", qi.T, qi.T) - np.einsum("ij,ij->i", pi, pi)
+        cri += np.einsum("ij,ij->i", qr.T, qi.T) - np.einsum("ij,ij->i", pr, pi)
+        return crr, cii, cri
+
+    def dense_row_variance(self) -> np.ndarray:
+        """``diag(D G^-1 D^T)`` of the dense rows."""
+        yt = np.einsum("ij,ij->i", self.kb, self.d_b)
+        p = self.d_b @ self.kt.T
+        q = sla.solve_triangular(self.ls, (self.d_b @ self.x - self.d_a).T, lower=True,
+                                 check_finite=False)
+        return yt - np.einsum("ij,ij->i", p, p) + np.einsum("ij,ij->j", q, q)
+
+    def block_row_variance(self) -> np.ndarray:
+        """``diag(H G^-1 H^T)`` of the block rows (H: this gain's rows)."""
+        part = self.part
+        out = np.zeros(len(part.blk_rows))
+        b, h0, h1 = part.blk_of, self.h0, self.h1
+        t1 = h0 * h0 * self.i00[b] + 2 * h0 * h1 * self.i01[b] + h1 * h1 * self.i11[b]
+        kh = self.kt[:, b] * h0 + self.kt[:, part.nblk + b] * h1
+        out[part.on_rows] = t1 - np.einsum("ij,ij->j", kh, kh)
+        q = sla.solve_triangular(self.ls, (self._hb_times(self.x) - self.ha).T, lower=True,
+                                 check_finite=False)
+        return out + np.einsum("ij,ij->j", q, q)
+
+
+def _row_dots(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    return np.einsum("ij,ij->i", a, b)
+
+
 # --- one measurement set ------------------------------------------------------------------
 
 
@@ -488,7 +682,7 @@ class _Solution:
     iterations: int
     objective: float
     dof: int
-    factor: Factor
+    factor: Factor | _StructuredGain
     h: np.ndarray
     r: np.ndarray
 
@@ -589,6 +783,7 @@ class WlsEstimator:
         lin, lin_meas, zi_buses = rows.lin, rows.lin_meas, rows.zi_buses
         power_meas, power_load = rows.power_meas, rows.power_load
         vm_meas, vm_node = rows.vm_meas, rows.vm_node
+        self._power_load = np.asarray(power_load, dtype=int)
 
         # reduced state u = [V_source, I, j_free]
         n, ne, ns = net.n, net.ne, len(net.src)
@@ -651,6 +846,7 @@ class WlsEstimator:
         self.row_meas = np.concatenate([
             np.repeat(self.lin_meas, 2), np.repeat(self.power_meas, 2), self.vm_meas,
             np.full(2 * len(split_a), -1)]).astype(int)
+        self._build_entries()
 
     def _current_row(self, m: MeasurementLike, problems: list[str]) -> dict[int, complex] | None:
         f = self.feeder
@@ -859,7 +1055,20 @@ class WlsEstimator:
         return self.n_state <= _DENSE_MAX if mode == "auto" else mode == "dense"
 
     def _solve(self, snap: _Snapshot, x0: np.ndarray, weight: np.ndarray) -> _Solution:
-        """Gauss-Newton from ``x0``; the first factorization decides observability."""
+        """Gauss-Newton from ``x0`` with the gain ``options.gain`` names.
+
+        The structured gain where it applies and leaves no doubt about observability,
+        the exact gain otherwise (whose first factorization decides observability).
+        """
+        if self.options.gain == "structured":
+            sol = self._solve_structured(snap, x0, weight)
+            if sol is not None:
+                return sol
+        return self._solve_exact(snap, x0, weight)
+
+    def _solve_exact(self, snap: _Snapshot, x0: np.ndarray, weight: np.ndarray) -> _Solution:
+        """Gauss-Newton from ``x0`` with the exact (dense) gain; the first factorization
+        decides observability."""
         opts = self.options
         nl0 = self.n_lin_rows
         h_lin, z_lin = self._linear(snap, weight[:nl0])
@@ -976,9 +1185,240 @@ class WlsEstimator:
         h_nl, _ = self._nonlinear(u, snap, weight[nl0:])
         return self._unobservable_nodes(h_lin.T @ h_lin + h_nl.T @ h_nl, False, exact_only=True)
 
+    # --- the structured chord gain (see _StructuredGain) -------------------------------------
+
+    def _build_entries(self) -> None:
+        """Where every nonlinear row's dependence on an element sits: its entries.
+
+        A row's exact derivative is ``Re(sum_e alpha_e dU_e + beta_e dI_e)`` over the
+        elements it touches (``dU_e = dtv_e du``); an entry is one (row, element) pair.
+        Order: power rows' P, their Q, then the phase splits' P (element a, b) and Q.
+        """
+        net = self.net
+        npw, nv, k2 = len(self.power_meas), len(self.vm_node), len(self.split_a)
+        r_pw = 2 * self.pw_row_of_el
+        r_sp = 2 * npw + nv + np.arange(2 * k2)  # pair p's P row, then its Q row
+        self.ent_row = np.concatenate([r_pw, r_pw + 1, r_sp, r_sp])
+        self.ent_el = np.concatenate([self.pw_el, self.pw_el, np.repeat(self.split_a, 2),
+                                      np.repeat(self.split_b, 2)]).astype(int)
+        self.ent_to_el = sp.csr_matrix(
+            (np.ones(len(self.ent_el)), (self.ent_el, np.arange(len(self.ent_el)))),
+            shape=(net.ne, len(self.ent_el)))
+        el_load = np.full(net.ne, -1)
+        for k, els in enumerate(net.load_elements):
+            el_load[els] = k
+        self.el_load = el_load
+        self.row_load = np.concatenate([np.repeat(np.asarray(self._power_load, dtype=int), 2),
+                                        np.full(nv, -1),
+                                        np.repeat(el_load[self.split_a], 2)]).astype(int)
+        self.tv_real = _real_rows(self.tv)
+        self._partitions: dict[bytes, _Partition | None] = {}
+
+    def _partition(self, w_nl: np.ndarray) -> _Partition | None:
+        """The b/a split of the state for the active nonlinear rows (cached per set).
+
+        None where the structured gain does not pay: no load block, or an ``a`` part
+        so large that its Schur complement costs what the dense gain does.
+        """
+        active = w_nl > 0
+        key = active.tobytes()
+        if key in self._partitions:
+            return self._partitions[key]
+        net = self.net
+        npw = len(self.power_meas)
+        is_blk = np.zeros(len(w_nl), dtype=bool)
+        is_blk[:2 * npw] = True
+        measured = sorted({int(self._power_load[i]) for i in range(npw) if active[2 * i]})
+        b_els = [net.load_elements[ld][0] for ld in measured if len(net.load_elements[ld]) == 1]
+        b_cplx = np.asarray([self.ns + e for e in b_els], dtype=int)
+        a_cplx = np.setdiff1d(np.arange(self.nu), b_cplx)
+        if not len(b_cplx) or len(a_cplx) > max(128, len(b_cplx) // 2):
+            self._partitions[key] = None
+            return None
+        blk_of_el = np.full(net.ne, -1)
+        blk_of_el[b_els] = np.arange(len(b_els))
+        a_of_col = np.full(self.nu, -1)
+        a_of_col[a_cplx] = np.arange(len(a_cplx))
+        blk_rows = np.flatnonzero(active & is_blk)
+        pos_row = np.full(len(w_nl), -1)
+        pos_row[blk_rows] = np.arange(len(blk_rows))
+        ent_keep = np.flatnonzero(active[self.ent_row] & is_blk[self.ent_row])
+        ent_pos = pos_row[self.ent_row[ent_keep]]
+        ent_el = self.ent_el[ent_keep]
+        row_blk = np.full(len(blk_rows), -1)
+        on_b = blk_of_el[ent_el] >= 0
+        row_blk[ent_pos[on_b]] = blk_of_el[ent_el[on_b]]
+        part = _Partition(
+            b_idx=np.concatenate([2 * b_cplx, 2 * b_cplx + 1]),
+            a_idx=np.stack([2 * a_cplx, 2 * a_cplx + 1], axis=1).ravel(),
+            a_cplx=a_cplx, blk_rows=blk_rows, row_blk=row_blk, ent_keep=ent_keep,
+            ent_pos=ent_pos, ent_on_b=on_b,
+            ent_a_col=np.where(on_b, -1, a_of_col[self.ns + ent_el]),
+            agg=sp.csr_matrix((np.ones(len(ent_keep)), (ent_pos, np.arange(len(ent_keep)))),
+                              shape=(len(blk_rows), len(ent_keep))),
+            ent_dtv_a=self.dtv[ent_el][:, a_cplx], nblk=len(b_cplx),
+            on_rows=np.flatnonzero(row_blk >= 0), blk_of=row_blk[row_blk >= 0],
+            sel=(row_blk[row_blk >= 0][:, None] == np.arange(len(b_cplx))[None, :]
+                 ).astype(float),
+            n_nodes=net.n,
+            tv_sq=np.vstack([self.tv[:, b_cplx].real ** 2, self.tv[:, b_cplx].imag ** 2,
+                             -self.tv[:, b_cplx].real * self.tv[:, b_cplx].imag]),
+            tv_b32=np.vstack([self.tv_real[0::2], self.tv_real[1::2]])[
+                :, np.concatenate([2 * b_cplx, 2 * b_cplx + 1])].astype(np.float32),
+            tv_a=np.vstack([self.tv_real[0::2], self.tv_real[1::2]])[
+                :, np.stack([2 * a_cplx, 2 * a_cplx + 1], axis=1).ravel()])
+        self._partitions[key] = part
+        return part
+
+    def _nl_terms(self, u: np.ndarray, snap: _Snapshot, w: np.ndarray
+                  ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """Residuals of the nonlinear rows at ``u``, their entries and magnitude rows.
+
+        Returns:
+            ``(r, alpha, beta, h_vm, g)``: whitened residuals, the entries'
+            coefficients (``Re(alpha dU_e + beta dI_e)``, whitened), the magnitude rows'
+            real Jacobian, and the exact gradient ``H^T r`` of all nonlinear rows (real).
+        """
+        npw, nv, k2 = len(self.power_meas), len(self.vm_node), len(self.split_a)
+        n_ent = len(self.ent_row)
+        r = np.empty(2 * npw + nv + 2 * k2)
+        alpha = np.empty(n_ent, dtype=complex)
+        beta = np.empty(n_ent, dtype=complex)
+        gamma = np.empty(nv, dtype=complex)
+        wv = np.zeros(self.nu, dtype=complex)
+        sc = snap.pq_scale * w[:2 * npw].reshape(npw, 2)
+        sw = w[2 * npw + nv:].reshape(k2, 2) / self.options.structural_sigma_pu
+        _wls_kernels.nonlinear_terms(
+            u, self.dtv, self.el_cols, self.pw_el, self.pw_row_of_el, snap.pq_target, sc,
+            self.split_a, self.split_b, self.split_k, sw, self.tv_vm, snap.vm_target,
+            snap.vm_scale * w[2 * npw:2 * npw + nv], r, alpha, beta, gamma, wv)
+        h_vm = (np.conj(gamma[:, None] * self.tv_vm).view(np.float64) if nv
+                else np.zeros((0, 2 * self.nu)))
+        return r, alpha, beta, h_vm, np.conj(wv).view(np.float64)
+
+    def _structured_gain(self, part: _Partition, h_lin: np.ndarray, alpha: np.ndarray,
+                         beta: np.ndarray, h_vm: np.ndarray) -> _StructuredGain:
+        """The structured gain at the point ``alpha``, ``beta`` and ``h_vm`` were taken.
+
+        The dense rows are the phasor rows, the magnitude rows and the phase splits: these
+        are near-exact (``structural_sigma_pu``), so their couplings to other loads'
+        currents, small in themselves, are not small against the other rows.
+        """
+        nblk_rows = len(part.blk_rows)
+        hb0 = np.zeros(nblk_rows)
+        hb1 = np.zeros(nblk_rows)
+        ha = np.zeros((nblk_rows, len(part.a_idx)))
+        _wls_kernels.gain_rows(alpha, beta, part.ent_keep, part.ent_pos, part.ent_on_b,
+                               part.ent_a_col, self.ent_el[part.ent_keep], self.dtv,
+                               part.a_cplx, hb0, hb1, ha)
+        nl0, nv, k2 = self.n_lin_rows, len(h_vm), len(self.split_a)
+        d = np.zeros((nl0 + nv + 2 * k2, 2 * self.nu))
+        d[:nl0] = h_lin
+        d[nl0:nl0 + nv] = h_vm
+        if k2:
+            first = 2 * len(self.pw_el)
+            _wls_kernels.dense_entry_rows(alpha, beta, first, int(self.ent_row[first]),
+                                          self.ent_row, self.ent_el, self.dtv, self.el_cols,
+                                          d[nl0 + nv:])
+        return _StructuredGain(part, d, hb0, hb1, ha)
+
+    def _solve_structured(self, snap: _Snapshot, x0: np.ndarray, weight: np.ndarray
+                          ) -> _Solution | None:
+        """Gauss-Newton with the exact gradient and the structured chord gain.
+
+        None where the structured gain does not apply or its first factorization leaves
+        any doubt about observability (a failed block or a small scaled pivot): the
+        exact gain then decides.
+        """
+        opts = self.options
+        nl0 = self.n_lin_rows
+        part = self._partition(weight[nl0:])
+        if part is None:
+            return None
+        h_lin, z_lin = self._linear(snap, weight[:nl0])
+        x = x0.copy()
+        step = prev_step = math.inf
+        n_fac = 0
+        fac: _StructuredGain | None = None
+        for it in range(1, opts.max_iterations + 1):
+            r_nl, alpha, beta, h_vm, g_nl = self._nl_terms(x.view(complex), snap, weight[nl0:])
+            r_lin = z_lin - h_lin @ x
+            if n_fac < 2 or step > _CHORD_STEP_PU or step > 0.05 * prev_step:
+                try:
+                    fac = self._structured_gain(part, h_lin, alpha, beta, h_vm)
+                except np.linalg.LinAlgError:
+                    return None
+                if fac.min_pivot < opts.pivot_tolerance and it == 1:
+                    return None
+                n_fac += 1
+            assert fac is not None
+            dx = fac.solve(h_lin.T @ r_lin + g_nl)
+            if not np.isfinite(dx).all():
+                return None
+            x += dx
+            prev_step, step = step, float(np.abs(self.tv @ dx.view(complex)).max())
+            rho = step / prev_step
+            # converged when the update, or the rest of the geometric series of updates
+            # at the observed contraction, is below tolerance
+            if step < opts.tolerance_pu or (it > 1 and rho < 0.5
+                                            and step * rho / (1 - rho) < opts.tolerance_pu):
+                break
+            if step > 10.0:
+                raise ConvergenceError(
+                    f"WLS diverged at iteration {it}: a node voltage moved {step:.3g} p.u.")
+        else:
+            raise ConvergenceError(
+                f"WLS did not converge in {opts.max_iterations} iterations (last update "
+                f"{step:.3g} p.u. > tolerance {opts.tolerance_pu:g} p.u.)")
+        # the last update is small: the residual carried over linearly
+        r = np.concatenate([r_lin, r_nl])
+        npw = len(self.power_meas)
+        dense = fac.d @ dx
+        r[:nl0] -= dense[:nl0]
+        r[nl0 + 2 * npw:] -= dense[nl0:]
+        r[nl0 + part.blk_rows] -= fac.block_rows_times(dx)
+        dof = int((weight > 0).sum()) - self.n_state
+        return _Solution(u=x, iterations=it, objective=float(r @ r), dof=dof, factor=fac,
+                         h=fac.d, r=r)
+
+    def _statistics_structured(self, sol: _Solution, weight: np.ndarray) -> dict[str, Any]:
+        """:meth:`_statistics` from the structured gain's pieces."""
+        fac = sol.factor
+        assert isinstance(fac, _StructuredGain)
+        part = fac.part
+        v = self.tv @ sol.u.view(complex)
+        thr = _chi2_threshold(sol.dof, self.options.chi2_confidence)
+        out: dict[str, Any] = {"v": v, "svm": None, "sva": None, "lnr": None, "lnr_meas": -1,
+                               "threshold": thr, "chi2_passed": bool(sol.objective <= thr)}
+        if not self.options.covariance:
+            return out
+        crr, cii, cri = fac.node_covariance()
+        vabs = np.maximum(np.abs(v), 1e-12)
+        c, s = v.real / vabs, v.imag / vabs
+        out["svm"] = np.sqrt(np.maximum(c * c * crr + 2 * c * s * cri + s * s * cii, 0.0))
+        out["sva"] = np.degrees(np.sqrt(np.maximum(s * s * crr - 2 * c * s * cri + c * c * cii,
+                                                   0.0)) / vabs)
+        nl0 = self.n_lin_rows
+        npw, nv = len(self.power_meas), len(self.vm_node)
+        var_d = fac.dense_row_variance()
+        var = np.ones(self.n_rows)  # the phase-split rows have no normalized residual
+        var[:nl0] = var_d[:nl0]
+        var[nl0 + 2 * npw:nl0 + 2 * npw + nv] = var_d[nl0:nl0 + nv]
+        var[nl0 + part.blk_rows] = fac.block_row_variance()
+        omega = 1.0 - var
+        ok = (omega > self.options.omega_min) & (weight > 0) & (self.row_meas >= 0)
+        if ok.any():
+            rn = np.where(ok, np.abs(sol.r) / np.sqrt(np.where(ok, omega, 1.0)), -1.0)
+            i = int(np.argmax(rn))
+            out["lnr"] = float(rn[i])
+            out["lnr_meas"] = int(self.row_meas[i])
+        return out
+
     # --- statistics ------------------------------------------------------------------------
 
     def _statistics(self, sol: _Solution, weight: np.ndarray) -> dict[str, Any]:
+        if isinstance(sol.factor, _StructuredGain):
+            return self._statistics_structured(sol, weight)
         v = self.tv @ sol.u.view(complex)
         thr = _chi2_threshold(sol.dof, self.options.chi2_confidence)
         out: dict[str, Any] = {"v": v, "svm": None, "sva": None, "lnr": None, "lnr_meas": -1,

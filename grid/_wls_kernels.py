@@ -1,0 +1,216 @@
+"""Compiled kernels of the structured WLS gain (:class:`grid.wls._StructuredGain`).
+
+Each kernel replaces a few dozen small NumPy operations on arrays of a few hundred
+entries, whose call overhead, not their arithmetic, was most of a snapshot's time.
+Compiled by Numba on first use and cached beside this file.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from numba import njit
+
+
+@njit(cache=True)
+def nonlinear_terms(u, dtv, el_cols, pw_el, pw_row, pq_target, sc, split_a, split_b,
+                    split_k, sw, tv_vm, vm_target, vm_sc, r, alpha, beta, gamma, wv):  # noqa: ANN001, ANN201
+    """Residuals, entries and gradient of the nonlinear rows at ``u``.
+
+    Fills ``r`` (whitened residuals: power rows P, Q per measurement, magnitude rows,
+    phase-split rows P, Q per pair), ``alpha`` and ``beta`` (each entry's derivative
+    ``Re(alpha dU_e + beta dI_e)``, in the estimator's entry order), ``gamma`` (the
+    magnitude rows' ``conj(V)/|V|`` times their scale) and ``wv``, the complex form
+    ``sum_rows r w_row`` of the gradient (the real gradient is ``conj(wv)``'s float view).
+    """
+    ne, nu = dtv.shape
+    npw = pq_target.shape[0]
+    m = pw_el.shape[0]
+    nv = vm_target.shape[0]
+    k2 = split_a.shape[0]
+    vol = np.empty(ne, dtype=np.complex128)
+    cur = np.empty(ne, dtype=np.complex128)
+    for e in range(ne):
+        acc = 0j
+        for j in range(nu):
+            acc += dtv[e, j] * u[j]
+        vol[e] = acc
+        cur[e] = u[el_cols[e]]
+    s_m = np.zeros(npw, dtype=np.complex128)
+    for i in range(m):
+        e = pw_el[i]
+        s_m[pw_row[i]] += vol[e] * np.conj(cur[e])
+    for i in range(npw):
+        r[2 * i] = (pq_target[i, 0] - s_m[i].real) * sc[i, 0]
+        r[2 * i + 1] = (pq_target[i, 1] - s_m[i].imag) * sc[i, 1]
+    agg = np.zeros(ne, dtype=np.complex128)
+    aggb = np.zeros(ne, dtype=np.complex128)
+    for i in range(m):
+        e = pw_el[i]
+        row = pw_row[i]
+        s_p = sc[row, 0]
+        s_q = sc[row, 1]
+        ci = np.conj(cur[e])
+        cu = np.conj(vol[e])
+        alpha[i] = s_p * ci
+        alpha[m + i] = -1j * s_q * ci
+        beta[i] = s_p * cu
+        beta[m + i] = 1j * s_q * cu
+        rp = r[2 * row]
+        rq = r[2 * row + 1]
+        agg[e] += alpha[i] * rp + alpha[m + i] * rq
+        aggb[e] += beta[i] * rp + beta[m + i] * rq
+    base = 2 * npw
+    for v in range(nv):
+        vn = 0j
+        for j in range(nu):
+            vn += tv_vm[v, j] * u[j]
+        va = max(abs(vn), 1e-12)
+        r[base + v] = (vm_target[v] - va) * vm_sc[v]
+        gamma[v] = np.conj(vn) / va * vm_sc[v]
+        g = gamma[v] * r[base + v]
+        for j in range(nu):
+            wv[j] += g * tv_vm[v, j]
+    base2 = base + nv
+    off = 2 * m
+    for p in range(k2):
+        a = split_a[p]
+        b = split_b[p]
+        ua = vol[a]
+        ub = vol[b]
+        aa = max(abs(ua), 1e-12)
+        ab = max(abs(ub), 1e-12)
+        sa = ua * np.conj(cur[a])
+        sb = ub * np.conj(cur[b])
+        for j in range(2):
+            k = split_k[p, j]
+            ga = aa ** k
+            gb = ab ** k
+            dga = k * aa ** (k - 1.0)
+            dgb = k * ab ** (k - 1.0)
+            if j == 0:
+                pa, pb, rot = sa.real, sb.real, 1.0 + 0j
+            else:
+                pa, pb, rot = sa.imag, sb.imag, -1j
+            s = sw[p, j]
+            row = base2 + 2 * p + j
+            r[row] = -(pa * gb - pb * ga) * s
+            al_a = s * (gb * rot * np.conj(cur[a]) - pb * dga * np.conj(ua) / aa)
+            al_b = s * (pa * dgb * np.conj(ub) / ab - ga * rot * np.conj(cur[b]))
+            be_a = s * gb * np.conj(rot) * np.conj(ua)
+            be_b = -s * ga * np.conj(rot) * np.conj(ub)
+            idx = 2 * p + j
+            alpha[off + idx] = al_a
+            alpha[off + 2 * k2 + idx] = al_b
+            beta[off + idx] = be_a
+            beta[off + 2 * k2 + idx] = be_b
+            agg[a] += al_a * r[row]
+            agg[b] += al_b * r[row]
+            aggb[a] += be_a * r[row]
+            aggb[b] += be_b * r[row]
+    for e in range(ne):
+        g = agg[e]
+        if g != 0:
+            for j in range(nu):
+                wv[j] += g * dtv[e, j]
+    for e in range(ne):
+        wv[el_cols[e]] += aggb[e]
+
+
+@njit(cache=True)
+def gain_rows(alpha, beta, ent_keep, ent_pos, ent_on_b, ent_a_col, ent_el, dtv, a_cplx,
+              hb0, hb1, ha):  # noqa: ANN001, ANN201
+    """The block rows of the structured gain from the entries.
+
+    ``hb0, hb1``: each block row's coefficients on its own load's current (Re, Im);
+    ``ha`` (block rows x 2 a columns, real form): its exact dependence on the ``a``
+    coordinates, through the element voltage (``alpha dtv``) and, for a load in ``a``,
+    its own current (``beta``).
+    """
+    na = a_cplx.shape[0]
+    for i in range(ent_keep.shape[0]):
+        k = ent_keep[i]
+        p = ent_pos[i]
+        e = ent_el[i]
+        al = alpha[k]
+        be = beta[k]
+        if ent_on_b[i]:
+            hb0[p] = be.real
+            hb1[p] = -be.imag
+        else:
+            c = ent_a_col[i]
+            ha[p, 2 * c] += be.real
+            ha[p, 2 * c + 1] -= be.imag
+        for j in range(na):
+            v = al * dtv[e, a_cplx[j]]
+            ha[p, 2 * j] += v.real
+            ha[p, 2 * j + 1] -= v.imag
+
+
+@njit(cache=True)
+def dense_entry_rows(alpha, beta, first, base, ent_row, ent_el, dtv, el_cols, out):  # noqa: ANN001, ANN201
+    """Real Jacobian rows (``out``, zeroed) of the entries from ``first`` on.
+
+    Row ``ent_row - base`` gets ``alpha dtv_e`` and, at the element's current, ``beta``.
+    """
+    nu = dtv.shape[1]
+    for i in range(first, ent_row.shape[0]):
+        row = ent_row[i] - base
+        e = ent_el[i]
+        al = alpha[i]
+        for j in range(nu):
+            v = al * dtv[e, j]
+            out[row, 2 * j] += v.real
+            out[row, 2 * j + 1] -= v.imag
+        c = el_cols[e]
+        out[row, 2 * c] += beta[i].real
+        out[row, 2 * c + 1] -= beta[i].imag
+
+
+@njit(cache=True)
+def block_inverse(h0, h1, blk, n, inv):  # noqa: ANN001, ANN201
+    """``B^-1`` of the 2 x 2 load blocks (``inv`` columns i00, i01, i11).
+
+    Returns the smallest scaled pivot, or -1 where a block is not positive definite.
+    """
+    b00 = np.zeros(n)
+    b01 = np.zeros(n)
+    b11 = np.zeros(n)
+    for i in range(h0.shape[0]):
+        b = blk[i]
+        b00[b] += h0[i] * h0[i]
+        b01[b] += h0[i] * h1[i]
+        b11[b] += h1[i] * h1[i]
+    piv = 1.0
+    for b in range(n):
+        det = b00[b] * b11[b] - b01[b] * b01[b]
+        if not (b00[b] > 0.0) or not (det > 0.0):
+            return -1.0
+        piv = min(piv, det / (b00[b] * b11[b]))
+        inv[b, 0] = b11[b] / det
+        inv[b, 1] = -b01[b] / det
+        inv[b, 2] = b00[b] / det
+    return piv
+
+
+@njit(cache=True)
+def apply_binv(a, inv, out):  # noqa: ANN001, ANN201
+    """``out = A B^-1`` over the b coordinates (every Re part, then every Im)."""
+    n = inv.shape[0]
+    for r in range(a.shape[0]):
+        for b in range(n):
+            x0 = a[r, b]
+            x1 = a[r, n + b]
+            out[r, b] = x0 * inv[b, 0] + x1 * inv[b, 1]
+            out[r, n + b] = x0 * inv[b, 1] + x1 * inv[b, 2]
+
+
+@njit(cache=True)
+def add_block_coupling(ha, on_rows, blk, h0, h1, n, g_ab):  # noqa: ANN001, ANN201
+    """``g_ab += ha^T Hb`` with ``Hb`` the block rows' b part (two entries a row)."""
+    na = ha.shape[1]
+    for i in range(on_rows.shape[0]):
+        p = on_rows[i]
+        b = blk[i]
+        for j in range(na):
+            g_ab[j, b] += ha[p, j] * h0[i]
+            g_ab[j, n + b] += ha[p, j] * h1[i]
