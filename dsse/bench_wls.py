@@ -1,8 +1,13 @@
 """``dsse bench`` figures of the WLS estimator.
 
-``wls_ms_median``: one scenario-1 snapshot of the feeder, estimated from the flat start
-(statistics and bad-data test included), BLAS limited to one thread: the median over
-interleaved rounds of each round's median of 100 repeats. ``wls_vs_powerflow_ratio``:
+``wls_ms_median``: one scenario-1 snapshot of the feeder as the service parses it (a
+:class:`~grid.measurements.MeasurementBlock`), estimated from the flat start (statistics
+and bad-data test included) with the default, structured gain, BLAS limited to one thread:
+the median over interleaved rounds of each round's median of 100 repeats.
+``wls_exact_gain_ms_median``: the same snapshot with the dense exact gain (``gain="exact"``),
+what the structured gain saves, and ``wls_structured_vs_exact_max_dv_pu`` how far the two
+answers are apart (both stop within ``tolerance_pu`` of the same estimate).
+``wls_vs_powerflow_ratio``:
 per round, that time over one OpenDSS power flow of the same feeder (set every load,
 solve, read the voltages; the tolerance the project's simulation uses) measured right
 after it, and the median over rounds. ``wls_batch_ms_per_snapshot``:
@@ -34,7 +39,7 @@ def bench_wls(model_dir: Path) -> dict[str, Any]:
     import opendssdirect as dss
 
     from dsse.cmd_estimate import one_blas_thread
-    from grid.measurements import load_scenario, make_plan
+    from grid.measurements import MeasurementLayout, load_scenario, make_plan
     from grid.wls import WlsEstimator, estimate_wls
     from training.opendss import PowerFlow
     from training.profiles import make_profiles
@@ -49,7 +54,10 @@ def bench_wls(model_dir: Path) -> dict[str, Any]:
                              np.repeat(truth.load_p_kw, reps, axis=0),
                              np.repeat(truth.load_q_kvar, reps, axis=0), noise_rng(0, STEP))
     snapshots = [plan.to_measurements(vals[k], sigs[k]) for k in range(reps)]
-    one = snapshots[0]
+    # the snapshot as the service parses it: a layout and two rows of numbers
+    layout = MeasurementLayout(snapshots[0])
+    one = layout.block(np.asarray([v for m in snapshots[0] for v in m.values]),
+                       np.asarray([s for m in snapshots[0] for s in m.sigmas]))
     profiles = make_profiles(feeder)
     p_kw = profiles.p_kw[STEP:STEP + 64]
     q_kvar = profiles.q_kvar[STEP:STEP + 64]
@@ -66,11 +74,15 @@ def bench_wls(model_dir: Path) -> dict[str, Any]:
     with one_blas_thread():
         est = estimate_wls(feeder, one)  # builds and caches the estimator
         power_flow()
+        exact = estimate_wls(feeder, one, gain="exact")
         wls_rounds: list[float] = []
+        exact_rounds: list[float] = []
         pf_rounds: list[float] = []
-        # interleaved rounds, so that a busy spell of the (shared) machine hits both
+        # interleaved rounds, so that a busy spell of the (shared) machine hits all three
         for _ in range(ROUNDS):
             wls_rounds.append(median_ms(lambda: estimate_wls(feeder, one), REPEATS))
+            exact_rounds.append(median_ms(lambda: estimate_wls(feeder, one, gain="exact"),
+                                          REPEATS // 4))
             pf_rounds.append(median_ms(power_flow, REPEATS))
         estimator = WlsEstimator(feeder, one)
         batch_runs = []
@@ -85,6 +97,8 @@ def bench_wls(model_dir: Path) -> dict[str, Any]:
         "wls_vs_powerflow_ratio": round(statistics.median(ratios), 3),
         "wls_batch_ms_per_snapshot": round(statistics.median(batch_runs), 3),
         "wls_powerflow_ms_median": round(statistics.median(pf_rounds), 3),
+        "wls_exact_gain_ms_median": round(statistics.median(exact_rounds), 3),
+        "wls_structured_vs_exact_max_dv_pu": float(np.abs(est.v_pu - exact.v_pu).max()),
         "wls_iterations": d.iterations if d else None,
         "wls_state_size": estimator.n_state,
         "wls_measurement_rows": estimator.n_rows,

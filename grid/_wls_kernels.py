@@ -13,7 +13,7 @@ from numba import njit
 
 @njit(cache=True)
 def nonlinear_terms(u, dtv, el_cols, pw_el, pw_row, pq_target, sc, split_a, split_b,
-                    split_k, sw, tv_vm, vm_target, vm_sc, r, alpha, beta, gamma, wv):  # noqa: ANN001, ANN201
+                    split_k, sw, tv_vm, vm_target, vm_sc, r, alpha, beta, gamma, wv):
     """Residuals, entries and gradient of the nonlinear rows at ``u``.
 
     Fills ``r`` (whitened residuals: power rows P, Q per measurement, magnitude rows,
@@ -118,7 +118,7 @@ def nonlinear_terms(u, dtv, el_cols, pw_el, pw_row, pq_target, sc, split_a, spli
 
 @njit(cache=True)
 def gain_rows(alpha, beta, ent_keep, ent_pos, ent_on_b, ent_a_col, ent_el, dtv, a_cplx,
-              hb0, hb1, ha):  # noqa: ANN001, ANN201
+              hb0, hb1, ha):
     """The block rows of the structured gain from the entries.
 
     ``hb0, hb1``: each block row's coefficients on its own load's current (Re, Im);
@@ -147,7 +147,7 @@ def gain_rows(alpha, beta, ent_keep, ent_pos, ent_on_b, ent_a_col, ent_el, dtv, 
 
 
 @njit(cache=True)
-def dense_entry_rows(alpha, beta, first, base, ent_row, ent_el, dtv, el_cols, out):  # noqa: ANN001, ANN201
+def dense_entry_rows(alpha, beta, first, base, ent_row, ent_el, dtv, el_cols, out):
     """Real Jacobian rows (``out``, zeroed) of the entries from ``first`` on.
 
     Row ``ent_row - base`` gets ``alpha dtv_e`` and, at the element's current, ``beta``.
@@ -167,7 +167,7 @@ def dense_entry_rows(alpha, beta, first, base, ent_row, ent_el, dtv, el_cols, ou
 
 
 @njit(cache=True)
-def block_inverse(h0, h1, blk, n, inv):  # noqa: ANN001, ANN201
+def block_inverse(h0, h1, blk, n, inv):
     """``B^-1`` of the 2 x 2 load blocks (``inv`` columns i00, i01, i11).
 
     Returns the smallest scaled pivot, or -1 where a block is not positive definite.
@@ -193,7 +193,7 @@ def block_inverse(h0, h1, blk, n, inv):  # noqa: ANN001, ANN201
 
 
 @njit(cache=True)
-def apply_binv(a, inv, out):  # noqa: ANN001, ANN201
+def apply_binv(a, inv, out):
     """``out = A B^-1`` over the b coordinates (every Re part, then every Im)."""
     n = inv.shape[0]
     for r in range(a.shape[0]):
@@ -205,7 +205,7 @@ def apply_binv(a, inv, out):  # noqa: ANN001, ANN201
 
 
 @njit(cache=True)
-def add_block_coupling(ha, on_rows, blk, h0, h1, n, g_ab):  # noqa: ANN001, ANN201
+def add_block_coupling(ha, on_rows, blk, h0, h1, n, g_ab):
     """``g_ab += ha^T Hb`` with ``Hb`` the block rows' b part (two entries a row)."""
     na = ha.shape[1]
     for i in range(on_rows.shape[0]):
@@ -214,3 +214,97 @@ def add_block_coupling(ha, on_rows, blk, h0, h1, n, g_ab):  # noqa: ANN001, ANN2
         for j in range(na):
             g_ab[j, b] += ha[p, j] * h0[i]
             g_ab[j, n + b] += ha[p, j] * h1[i]
+
+
+@njit(cache=True)
+def _forward(ls, v, y):
+    """``y = L^-1 v`` for lower-triangular ``L``."""
+    n = ls.shape[0]
+    for i in range(n):
+        acc = v[i]
+        for j in range(i):
+            acc -= ls[i, j] * y[j]
+        y[i] = acc / ls[i, i]
+
+
+@njit(cache=True)
+def node_covariance(r, k, tv_a, ls, tv_sq, inv, crr, cii, cri):
+    """``Cov(Re V), Cov(Im V), Cov(Re V, Im V)`` of every node (see ``node_covariance``).
+
+    ``r``: the node rows (every Re row, then every Im) times ``[K^T, X]``; the first
+    ``k`` columns are the Woodbury part, the rest the Schur part against ``tv_a``.
+    """
+    nn = crr.shape[0]
+    nb = inv.shape[0]
+    na = ls.shape[0]
+    vr = np.empty(na)
+    vi = np.empty(na)
+    yr = np.empty(na)
+    yi = np.empty(na)
+    for i in range(nn):
+        a2_0 = a2_1 = a2_2 = b2_0 = b2_1 = b2_2 = ab_0 = ab_1 = ab_2 = 0.0
+        for b in range(nb):
+            x = tv_sq[i, b]
+            y = tv_sq[nn + i, b]
+            z = tv_sq[2 * nn + i, b]
+            a2_0 += x * inv[b, 0]
+            a2_1 += x * inv[b, 2]
+            a2_2 += x * inv[b, 1]
+            b2_0 += y * inv[b, 0]
+            b2_1 += y * inv[b, 2]
+            b2_2 += y * inv[b, 1]
+            ab_0 += z * inv[b, 0]
+            ab_1 += z * inv[b, 2]
+            ab_2 += z * inv[b, 1]
+        c_rr = a2_0 + 2.0 * ab_2 + b2_1
+        c_ii = b2_0 - 2.0 * ab_2 + a2_1
+        c_ri = -ab_0 + (a2_2 - b2_2) + ab_1
+        for c in range(k):
+            pr = r[i, c]
+            pi = r[nn + i, c]
+            c_rr -= pr * pr
+            c_ii -= pi * pi
+            c_ri -= pr * pi
+        for j in range(na):
+            vr[j] = r[i, k + j] - tv_a[i, j]
+            vi[j] = r[nn + i, k + j] - tv_a[nn + i, j]
+        _forward(ls, vr, yr)
+        _forward(ls, vi, yi)
+        for j in range(na):
+            c_rr += yr[j] * yr[j]
+            c_ii += yi[j] * yi[j]
+            c_ri += yr[j] * yi[j]
+        crr[i] = c_rr
+        cii[i] = c_ii
+        cri[i] = c_ri
+
+
+@njit(cache=True)
+def block_row_variance(h0, h1, blk, on_rows, inv, kt, hbx_minus_ha, ls, out):
+    """``diag(H G^-1 H^T)`` of the block rows (``out``, zeroed).
+
+    ``hbx_minus_ha``: each block row's ``h_b X - h_a`` (block rows x a).
+    """
+    n = inv.shape[0]
+    k = kt.shape[0]
+    na = ls.shape[0]
+    for i in range(on_rows.shape[0]):
+        b = blk[i]
+        x0 = h0[i]
+        x1 = h1[i]
+        t = x0 * x0 * inv[b, 0] + 2.0 * x0 * x1 * inv[b, 1] + x1 * x1 * inv[b, 2]
+        for c in range(k):
+            v = kt[c, b] * x0 + kt[c, n + b] * x1
+            t -= v * v
+        out[on_rows[i]] = t
+    v = np.empty(na)
+    y = np.empty(na)
+    for p in range(out.shape[0]):
+        for j in range(na):
+            v[j] = hbx_minus_ha[p, j]
+        _forward(ls, v, y)
+        acc = 0.0
+        for j in range(na):
+            acc += y[j] * y[j]
+        out[p] += acc
+

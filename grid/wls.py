@@ -89,6 +89,7 @@ do.
 
 from __future__ import annotations
 
+import contextlib
 import math
 import threading
 import time
@@ -105,6 +106,7 @@ import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 from scipy.stats import chi2
 
+from grid import _wls_kernels
 from grid.errors import ConvergenceError, InvalidMeasurement, NotObservableError
 from grid.estimate import Estimate, WlsDiagnostics
 from grid.feeder import S_BASE_VA, Feeder, FeederState
@@ -115,7 +117,6 @@ from grid.measurements import (
     MeasurementBlock,
     feeder_state,
 )
-from grid import _wls_kernels
 from grid.util import OwnerCache
 
 KW_PER_PU = S_BASE_VA / 1e3  # 1 p.u. of power is 1000 kW
@@ -545,6 +546,7 @@ class _StructuredGain:
         kb = self.apply_binv(d_b)
         self.kb = kb
         lm = np.linalg.cholesky(np.eye(len(d_b)) + kb @ d_b.T)
+        self.lm = lm
         self.kt = sla.blas.dtrsm(1.0, lm, kb, lower=1)
         g_ab = d_a.T @ d_b
         _wls_kernels.add_block_coupling(ha, part.on_rows, part.blk_of, h0, h1, n, g_ab)
@@ -553,7 +555,8 @@ class _StructuredGain:
         self.x = self.apply_binv(g_ab).T - self.kt.T @ (self.kt @ g_ab.T)  # G_bb^-1 G_ba
         s = g_aa - g_ab @ self.x
         self.ls = np.linalg.cholesky((s + s.T) / 2)
-        piv = np.diagonal(self.ls) ** 2 / np.maximum(np.diagonal(g_aa), 1e-300)
+        g_aa_diag = np.diagonal(g_aa)
+        piv = np.diagonal(self.ls) ** 2 / np.maximum(g_aa_diag, 1e-300)
         self.min_pivot = min(min_pivot, float(piv.min())) if len(piv) else min_pivot
 
     def apply_binv(self, a: np.ndarray) -> np.ndarray:
@@ -580,7 +583,7 @@ class _StructuredGain:
     def _hb_times(self, m: np.ndarray) -> np.ndarray:
         """The block rows' b part times ``m`` (b coordinates x columns), block rows out."""
         part = self.part
-        out = np.zeros((len(part.blk_rows),) + m.shape[1:])
+        out = np.zeros((len(part.blk_rows), *m.shape[1:]))
         b = part.blk_of
         h0 = self.h0 if m.ndim == 1 else self.h0[:, None]
         h1 = self.h1 if m.ndim == 1 else self.h1[:, None]
@@ -596,50 +599,38 @@ class _StructuredGain:
 
         Node voltages are complex-linear in the state (``V = T u``), so over a b block
         the Re and Im rows are ``[a, b]`` and ``[-b, a]`` with ``a, b`` fixed by the
-        layout: their ``B^-1`` part is three products with the layout's ``a^2, b^2, ab``.
-        The Woodbury and Schur parts come from one product in single precision (the
-        PMUs' information is a small share of a node's prior variance, so nothing is
-        lost to cancellation there).
+        layout: their ``B^-1`` part needs only the layout's ``a^2, b^2, ab``. The
+        Woodbury and Schur parts come from one product in single precision (the PMUs'
+        information is a small share of a node's prior variance, so nothing is lost to
+        cancellation there).
         """
         part = self.part
         nn = part.n_nodes
-        k = self.kt.shape[0]
-        c = part.tv_sq @ np.stack([self.i00, self.i11, self.i01], axis=1)  # (3 nn, 3)
-        a2, b2, ab = c[:nn], c[nn:2 * nn], c[2 * nn:]
-        crr = a2[:, 0] + 2 * ab[:, 2] + b2[:, 1]
-        cii = b2[:, 0] - 2 * ab[:, 2] + a2[:, 1]
-        cri = -ab[:, 0] + (a2[:, 2] - b2[:, 2]) + ab[:, 1]
         ktx = np.hstack([self.kt.T, self.x]).astype(np.float32)
         r = (part.tv_b32 @ ktx).astype(np.float64)
-        p = r[:, :k]
-        q = sla.solve_triangular(self.ls, (r[:, k:] - part.tv_a).T, lower=True,
-                                 check_finite=False)
-        pr, pi = p[:nn], p[nn:]
-        qr, qi = q[:, :nn], q[:, nn:]
-        crr += np.einsum("ij,ij->i", qr.T, qr.T) - np.einsum("ij,ij->i", pr, pr)
-        cii += np.einsum("ij,ij->i", qi.T, qi.T) - np.einsum("ij,ij->i", pi, pi)
-        cri += np.einsum("ij,ij->i", qr.T, qi.T) - np.einsum("ij,ij->i", pr, pi)
+        crr, cii, cri = np.empty(nn), np.empty(nn), np.empty(nn)
+        _wls_kernels.node_covariance(r, self.kt.shape[0], part.tv_a, self.ls, part.tv_sq,
+                                     self.inv, crr, cii, cri)
         return crr, cii, cri
 
     def dense_row_variance(self) -> np.ndarray:
-        """``diag(D G^-1 D^T)`` of the dense rows."""
-        yt = np.einsum("ij,ij->i", self.kb, self.d_b)
-        p = self.d_b @ self.kt.T
+        """``diag(D G^-1 D^T)`` of the dense rows.
+
+        Its Woodbury part is ``diag(I - M^-1)`` (``D_b B^-1 D_b^T = M - I``).
+        """
+        linv = sla.lapack.dtrtri(self.lm, lower=1)[0]
         q = sla.solve_triangular(self.ls, (self.d_b @ self.x - self.d_a).T, lower=True,
                                  check_finite=False)
-        return yt - np.einsum("ij,ij->i", p, p) + np.einsum("ij,ij->j", q, q)
+        return 1.0 - np.einsum("ij,ij->j", linv, linv) + np.einsum("ij,ij->j", q, q)
 
     def block_row_variance(self) -> np.ndarray:
         """``diag(H G^-1 H^T)`` of the block rows (H: this gain's rows)."""
         part = self.part
         out = np.zeros(len(part.blk_rows))
-        b, h0, h1 = part.blk_of, self.h0, self.h1
-        t1 = h0 * h0 * self.i00[b] + 2 * h0 * h1 * self.i01[b] + h1 * h1 * self.i11[b]
-        kh = self.kt[:, b] * h0 + self.kt[:, part.nblk + b] * h1
-        out[part.on_rows] = t1 - np.einsum("ij,ij->j", kh, kh)
-        q = sla.solve_triangular(self.ls, (self._hb_times(self.x) - self.ha).T, lower=True,
-                                 check_finite=False)
-        return out + np.einsum("ij,ij->j", q, q)
+        _wls_kernels.block_row_variance(self.h0, self.h1, part.blk_of, part.on_rows,
+                                        self.inv, self.kt, self._hb_times(self.x) - self.ha,
+                                        self.ls, out)
+        return out
 
 
 def _row_dots(a: np.ndarray, b: np.ndarray) -> np.ndarray:
@@ -1067,8 +1058,10 @@ class WlsEstimator:
         return self._solve_exact(snap, x0, weight)
 
     def _solve_exact(self, snap: _Snapshot, x0: np.ndarray, weight: np.ndarray) -> _Solution:
-        """Gauss-Newton from ``x0`` with the exact (dense) gain; the first factorization
-        decides observability."""
+        """Gauss-Newton from ``x0`` with the exact (dense) gain.
+
+        The first factorization decides observability.
+        """
         opts = self.options
         nl0 = self.n_lin_rows
         h_lin, z_lin = self._linear(snap, weight[:nl0])
@@ -1357,11 +1350,7 @@ class WlsEstimator:
                 return None
             x += dx
             prev_step, step = step, float(np.abs(self.tv @ dx.view(complex)).max())
-            rho = step / prev_step
-            # converged when the update, or the rest of the geometric series of updates
-            # at the observed contraction, is below tolerance
-            if step < opts.tolerance_pu or (it > 1 and rho < 0.5
-                                            and step * rho / (1 - rho) < opts.tolerance_pu):
+            if step < opts.tolerance_pu:
                 break
             if step > 10.0:
                 raise ConvergenceError(
@@ -2087,3 +2076,29 @@ def estimate_wls_batch(feeder: Feeder, batch: Sequence[Sequence[Any]],
         except (NotObservableError, ConvergenceError) as exc:
             out.append(exc)
     return out
+
+
+_WARM = False
+
+
+def warm_up(feeder: Feeder, plan: Any) -> None:
+    """Estimate one made-up snapshot of a plan (the no-load profile, nominal loads).
+
+    The structured gain's compiled kernels are loaded from their cache (compiled the
+    first time, some seconds) here rather than on a service's first request. A snapshot
+    that cannot be estimated (a plan WLS cannot observe) is no error here. Done once a
+    process: the kernels are the same for every feeder.
+    """
+    global _WARM
+    if _WARM:
+        return
+    _WARM = True
+    ms = plan.measurements
+    n_cur = 1 + max((m.truth_column for m in ms if m.kind == "current_phasor"), default=0)
+    p_kw = np.array([[ld.kw for ld in feeder.loads]])
+    q_kvar = np.array([[ld.kvar for ld in feeder.loads]])
+    v = _network(feeder).v_flat[None, :]
+    vals, sigs = plan.sample(v, np.ones((1, n_cur), dtype=complex), p_kw, q_kvar, None)
+    with contextlib.suppress(NotObservableError, ConvergenceError, InvalidMeasurement):
+        estimate_wls(feeder, plan.to_measurements(vals[0], sigs[0]))
+

@@ -173,10 +173,11 @@ def load_entry(folder: Path, max_measurements: int, onnx_threads: int = 1,
 
 def _warm_wls(feeder: Feeder, plan: MeasurementPlan) -> None:
     """Build WLS's structure for the plan's layout now, not on the first request."""
-    from grid.wls import estimator_for
+    from grid.wls import estimator_for, warm_up
 
     try:
         estimator_for(feeder, plan.measurements)
+        warm_up(feeder, plan)
     except DsseError as exc:  # the plan's layout is not one WLS can take: found per request
         log.info("feeder %s: no WLS warm-up (%s)", feeder.name, exc)
 

@@ -385,3 +385,56 @@ def test_measurement_block_estimates_as_its_list(ieee123, truth123):
     a.pop("elapsed_ms")
     b.pop("elapsed_ms")
     assert a == b
+
+
+# --- the structured gain --------------------------------------------------------------------
+
+
+def _bad_pmu(ms: list[Measurement]) -> list[Measurement]:
+    k = [m.id for m in ms].index("pmu-60-vb")
+    m = ms[k]
+    ms[k] = dataclasses.replace(m, values=(m.values[0] + 20 * m.sigmas[0], m.values[1]))
+    return ms
+
+
+@pytest.mark.parametrize(("scenario", "seed", "tamper"), [
+    ("1", 0, None), ("1", 5, None), ("2", 1, None), ("1", 2, _bad_pmu),
+    ("1", 3, lambda ms: without(ms, ["load-S1a", "load-S35a", "load-S47"]))],
+    ids=["s1", "s1-seed5", "s2", "bad-pmu", "three-loads-missing"])
+def test_structured_gain_gives_the_exact_gains_answer(ieee123, truth123, scenario, seed,
+                                                       tamper):
+    """Same estimate (within the tolerance), statistics and bad-data verdict as the dense
+    gain; without a load's power its current moves to the dense part and still agrees."""
+    plan = make_plan(ieee123, load_scenario(scenario))
+    ms = snapshot(plan, truth123, 2, np.random.default_rng(seed))
+    if tamper is not None:
+        ms = tamper(ms)
+    fast = estimate_wls(ieee123, ms)
+    exact = estimate_wls(ieee123, ms, gain="exact")
+    est = wls.estimator_for(ieee123, ms, wls.WlsOptions())
+    assert est._partition(np.ones(est.n_rows)[est.n_lin_rows:]) is not None
+    assert np.abs(fast.v_pu - exact.v_pu).max() < 2e-8
+    assert np.allclose(fast.sigma_vm_pu, exact.sigma_vm_pu, rtol=2e-3)
+    assert np.allclose(fast.sigma_va_deg, exact.sigma_va_deg, rtol=2e-3)
+    assert fast.wls.bad_data_removed == exact.wls.bad_data_removed
+    assert fast.wls.chi2_passed == exact.wls.chi2_passed
+    assert fast.wls.largest_residual_id == exact.wls.largest_residual_id
+    assert fast.wls.largest_normalized_residual == pytest.approx(
+        exact.wls.largest_normalized_residual, rel=1e-2)
+    assert fast.wls.objective == pytest.approx(exact.wls.objective, rel=1e-6)
+
+
+def test_structured_gain_is_the_default_and_exact_is_an_option(ieee123, truth123):
+    plan = make_plan(ieee123, load_scenario("1"))
+    ms = snapshot(plan, truth123, 0, np.random.default_rng(4))
+    assert wls.WlsOptions().gain == "structured"
+    with pytest.raises(ValueError, match="gain must be one of"):
+        wls.WlsOptions(gain="fast")
+    est = wls.estimator_for(ieee123, ms, wls.WlsOptions())
+    snap = est._snapshot(ms)
+    w = np.ones(est.n_rows)
+    sol = est._solve(snap, est._start(snap, None), w)
+    assert isinstance(sol.factor, wls._StructuredGain)
+    ex = wls.estimator_for(ieee123, ms, wls.WlsOptions(gain="exact"))
+    sol = ex._solve(snap, ex._start(snap, None), w)
+    assert not isinstance(sol.factor, wls._StructuredGain)
