@@ -308,3 +308,63 @@ def block_row_variance(h0, h1, blk, on_rows, inv, kt, hbx_minus_ha, ls, out):
             acc += y[j] * y[j]
         out[p] += acc
 
+
+
+@njit(cache=True)
+def structured_solve(rhs, b_idx, a_idx, inv, kt, g_ab, x, ls, out):  # noqa: ANN001, ANN201
+    """``out = G^-1 rhs`` with the structured gain's pieces (see ``_StructuredGain.solve``)."""
+    n = inv.shape[0]
+    nb = b_idx.shape[0]
+    na = a_idx.shape[0]
+    k = kt.shape[0]
+    g = np.empty(nb)
+    y = np.empty(nb)
+    for i in range(nb):
+        g[i] = rhs[b_idx[i]]
+    for b in range(n):
+        y[b] = g[b] * inv[b, 0] + g[n + b] * inv[b, 1]
+        y[n + b] = g[b] * inv[b, 1] + g[n + b] * inv[b, 2]
+    t = np.zeros(k)
+    for c in range(k):
+        acc = 0.0
+        for i in range(nb):
+            acc += kt[c, i] * g[i]
+        t[c] = acc
+    for i in range(nb):
+        acc = 0.0
+        for c in range(k):
+            acc += kt[c, i] * t[c]
+        y[i] -= acc
+    v = np.empty(na)
+    for j in range(na):
+        acc = rhs[a_idx[j]]
+        for i in range(nb):
+            acc -= g_ab[j, i] * y[i]
+        v[j] = acc
+    z = np.empty(na)
+    _forward(ls, v, z)
+    xa = np.empty(na)
+    for i in range(na - 1, -1, -1):  # L^T xa = z
+        acc = z[i]
+        for j in range(i + 1, na):
+            acc -= ls[j, i] * xa[j]
+        xa[i] = acc / ls[i, i]
+    for i in range(nb):
+        acc = y[i]
+        for j in range(na):
+            acc -= x[i, j] * xa[j]
+        out[b_idx[i]] = acc
+    for j in range(na):
+        out[a_idx[j]] = xa[j]
+
+
+@njit(cache=True)
+def max_abs_matvec(t, v):  # noqa: ANN001, ANN201
+    """``max |t v|`` over the rows (complex)."""
+    best = 0.0
+    for i in range(t.shape[0]):
+        acc = 0j
+        for j in range(t.shape[1]):
+            acc += t[i, j] * v[j]
+        best = max(best, abs(acc))
+    return best

@@ -567,17 +567,9 @@ class _StructuredGain:
 
     def solve(self, rhs: np.ndarray) -> np.ndarray:
         """``G^-1 rhs`` over the real reduced state."""
-        part = self.part
-        g_b = rhs[part.b_idx]
-        n = len(self.i00)
-        g0, g1 = g_b[:n], g_b[n:]
-        y_b = np.concatenate([g0 * self.i00 + g1 * self.i01, g0 * self.i01 + g1 * self.i11])
-        y_b -= self.kt.T @ (self.kt @ g_b)
-        x_a = sla.cho_solve((self.ls, True), rhs[part.a_idx] - self.g_ab @ y_b,
-                            check_finite=False)
         out = np.empty_like(rhs)
-        out[part.b_idx] = y_b - self.x @ x_a
-        out[part.a_idx] = x_a
+        _wls_kernels.structured_solve(rhs, self.part.b_idx, self.part.a_idx, self.inv,
+                                      self.kt, self.g_ab, self.x, self.ls, out)
         return out
 
     def _hb_times(self, m: np.ndarray) -> np.ndarray:
@@ -1345,11 +1337,12 @@ class WlsEstimator:
                     return None
                 n_fac += 1
             assert fac is not None
-            dx = fac.solve(h_lin.T @ r_lin + g_nl)
+            g_nl += h_lin.T @ r_lin
+            dx = fac.solve(g_nl)
             if not np.isfinite(dx).all():
                 return None
             x += dx
-            prev_step, step = step, float(np.abs(self.tv @ dx.view(complex)).max())
+            prev_step, step = step, _wls_kernels.max_abs_matvec(self.tv, dx.view(complex))
             if step < opts.tolerance_pu:
                 break
             if step > 10.0:
