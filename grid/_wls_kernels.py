@@ -12,8 +12,12 @@ from numba import njit
 
 
 @njit(cache=True)
-def nonlinear_terms(u, dtv, el_cols, pw_el, pw_row, pq_target, sc, split_a, split_b,
-                    split_k, sw, tv_vm, vm_target, vm_sc, r, alpha, beta, gamma, wv):
+def nonlinear_terms(u: np.ndarray, dtv: np.ndarray, el_cols: np.ndarray, pw_el: np.ndarray,
+                    pw_row: np.ndarray, pq_target: np.ndarray, sc: np.ndarray,
+                    split_a: np.ndarray, split_b: np.ndarray, split_k: np.ndarray,
+                    sw: np.ndarray, tv_vm: np.ndarray, vm_target: np.ndarray,
+                    vm_sc: np.ndarray, r: np.ndarray, alpha: np.ndarray, beta: np.ndarray,
+                    gamma: np.ndarray, wv: np.ndarray) -> None:
     """Residuals, entries and gradient of the nonlinear rows at ``u``.
 
     Fills ``r`` (whitened residuals: power rows P, Q per measurement, magnitude rows,
@@ -117,8 +121,10 @@ def nonlinear_terms(u, dtv, el_cols, pw_el, pw_row, pq_target, sc, split_a, spli
 
 
 @njit(cache=True)
-def gain_rows(alpha, beta, ent_keep, ent_pos, ent_on_b, ent_a_col, ent_el, dtv, a_cplx,
-              hb0, hb1, ha):
+def gain_rows(alpha: np.ndarray, beta: np.ndarray, ent_keep: np.ndarray, ent_pos: np.ndarray,
+              ent_on_b: np.ndarray, ent_a_col: np.ndarray, ent_el: np.ndarray,
+              dtv: np.ndarray, a_cplx: np.ndarray, hb0: np.ndarray, hb1: np.ndarray,
+              ha: np.ndarray) -> None:
     """The block rows of the structured gain from the entries.
 
     ``hb0, hb1``: each block row's coefficients on its own load's current (Re, Im);
@@ -147,7 +153,9 @@ def gain_rows(alpha, beta, ent_keep, ent_pos, ent_on_b, ent_a_col, ent_el, dtv, 
 
 
 @njit(cache=True)
-def dense_entry_rows(alpha, beta, first, base, ent_row, ent_el, dtv, el_cols, out):
+def dense_entry_rows(alpha: np.ndarray, beta: np.ndarray, first: int, base: int,
+                     ent_row: np.ndarray, ent_el: np.ndarray, dtv: np.ndarray,
+                     el_cols: np.ndarray, out: np.ndarray) -> None:
     """Real Jacobian rows (``out``, zeroed) of the entries from ``first`` on.
 
     Row ``ent_row - base`` gets ``alpha dtv_e`` and, at the element's current, ``beta``.
@@ -167,7 +175,8 @@ def dense_entry_rows(alpha, beta, first, base, ent_row, ent_el, dtv, el_cols, ou
 
 
 @njit(cache=True)
-def block_inverse(h0, h1, blk, n, inv):
+def block_inverse(h0: np.ndarray, h1: np.ndarray, blk: np.ndarray, n: int, inv: np.ndarray
+                 ) -> float:
     """``B^-1`` of the 2 x 2 load blocks (``inv`` columns i00, i01, i11).
 
     Returns the smallest scaled pivot, or -1 where a block is not positive definite.
@@ -193,7 +202,7 @@ def block_inverse(h0, h1, blk, n, inv):
 
 
 @njit(cache=True)
-def apply_binv(a, inv, out):
+def apply_binv(a: np.ndarray, inv: np.ndarray, out: np.ndarray) -> None:
     """``out = A B^-1`` over the b coordinates (every Re part, then every Im)."""
     n = inv.shape[0]
     for r in range(a.shape[0]):
@@ -205,7 +214,8 @@ def apply_binv(a, inv, out):
 
 
 @njit(cache=True)
-def add_block_coupling(ha, on_rows, blk, h0, h1, n, g_ab):
+def add_block_coupling(ha: np.ndarray, on_rows: np.ndarray, blk: np.ndarray, h0: np.ndarray,
+                       h1: np.ndarray, n: int, g_ab: np.ndarray) -> None:
     """``g_ab += ha^T Hb`` with ``Hb`` the block rows' b part (two entries a row)."""
     na = ha.shape[1]
     for i in range(on_rows.shape[0]):
@@ -217,7 +227,7 @@ def add_block_coupling(ha, on_rows, blk, h0, h1, n, g_ab):
 
 
 @njit(cache=True)
-def _forward(ls, v, y):
+def _forward(ls: np.ndarray, v: np.ndarray, y: np.ndarray) -> None:
     """``y = L^-1 v`` for lower-triangular ``L``."""
     n = ls.shape[0]
     for i in range(n):
@@ -228,7 +238,9 @@ def _forward(ls, v, y):
 
 
 @njit(cache=True)
-def node_covariance(r, k, tv_a, ls, tv_sq, inv, crr, cii, cri):
+def node_covariance(r: np.ndarray, k: int, tv_a: np.ndarray, ls: np.ndarray,
+                    tv_sq: np.ndarray, inv: np.ndarray, crr: np.ndarray, cii: np.ndarray,
+                    cri: np.ndarray) -> None:
     """``Cov(Re V), Cov(Im V), Cov(Re V, Im V)`` of every node (see ``node_covariance``).
 
     ``r``: the node rows (every Re row, then every Im) times ``[K^T, X]``; the first
@@ -280,7 +292,9 @@ def node_covariance(r, k, tv_a, ls, tv_sq, inv, crr, cii, cri):
 
 
 @njit(cache=True)
-def block_row_variance(h0, h1, blk, on_rows, inv, kt, hbx_minus_ha, ls, out):
+def block_row_variance(h0: np.ndarray, h1: np.ndarray, blk: np.ndarray, on_rows: np.ndarray,
+                       inv: np.ndarray, kt: np.ndarray, hbx_minus_ha: np.ndarray,
+                       ls: np.ndarray, out: np.ndarray) -> None:
     """``diag(H G^-1 H^T)`` of the block rows (``out``, zeroed).
 
     ``hbx_minus_ha``: each block row's ``h_b X - h_a`` (block rows x a).
@@ -311,7 +325,9 @@ def block_row_variance(h0, h1, blk, on_rows, inv, kt, hbx_minus_ha, ls, out):
 
 
 @njit(cache=True)
-def structured_solve(rhs, b_idx, a_idx, inv, kt, g_ab, x, ls, out):  # noqa: ANN001, ANN201
+def structured_solve(rhs: np.ndarray, b_idx: np.ndarray, a_idx: np.ndarray, inv: np.ndarray,
+                     kt: np.ndarray, g_ab: np.ndarray, x: np.ndarray, ls: np.ndarray,
+                     out: np.ndarray) -> None:
     """``out = G^-1 rhs`` with the structured gain's pieces (see ``_StructuredGain.solve``)."""
     n = inv.shape[0]
     nb = b_idx.shape[0]
@@ -359,7 +375,7 @@ def structured_solve(rhs, b_idx, a_idx, inv, kt, g_ab, x, ls, out):  # noqa: ANN
 
 
 @njit(cache=True)
-def max_abs_matvec(t, v):  # noqa: ANN001, ANN201
+def max_abs_matvec(t: np.ndarray, v: np.ndarray) -> float:
     """``max |t v|`` over the rows (complex)."""
     best = 0.0
     for i in range(t.shape[0]):
