@@ -76,10 +76,21 @@ residual. When the chi-square test fails, the measurement with the largest norma
 residual (above ``lnr_threshold``) is removed and the snapshot estimated again from
 the last solution, up to ``max_bad_data`` times.
 
-**Factorization.** The reduced gain is dense (IEEE 123 in scenario 1: 196 x 196, every
-entry non-zero), so LAPACK's Cholesky is the default; ``factorization="sparse"`` uses
-SuperLU in an ordering computed once per measurement set. Both decide observability
-from the same scaled pivots.
+**The gain.** The reduced gain is dense (IEEE 123 in scenario 1: 196 x 196, every entry
+non-zero): forming and factorizing it three or four times a snapshot, and the node
+covariances from it, was most of a snapshot's time. By default (``gain="structured"``)
+Gauss-Newton keeps its exact gradient but solves with :class:`_StructuredGain`: the dense
+rows (phasors, magnitudes, phase splits) exactly, each power row's dependence on its own
+load's current and on the few other coordinates exactly, without a load row's
+dependence on the other loads' currents (a load current times a feeder impedance): a
+2 x 2 block per load plus a low-rank part, inverted by Woodbury and a small Schur
+complement, with its small loops compiled (:mod:`grid._wls_kernels`). The fixed point is
+the same WLS estimate; node sigmas and normalized residuals come from that gain (within
+1e-3 of the exact gain's on IEEE 123). Where it does not apply (no load block, or most
+of the state outside the blocks) or its first factorization leaves any doubt about
+observability, the exact gain decides. ``gain="exact"``: the dense gain, by LAPACK's
+Cholesky or (``factorization="sparse"``) SuperLU in an ordering computed once per
+measurement set; both decide observability from the same scaled pivots.
 
 Performance note: the dense kernels are small; multi-threaded BLAS on a busy machine
 makes them far slower than one thread. Run estimators with BLAS limited to one thread
