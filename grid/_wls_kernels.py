@@ -12,32 +12,31 @@ from numba import njit
 
 
 @njit(cache=True)
-def nonlinear_terms(u: np.ndarray, dtv: np.ndarray, el_cols: np.ndarray, pw_el: np.ndarray,
+def nonlinear_terms(u: np.ndarray, vol: np.ndarray, el_cols: np.ndarray, pw_el: np.ndarray,
                     pw_row: np.ndarray, pq_target: np.ndarray, sc: np.ndarray,
                     split_a: np.ndarray, split_b: np.ndarray, split_k: np.ndarray,
                     sw: np.ndarray, tv_vm: np.ndarray, vm_target: np.ndarray,
                     vm_sc: np.ndarray, r: np.ndarray, alpha: np.ndarray, beta: np.ndarray,
-                    gamma: np.ndarray, wv: np.ndarray) -> None:
+                    gamma: np.ndarray, agg: np.ndarray,
+                    aggb: np.ndarray, wv: np.ndarray) -> None:
     """Residuals, entries and gradient of the nonlinear rows at ``u``.
 
     Fills ``r`` (whitened residuals: power rows P, Q per measurement, magnitude rows,
     phase-split rows P, Q per pair), ``alpha`` and ``beta`` (each entry's derivative
     ``Re(alpha dU_e + beta dI_e)``, in the estimator's entry order), ``gamma`` (the
-    magnitude rows' ``conj(V)/|V|`` times their scale) and ``wv``, the complex form
-    ``sum_rows r w_row`` of the gradient (the real gradient is ``conj(wv)``'s float view).
+    magnitude rows' ``conj(V)/|V|`` times their scale), the magnitude rows' part of
+    ``wv`` (the gradient's complex form ``sum_rows r w_row``, whose float view of the
+    conjugate is the real gradient) and ``agg``, ``aggb``, the element sums that make the
+    rest of it: ``wv += agg dtv``, ``wv[el_cols] += aggb``. ``vol``: element voltages.
     """
-    ne, nu = dtv.shape
+    ne = vol.shape[0]
+    nu = u.shape[0]
     npw = pq_target.shape[0]
     m = pw_el.shape[0]
     nv = vm_target.shape[0]
     k2 = split_a.shape[0]
-    vol = np.empty(ne, dtype=np.complex128)
     cur = np.empty(ne, dtype=np.complex128)
     for e in range(ne):
-        acc = 0j
-        for j in range(nu):
-            acc += dtv[e, j] * u[j]
-        vol[e] = acc
         cur[e] = u[el_cols[e]]
     s_m = np.zeros(npw, dtype=np.complex128)
     for i in range(m):
@@ -46,8 +45,8 @@ def nonlinear_terms(u: np.ndarray, dtv: np.ndarray, el_cols: np.ndarray, pw_el: 
     for i in range(npw):
         r[2 * i] = (pq_target[i, 0] - s_m[i].real) * sc[i, 0]
         r[2 * i + 1] = (pq_target[i, 1] - s_m[i].imag) * sc[i, 1]
-    agg = np.zeros(ne, dtype=np.complex128)
-    aggb = np.zeros(ne, dtype=np.complex128)
+    agg[:] = 0.0
+    aggb[:] = 0.0
     for i in range(m):
         e = pw_el[i]
         row = pw_row[i]
@@ -111,13 +110,6 @@ def nonlinear_terms(u: np.ndarray, dtv: np.ndarray, el_cols: np.ndarray, pw_el: 
             agg[b] += al_b * r[row]
             aggb[a] += be_a * r[row]
             aggb[b] += be_b * r[row]
-    for e in range(ne):
-        g = agg[e]
-        if g != 0:
-            for j in range(nu):
-                wv[j] += g * dtv[e, j]
-    for e in range(ne):
-        wv[el_cols[e]] += aggb[e]
 
 
 @njit(cache=True)
@@ -239,35 +231,24 @@ def _forward(ls: np.ndarray, v: np.ndarray, y: np.ndarray) -> None:
 
 @njit(cache=True)
 def node_covariance(r: np.ndarray, k: int, tv_a: np.ndarray, ls: np.ndarray,
-                    tv_sq: np.ndarray, inv: np.ndarray, crr: np.ndarray, cii: np.ndarray,
+                    sq_inv: np.ndarray, crr: np.ndarray, cii: np.ndarray,
                     cri: np.ndarray) -> None:
     """``Cov(Re V), Cov(Im V), Cov(Re V, Im V)`` of every node (see ``node_covariance``).
 
     ``r``: the node rows (every Re row, then every Im) times ``[K^T, X]``; the first
     ``k`` columns are the Woodbury part, the rest the Schur part against ``tv_a``.
+    ``sq_inv``: the layout's ``a^2, b^2, ab`` rows times the blocks' ``(i00, i11, i01)``.
     """
     nn = crr.shape[0]
-    nb = inv.shape[0]
     na = ls.shape[0]
     vr = np.empty(na)
     vi = np.empty(na)
     yr = np.empty(na)
     yi = np.empty(na)
     for i in range(nn):
-        a2_0 = a2_1 = a2_2 = b2_0 = b2_1 = b2_2 = ab_0 = ab_1 = ab_2 = 0.0
-        for b in range(nb):
-            x = tv_sq[i, b]
-            y = tv_sq[nn + i, b]
-            z = tv_sq[2 * nn + i, b]
-            a2_0 += x * inv[b, 0]
-            a2_1 += x * inv[b, 2]
-            a2_2 += x * inv[b, 1]
-            b2_0 += y * inv[b, 0]
-            b2_1 += y * inv[b, 2]
-            b2_2 += y * inv[b, 1]
-            ab_0 += z * inv[b, 0]
-            ab_1 += z * inv[b, 2]
-            ab_2 += z * inv[b, 1]
+        a2_0, a2_1, a2_2 = sq_inv[i, 0], sq_inv[i, 1], sq_inv[i, 2]
+        b2_0, b2_1, b2_2 = sq_inv[nn + i, 0], sq_inv[nn + i, 1], sq_inv[nn + i, 2]
+        ab_0, ab_1, ab_2 = sq_inv[2 * nn + i, 0], sq_inv[2 * nn + i, 1], sq_inv[2 * nn + i, 2]
         c_rr = a2_0 + 2.0 * ab_2 + b2_1
         c_ii = b2_0 - 2.0 * ab_2 + a2_1
         c_ri = -ab_0 + (a2_2 - b2_2) + ab_1

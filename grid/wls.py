@@ -612,8 +612,9 @@ class _StructuredGain:
         ktx = np.hstack([self.kt.T, self.x]).astype(np.float32)
         r = (part.tv_b32 @ ktx).astype(np.float64)
         crr, cii, cri = np.empty(nn), np.empty(nn), np.empty(nn)
-        _wls_kernels.node_covariance(r, self.kt.shape[0], part.tv_a, self.ls, part.tv_sq,
-                                     self.inv, crr, cii, cri)
+        sq_inv = part.tv_sq @ self.inv[:, [0, 2, 1]]
+        _wls_kernels.node_covariance(r, self.kt.shape[0], part.tv_a, self.ls, sq_inv,
+                                     crr, cii, cri)
         return crr, cii, cri
 
     def dense_row_variance(self) -> np.ndarray:
@@ -1282,12 +1283,16 @@ class WlsEstimator:
         beta = np.empty(n_ent, dtype=complex)
         gamma = np.empty(nv, dtype=complex)
         wv = np.zeros(self.nu, dtype=complex)
+        agg = np.empty(self.net.ne, dtype=complex)
+        aggb = np.empty(self.net.ne, dtype=complex)
         sc = snap.pq_scale * w[:2 * npw].reshape(npw, 2)
         sw = w[2 * npw + nv:].reshape(k2, 2) / self.options.structural_sigma_pu
         _wls_kernels.nonlinear_terms(
-            u, self.dtv, self.el_cols, self.pw_el, self.pw_row_of_el, snap.pq_target, sc,
+            u, self.dtv @ u, self.el_cols, self.pw_el, self.pw_row_of_el, snap.pq_target, sc,
             self.split_a, self.split_b, self.split_k, sw, self.tv_vm, snap.vm_target,
-            snap.vm_scale * w[2 * npw:2 * npw + nv], r, alpha, beta, gamma, wv)
+            snap.vm_scale * w[2 * npw:2 * npw + nv], r, alpha, beta, gamma, agg, aggb, wv)
+        wv += agg @ self.dtv
+        wv[self.el_cols] += aggb
         h_vm = (np.conj(gamma[:, None] * self.tv_vm).view(np.float64) if nv
                 else np.zeros((0, 2 * self.nu)))
         return r, alpha, beta, h_vm, np.conj(wv).view(np.float64)
