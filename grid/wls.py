@@ -1339,19 +1339,18 @@ class WlsEstimator:
         h_lin, z_lin = self._linear(snap, weight[:nl0])
         x = x0.copy()
         step = prev_step = math.inf
-        n_fac = 0
         fac: _StructuredGain | None = None
         for it in range(1, opts.max_iterations + 1):
             r_nl, alpha, beta, h_vm, g_nl = self._nl_terms(x.view(complex), snap, weight[nl0:])
             r_lin = z_lin - h_lin @ x
-            if n_fac < 2 or step > _CHORD_STEP_PU or step > 0.05 * prev_step:
+            # a gain at the start, and again while the updates are large or contract slowly
+            if fac is None or step > _CHORD_STEP_PU or step > 0.05 * prev_step:
                 try:
                     fac = self._structured_gain(part, h_lin, alpha, beta, h_vm)
                 except np.linalg.LinAlgError:
                     return None
                 if fac.min_pivot < opts.pivot_tolerance and it == 1:
                     return None
-                n_fac += 1
             assert fac is not None
             g_nl += h_lin.T @ r_lin
             dx = fac.solve(g_nl)
