@@ -152,6 +152,10 @@ _KIRCHHOFF_SIGMA = 1e-8  # relative weight of a Kirchhoff row in the augmented s
 # the sparse formulation's node standard deviations cost a solve per voltage column; above
 # this many nodes they are left out (the normalized residuals and chi-square test stay)
 _SPARSE_SIGMA_MAX_NODES = 1000
+# the sparse formulation's updates stall at its solve's round-off floor (IEEE 37: 1-3e-8
+# p.u. against the 1e-8 tolerance); updates that stop shrinking within this many
+# tolerances of zero end the iteration
+_STALL_TOLERANCES = 100.0
 _AUG_PIVOT_TOL = 1e-18  # a smaller pivot of the equilibrated augmented LU: examine it
 # Once the update is this small the gain is kept (chord steps). The gradient is still
 # recomputed every iteration, so the fixed point is the same; near the solution Gauss-
@@ -1789,6 +1793,9 @@ class SparseWlsEstimator(WlsEstimator):
             prev_step, step = step, float(np.abs(dx[:nv2].view(complex)).max())
             if step < opts.tolerance_pu:
                 break
+            if (it > 2 and max(step, prev_step) < _STALL_TOLERANCES * opts.tolerance_pu
+                    and step > 0.5 * prev_step):
+                break  # the updates no longer shrink: the augmented solve's round-off floor
             if step > 10.0:
                 raise ConvergenceError(
                     f"WLS diverged at iteration {it}: a node voltage moved {step:.3g} p.u.")
