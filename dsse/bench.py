@@ -20,7 +20,7 @@ BenchFn = Callable[[Path], dict[str, Any]]
 BENCHES: dict[str, BenchFn] = {}
 OPT_IN: set[str] = set()  # groups that run only when named in --only (long ones)
 _MODULES = ("dsse.bench_wls", "dsse.bench_p2n2", "dsse.bench_http", "dsse.bench_feeders",
-            "dsse.bench_scale")
+            "dsse.bench_scale", "dsse.bench_pgm")
 
 
 def bench(name: str, opt_in: bool = False) -> Callable[[BenchFn], BenchFn]:
