@@ -2,7 +2,9 @@
 
 Each figure group is a function registered under a name; ``--only`` picks groups or
 figure names. Figures are medians over repeats, and every ratio is taken against a
-baseline measured in the same run, because the machines are shared and noisy.
+baseline measured in the same run, because the machines are shared and noisy. A group
+registered with ``feeder=True`` also measures any imported, simulated feeder folder
+(``dsse bench --only wls --feeder DIR``): it is called with ``feeder=DIR``.
 """
 
 from __future__ import annotations
@@ -16,20 +18,32 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
-BenchFn = Callable[[Path], dict[str, Any]]
+from grid.errors import DsseError
+
+BenchFn = Callable[..., dict[str, Any]]
 BENCHES: dict[str, BenchFn] = {}
 OPT_IN: set[str] = set()  # groups that run only when named in --only (long ones)
+TAKES_FEEDER: set[str] = set()  # groups that measure a feeder folder given by --feeder
 _MODULES = ("dsse.bench_wls", "dsse.bench_p2n2", "dsse.bench_http", "dsse.bench_feeders",
-            "dsse.bench_scale", "dsse.bench_pgm")
+            "dsse.bench_scale", "dsse.bench_pgm", "dsse.bench_nodes")
 
 
-def bench(name: str, opt_in: bool = False) -> Callable[[BenchFn], BenchFn]:
-    """Register a figure group (``opt_in``: only run when ``--only`` names it)."""
+def bench(name: str, opt_in: bool = False, feeder: bool = False
+          ) -> Callable[[BenchFn], BenchFn]:
+    """Register a figure group.
+
+    Args:
+        name: the group's name (``--only NAME``).
+        opt_in: only run when ``--only`` names it.
+        feeder: the group takes ``feeder=DIR`` (``--feeder``) besides the model folder.
+    """
 
     def deco(fn: BenchFn) -> BenchFn:
         BENCHES[name] = fn
         if opt_in:
             OPT_IN.add(name)
+        if feeder:
+            TAKES_FEEDER.add(name)
         return fn
 
     return deco
@@ -66,21 +80,44 @@ def bench_simulate(model_dir: Path) -> dict[str, Any]:
     }
 
 
-def run_benches(model_dir: Path, only: list[str]) -> dict[str, Any]:
-    """Run the registered groups (or those named in ``only``) and merge their figures."""
+def run_benches(model_dir: Path, only: list[str], feeder: Path | None = None
+                ) -> dict[str, Any]:
+    """Run the registered groups (or those named in ``only``) and merge their figures.
+
+    Args:
+        model_dir: the model folder the groups measure (the shipped IEEE 123 by default).
+        only: group or figure names; empty runs every group that is not opt-in.
+        feeder: an imported, simulated feeder folder for the groups that take one; the
+            others are not run (naming one of them in ``only`` is an error).
+
+    Raises:
+        DsseError: ``feeder`` is not a model folder, or ``only`` names a group that does
+            not take one.
+    """
     for mod in _MODULES:
         try:
             importlib.import_module(mod)
         except ModuleNotFoundError as exc:
             if exc.name != mod:
                 raise
+    if feeder is not None:
+        if not (Path(feeder) / "feeder.json").is_file():
+            raise DsseError(f"--feeder {feeder}: no feeder.json there (import a feeder with "
+                            "dsse import-feeder, then dsse simulate it)")
+        refused = sorted(n for n in BENCHES if n in only and n not in TAKES_FEEDER)
+        if refused:
+            raise DsseError(f"--feeder: bench group {', '.join(refused)} does not measure a "
+                            f"feeder folder; groups that do: {', '.join(sorted(TAKES_FEEDER))}")
     out: dict[str, Any] = {}
     for name, fn in BENCHES.items():
         if only and name not in only and not any(o.startswith(name) for o in only):
             continue
         if name in OPT_IN and name not in only:
             continue
-        figures = fn(Path(model_dir))
+        if feeder is not None and name not in TAKES_FEEDER:
+            continue
+        figures = (fn(Path(model_dir), feeder=Path(feeder))
+                   if feeder is not None else fn(Path(model_dir)))
         if only:
             figures = {k: v for k, v in figures.items()
                        if name in only or any(k == o for o in only)}

@@ -8,6 +8,14 @@ solve, read the voltages; the tolerance the project's simulation uses) measured 
 after it, and the median over rounds. ``wls_batch_ms_per_snapshot``:
 :meth:`grid.wls.WlsEstimator.estimate_batch` over 100 snapshots of one measurement set
 (different noise), per snapshot.
+
+``dsse bench --only wls --feeder DIR`` measures an imported, simulated feeder folder
+instead: up to ``FOLDER_SNAPSHOTS`` of its stored steps (spread over the simulation;
+``FOLDER_SNAPSHOTS_LARGE`` above 1,500 nodes), each a noisy scenario-1 snapshot in the
+step's own taps, capacitors and switches, estimated once untimed (its estimator built
+and cached, as the service does) and then timed once in each of ``ROUNDS`` rounds;
+``wls_ms_median`` is the median over snapshots of each snapshot's median, the ratio's
+power flow sets the step's load powers, solves and reads the voltages.
 """
 
 from __future__ import annotations
@@ -20,17 +28,23 @@ from typing import Any
 import numpy as np
 
 from dsse.bench import bench
+from grid.errors import DsseError
 from grid.util import median_ms
 
 REPEATS = 100
 ROUNDS = 5
 BATCH = 100
 STEP = 17000  # a 15-minute step in the middle of the year
+FOLDER_SNAPSHOTS = 100
+FOLDER_SNAPSHOTS_LARGE = 10  # above _LARGE_NODES nodes an estimate takes about a second
+_LARGE_NODES = 1500
 
 
-@bench("wls")
-def bench_wls(model_dir: Path) -> dict[str, Any]:
+@bench("wls", feeder=True)
+def bench_wls(model_dir: Path, feeder: Path | None = None) -> dict[str, Any]:
     """WLS time per snapshot, against an OpenDSS power flow of the same feeder."""
+    if feeder is not None:
+        return bench_wls_folder(feeder)
     import opendssdirect as dss
 
     from dsse.cmd_estimate import one_blas_thread
@@ -88,4 +102,74 @@ def bench_wls(model_dir: Path) -> dict[str, Any]:
         "wls_iterations": d.iterations if d else None,
         "wls_state_size": estimator.n_state,
         "wls_measurement_rows": estimator.n_rows,
+    }
+
+
+def bench_wls_folder(folder: Path) -> dict[str, Any]:
+    """The wls figures of an imported, simulated feeder folder (its scenario-1 snapshots).
+
+    Raises:
+        DsseError: the folder has no simulated truth, or one of another feeder version.
+    """
+    import opendssdirect as dss
+
+    from dsse.cmd_estimate import one_blas_thread
+    from grid.feeder import Feeder
+    from grid.measurements import load_scenario, make_plan
+    from grid.wls import estimate_wls, estimator_for
+    from training.opendss import PowerFlow
+    from training.simulate import TOLERANCE, Truth
+    from training.snapshots import noise_rng, truth_states
+
+    f = Feeder.load(folder)
+    truth = Truth.load(folder)
+    if truth.metadata.get("feeder_sha256") != f.sha256:
+        raise DsseError(f"{folder}: the simulated truth is of another version of the feeder; "
+                        f"run 'dsse simulate {folder}' again")
+    cap = FOLDER_SNAPSHOTS_LARGE if f.n_nodes > _LARGE_NODES else FOLDER_SNAPSHOTS
+    rows = np.unique(np.linspace(0, truth.steps - 1, min(cap, truth.steps)).astype(int))
+    plan = make_plan(f, load_scenario("1"))
+    snapshots = []
+    for k in rows:
+        sl = slice(int(k), int(k) + 1)
+        vals, sig = plan.sample(truth.voltages_pu[sl], truth.pmu_currents_a[sl],
+                                truth.load_p_kw[sl], truth.load_q_kvar[sl],
+                                noise_rng(0, int(k)), states=truth_states(truth, sl))
+        snapshots.append(plan.to_measurements(vals[0], sig[0]))
+    pf = PowerFlow(f)
+    dss.Text.Command(f"Set Tolerance={TOLERANCE}")
+    p_kw = np.asarray(truth.load_p_kw[rows])
+    q_kvar = np.asarray(truth.load_q_kvar[rows])
+
+    def power_flow(j: int) -> float:
+        pf.set_loads(p_kw[j], q_kvar[j])
+        t0 = time.perf_counter()
+        pf.solve()
+        pf.voltages_v()
+        return (time.perf_counter() - t0) * 1e3
+
+    with one_blas_thread():
+        iterations = [estimate_wls(f, ms).wls for ms in snapshots]  # builds the estimators
+        wls = np.zeros((ROUNDS, len(snapshots)))
+        flows = np.zeros((ROUNDS, len(snapshots)))
+        for r in range(ROUNDS):
+            for j, ms in enumerate(snapshots):
+                t0 = time.perf_counter()
+                estimate_wls(f, ms)
+                wls[r, j] = (time.perf_counter() - t0) * 1e3
+                flows[r, j] = power_flow(j)
+    per_snapshot = np.median(wls, axis=0)
+    per_flow = np.median(flows, axis=0)
+    est = estimator_for(f, snapshots[0])
+    return {
+        "wls_feeder": f.name,
+        "wls_nodes": f.n_nodes,
+        "wls_snapshots": len(snapshots),
+        "wls_formulation": type(est).__name__,
+        "wls_ms_median": round(float(np.median(per_snapshot)), 3),
+        "wls_vs_powerflow_ratio": round(float(np.median(per_snapshot / per_flow)), 3),
+        "wls_powerflow_ms_median": round(float(np.median(per_flow)), 3),
+        "wls_iterations": int(np.median([d.iterations for d in iterations if d])),
+        "wls_state_size": est.n_state,
+        "wls_measurement_rows": est.n_rows,
     }

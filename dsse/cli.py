@@ -157,11 +157,14 @@ def snapshot(
 def bench(
     only: Annotated[list[str] | None, typer.Option(help="Run only these figures (repeat).")] = None,
     model_dir: Annotated[Path, typer.Option(help="Model folder.")] = Path("models/ieee123"),
+    feeder: Annotated[Path | None, typer.Option(
+        help="An imported, simulated feeder folder: the wls group measures it (median "
+             "over its scenario-1 snapshots).")] = None,
 ) -> None:
     """Measure the performance figures and print them as one JSON object."""
     from dsse.bench import run_benches
 
-    emit(run_benches(model_dir, only or []))
+    emit(run_benches(model_dir, only or [], feeder=feeder))
 
 
 def _register_optional() -> None:
