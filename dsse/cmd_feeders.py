@@ -1,4 +1,8 @@
-"""``dsse feeder-table``: the public OpenDSS test feeders through import, simulate and WLS."""
+"""Feeder commands: the public test feeders' table, and a generated feeder.
+
+``dsse feeder-table`` takes the public test feeders through import, simulate and WLS;
+``dsse synthetic-feeder`` imports a generated all-three-phase feeder into a model folder.
+"""
 
 from __future__ import annotations
 
@@ -30,3 +34,25 @@ def feeder_table_cmd(
         raise typer.BadParameter(f"no known feeder under {shared}")
     write_table(rows, table)
     emit(rows_json(rows))
+
+
+@app.command("synthetic-feeder")
+@friendly
+def synthetic_feeder_cmd(
+    out: Annotated[Path, typer.Argument(help="Model folder to write (feeder.json, source/).")],
+    buses: Annotated[int, typer.Option(help="Buses, the source bus included.")] = 121,
+    loads: Annotated[int, typer.Option(help="Single-phase loads (at most 3 a bus).")] = 237,
+    seed: Annotated[int, typer.Option(help="Layout and load seed.")] = 121,
+) -> None:
+    """Generate an all-three-phase radial feeder as OpenDSS and import it into OUT.
+
+    PMUs sit at the source and at the bus halfway to the farthest bus. The folder is a
+    model folder like any other: ``dsse simulate OUT``, then ``dsse bench --only wls
+    --feeder OUT``.
+    """
+    from training.synthetic import import_synthetic_feeder
+
+    f = import_synthetic_feeder(out, n_buses=buses, n_loads=loads, seed=seed)
+    typer.echo(f"wrote {out / 'feeder.json'}: {f.n_nodes} nodes, {len(f.bus_names)} buses, "
+               f"{len(f.loads)} loads, {len(f.zero_injection_buses)} zero-injection buses, "
+               f"PMUs at {', '.join(p.bus for p in f.pmus)}")
