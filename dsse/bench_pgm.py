@@ -21,10 +21,12 @@ impedance inverted from the branch's primitive admittance), the source, one
   power-grid-model.
 
 Figures, measured in the same run, BLAS and power-grid-model on one thread, each the
-median of ``REPEATS`` estimates of one snapshot: ``pgm_wls_ms`` (ours through the public
+median over ``ROUNDS`` interleaved rounds of a round's median of ``REPEATS`` estimates of
+one noisy snapshot: ``pgm_wls_ms`` (ours through the public
 :func:`grid.wls.estimate_wls`, default options: sigmas, chi-square, bad-data test),
 ``pgm_wls_nocov_ms`` (ours without covariance), ``pgm_nr_ms`` and ``pgm_il_ms``
-(power-grid-model Newton-Raphson and iterative linear, node results only), their ratios,
+(power-grid-model Newton-Raphson and iterative linear, the calculation with node results
+only, their conversion to our node order not timed), their ratios,
 and accuracy against the OpenDSS truth: the max |V| error (p.u.) of each on the noiseless
 snapshot, and the mean over ``NOISY`` noisy snapshots of each snapshot's max |V| error.
 """
@@ -295,11 +297,13 @@ def bench_pgm(model_dir: Path) -> dict[str, Any]:
     pf = pgm_feeder(feeder)
     out_types = {ComponentType.node: None}
 
-    def pgm_estimate(model: PowerGridModel, method: Any) -> np.ndarray:
-        out = model.calculate_state_estimation(
+    def pgm_run(model: PowerGridModel, method: Any) -> dict[Any, np.ndarray]:
+        return model.calculate_state_estimation(
             symmetric=False, calculation_method=method, error_tolerance=TOLERANCE_PU,
             max_iterations=MAX_ITERATIONS, threading=-1, output_component_types=out_types)
-        return pgm_voltages(feeder, pf, out[ComponentType.node])
+
+    def pgm_estimate(model: PowerGridModel, method: Any) -> np.ndarray:
+        return pgm_voltages(feeder, pf, pgm_run(model, method)[ComponentType.node])
 
     def model_of(ms: list[Measurement]) -> PowerGridModel:
         return PowerGridModel({**pf.input, **pgm_sensors(feeder, pf, ms)})
@@ -328,7 +332,7 @@ def bench_pgm(model_dir: Path) -> dict[str, Any]:
             times["wls_nocov"].append(median_ms(
                 lambda: estimate_wls(feeder, one, covariance=False), REPEATS))
             for key, method in methods.items():
-                times[key].append(median_ms(lambda m=method: pgm_estimate(model, m), REPEATS))
+                times[key].append(median_ms(lambda m=method: pgm_run(model, m), REPEATS))
     ms_ = {k: statistics.median(v) for k, v in times.items()}
     return {
         "pgm_feeder": {"name": feeder.name, "buses": len(feeder.bus_nodes),
