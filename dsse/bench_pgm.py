@@ -28,7 +28,12 @@ one noisy snapshot: ``pgm_wls_ms`` (ours through the public
 (power-grid-model Newton-Raphson and iterative linear, the calculation with node results
 only, their conversion to our node order not timed), their ratios,
 and accuracy against the OpenDSS truth: the max |V| error (p.u.) of each on the noiseless
-snapshot, and the mean over ``NOISY`` noisy snapshots of each snapshot's max |V| error.
+snapshot, and the mean over ``NOISY`` noisy snapshots of each snapshot's max |V| error;
+``pgm_noisy_mean_max_diff_vs_wls_pu``: the mean of each noisy snapshot's max |V|
+difference between power-grid-model's estimate and ours, and the same for Newton-Raphson
+on the snapshots without their current phasors (the two then solve the same problem;
+with current sensors power-grid-model's estimate departs from the weighted least squares
+ours solves).
 """
 
 from __future__ import annotations
@@ -318,12 +323,20 @@ def bench_pgm(model_dir: Path) -> dict[str, Any]:
         for key, method in methods.items():
             noiseless[key] = _max_err(pgm_estimate(exact_model, method), truth)
         errs: dict[str, list[float]] = {k: [] for k in ("wls", *methods)}
+        diffs: dict[str, list[float]] = {k: [] for k in (*methods, "nr_without_currents")}
         for v_k, s_k in noisy:
             ms = plan.to_measurements(v_k, s_k)
-            errs["wls"].append(_max_err(estimate_wls(feeder, ms).v_pu, truth))
+            ours = estimate_wls(feeder, ms).v_pu
+            errs["wls"].append(_max_err(ours, truth))
             model = model_of(ms)
             for key, method in methods.items():
-                errs[key].append(_max_err(pgm_estimate(model, method), truth))
+                theirs = pgm_estimate(model, method)
+                errs[key].append(_max_err(theirs, truth))
+                diffs[key].append(_max_err(theirs, ours))
+            # the same snapshot without its current phasors: where the two differ
+            bare = [m for m in ms if m.kind != "current_phasor"]
+            diffs["nr_without_currents"].append(_max_err(
+                pgm_estimate(model_of(bare), methods["nr"]), estimate_wls(feeder, bare).v_pu))
         mean_max = {k: float(np.mean(e)) for k, e in errs.items()}
         one = plan.to_measurements(*noisy[0])
         model = model_of(one)
@@ -348,6 +361,8 @@ def bench_pgm(model_dir: Path) -> dict[str, Any]:
         "pgm_wls_vs_il_ratio": round(ms_["wls"] / ms_["il"], 2),
         "pgm_noiseless_max_err_pu": {k: float(f"{v:.3g}") for k, v in noiseless.items()},
         "pgm_noisy_mean_max_err_pu": {k: round(v, 6) for k, v in mean_max.items()},
+        "pgm_noisy_mean_max_diff_vs_wls_pu": {k: float(f"{np.mean(v):.3g}")
+                                              for k, v in diffs.items()},
         "pgm_noisy_snapshots": NOISY,
         "pgm_current_sensors": "asym_current_sensor (global angle)",
     }
