@@ -28,7 +28,8 @@ one noisy snapshot: ``pgm_wls_ms`` (ours through the public
 (power-grid-model Newton-Raphson and iterative linear, the calculation with node results
 only, their conversion to our node order not timed), their ratios,
 and accuracy against the OpenDSS truth: the max |V| error (p.u.) of each on the noiseless
-snapshot, and the mean over ``NOISY`` noisy snapshots of each snapshot's max |V| error;
+snapshot, and the mean over ``NOISY`` noisy snapshots of each snapshot's max |V| error
+(also of ours and Newton-Raphson on the snapshots without their current phasors);
 ``pgm_noisy_mean_max_diff_vs_wls_pu``: the mean of each noisy snapshot's max |V|
 difference between power-grid-model's estimate and ours, and the same for Newton-Raphson
 on the snapshots without their current phasors (the two then solve the same problem;
@@ -322,7 +323,8 @@ def bench_pgm(model_dir: Path) -> dict[str, Any]:
         exact_model = model_of(exact)
         for key, method in methods.items():
             noiseless[key] = _max_err(pgm_estimate(exact_model, method), truth)
-        errs: dict[str, list[float]] = {k: [] for k in ("wls", *methods)}
+        errs: dict[str, list[float]] = {
+            k: [] for k in ("wls", *methods, "wls_without_currents", "nr_without_currents")}
         diffs: dict[str, list[float]] = {k: [] for k in (*methods, "nr_without_currents")}
         for v_k, s_k in noisy:
             ms = plan.to_measurements(v_k, s_k)
@@ -335,8 +337,11 @@ def bench_pgm(model_dir: Path) -> dict[str, Any]:
                 diffs[key].append(_max_err(theirs, ours))
             # the same snapshot without its current phasors: where the two differ
             bare = [m for m in ms if m.kind != "current_phasor"]
-            diffs["nr_without_currents"].append(_max_err(
-                pgm_estimate(model_of(bare), methods["nr"]), estimate_wls(feeder, bare).v_pu))
+            ours_bare = estimate_wls(feeder, bare).v_pu
+            theirs_bare = pgm_estimate(model_of(bare), methods["nr"])
+            errs["wls_without_currents"].append(_max_err(ours_bare, truth))
+            errs["nr_without_currents"].append(_max_err(theirs_bare, truth))
+            diffs["nr_without_currents"].append(_max_err(theirs_bare, ours_bare))
         mean_max = {k: float(np.mean(e)) for k, e in errs.items()}
         one = plan.to_measurements(*noisy[0])
         model = model_of(one)
