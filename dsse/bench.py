@@ -18,7 +18,10 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
+import numpy as np
+
 from grid.errors import DsseError
+from grid.measurements import Measurement, MeasurementBlock, MeasurementLayout
 
 BenchFn = Callable[..., dict[str, Any]]
 BENCHES: dict[str, BenchFn] = {}
@@ -78,6 +81,18 @@ def bench_simulate(model_dir: Path) -> dict[str, Any]:
         "bare_opendss_loop_s_median": round(b, 3),
         "simulate_overhead_ratio": round(s / b, 3),
     }
+
+
+def parsed(measurements: list[Measurement], layout: MeasurementLayout | None = None
+           ) -> MeasurementBlock:
+    """A snapshot as the service parses it: a layout and its rows of values and sigmas.
+
+    ``layout``: the one many snapshots of the same measurements share, as a parser interns
+    it; made from ``measurements`` when None.
+    """
+    lay = layout or MeasurementLayout(measurements)
+    return lay.block(np.asarray([v for m in measurements for v in m.values], dtype=float),
+                     np.asarray([x for m in measurements for x in m.sigmas], dtype=float))
 
 
 def run_benches(model_dir: Path, only: list[str], feeder: Path | None = None

@@ -5,12 +5,13 @@ the generated all-three-phase 121-bus feeder (:mod:`training.synthetic`), and EP
 and IEEE 8500 from ``DSSE_BENCH_FEEDERS`` (default ``data/feeders``, written by ``dsse
 feeder-table --only ckt5 --only ieee8500``; a feeder not found there is listed in
 ``nodes_missing``). Each row: a noisy scenario-1 snapshot (noise seed 7) of one OpenDSS
-power flow at the feeder's imported point, estimated through :func:`grid.wls.estimate_wls`
-with BLAS on one thread, once untimed (the estimator is built and cached) and then
-``REPEATS`` times (``REPEATS_LARGE`` above 1,500 nodes): the median with the default
-options (sigmas, chi-square and bad-data test; the sparse formulation gives no node
-sigmas above 1,000 nodes) and without covariance. ``nodes_loglog_slope`` is the
-least-squares slope of log ms against log nodes over the rows (1: linear, 3: cubic).
+power flow at the feeder's imported point, as the service parses it, estimated through
+:func:`grid.wls.estimate_wls` with BLAS on one thread, once untimed (the estimator is
+built and cached) and then ``REPEATS`` times (``REPEATS_LARGE`` above 1,500 nodes): the
+median with the default options (sigmas, chi-square and bad-data test; the sparse
+formulation gives no node sigmas above 1,000 nodes) and without covariance.
+``nodes_loglog_slope`` is the least-squares slope of log ms against log nodes over the
+rows (1: linear, 3: cubic).
 """
 
 from __future__ import annotations
@@ -24,7 +25,7 @@ from typing import Any
 
 import numpy as np
 
-from dsse.bench import bench
+from dsse.bench import bench, parsed
 
 REPEATS = 30
 REPEATS_LARGE = 5
@@ -46,7 +47,7 @@ def wls_row(folder: Path) -> dict[str, Any]:
     pf.solve()
     plan = make_plan(f, load_scenario("1"))
     _v, vals, sig = pf.sample(plan, np.random.default_rng(7))
-    ms = plan.to_measurements(vals, sig)
+    ms = parsed(plan.to_measurements(vals, sig))
     repeats = REPEATS_LARGE if f.n_nodes > _LARGE_NODES else REPEATS
     row: dict[str, Any] = {"nodes": f.n_nodes}
     with threadpool_limits(1):

@@ -22,8 +22,9 @@ impedance inverted from the branch's primitive admittance), the source, one
 
 Figures, measured in the same run, BLAS and power-grid-model on one thread, each the
 median over ``ROUNDS`` interleaved rounds of a round's median of ``REPEATS`` estimates of
-one noisy snapshot: ``pgm_wls_ms`` (ours through the public
-:func:`grid.wls.estimate_wls`, default options: sigmas, chi-square, bad-data test),
+one noisy snapshot (ours given it as the service parses it): ``pgm_wls_ms`` (ours
+through the public :func:`grid.wls.estimate_wls`, default options: sigmas, chi-square,
+bad-data test),
 ``pgm_wls_nocov_ms`` (ours without covariance), ``pgm_nr_ms`` and ``pgm_il_ms``
 (power-grid-model Newton-Raphson and iterative linear, the calculation with node results
 only, their conversion to our node order not timed), their ratios,
@@ -41,13 +42,14 @@ from __future__ import annotations
 
 import statistics
 import tempfile
+from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from dsse.bench import bench
+from dsse.bench import bench, parsed
 from grid.errors import DsseError, FeederError
 from grid.feeder import PHASES, S_BASE_VA, Feeder
 from grid.measurements import Measurement
@@ -165,7 +167,7 @@ def pgm_feeder(feeder: Feeder, source_pu: float = 1.0) -> PgmFeeder:
                      next_id=next_id)
 
 
-def pgm_sensors(feeder: Feeder, pf: PgmFeeder, measurements: list[Measurement],
+def pgm_sensors(feeder: Feeder, pf: PgmFeeder, measurements: Sequence[Measurement],
                 zero_sigma_w: float | None = None) -> dict[Any, np.ndarray]:
     """power-grid-model sensors carrying one snapshot's measurements.
 
@@ -299,7 +301,7 @@ def bench_pgm(model_dir: Path) -> dict[str, Any]:
         truth, vals, sig = pflow.sample(plan, None)
         rng = np.random.default_rng(12)
         noisy = [pflow.sample(plan, rng)[1:] for _ in range(NOISY)]
-    exact = plan.to_measurements(vals, sig)
+    exact = parsed(plan.to_measurements(vals, sig))
     pf = pgm_feeder(feeder)
     out_types = {ComponentType.node: None}
 
@@ -311,7 +313,7 @@ def bench_pgm(model_dir: Path) -> dict[str, Any]:
     def pgm_estimate(model: PowerGridModel, method: Any) -> np.ndarray:
         return pgm_voltages(feeder, pf, pgm_run(model, method)[ComponentType.node])
 
-    def model_of(ms: list[Measurement]) -> PowerGridModel:
+    def model_of(ms: Sequence[Measurement]) -> PowerGridModel:
         return PowerGridModel({**pf.input, **pgm_sensors(feeder, pf, ms)})
 
     methods = {"nr": CalculationMethod.newton_raphson, "il": CalculationMethod.iterative_linear}
@@ -327,7 +329,7 @@ def bench_pgm(model_dir: Path) -> dict[str, Any]:
             k: [] for k in ("wls", *methods, "wls_without_currents", "nr_without_currents")}
         diffs: dict[str, list[float]] = {k: [] for k in (*methods, "nr_without_currents")}
         for v_k, s_k in noisy:
-            ms = plan.to_measurements(v_k, s_k)
+            ms = parsed(plan.to_measurements(v_k, s_k), exact.layout)
             ours = estimate_wls(feeder, ms).v_pu
             errs["wls"].append(_max_err(ours, truth))
             model = model_of(ms)
@@ -336,14 +338,14 @@ def bench_pgm(model_dir: Path) -> dict[str, Any]:
                 errs[key].append(_max_err(theirs, truth))
                 diffs[key].append(_max_err(theirs, ours))
             # the same snapshot without its current phasors: where the two differ
-            bare = [m for m in ms if m.kind != "current_phasor"]
+            bare = parsed([m for m in ms if m.kind != "current_phasor"])
             ours_bare = estimate_wls(feeder, bare).v_pu
             theirs_bare = pgm_estimate(model_of(bare), methods["nr"])
             errs["wls_without_currents"].append(_max_err(ours_bare, truth))
             errs["nr_without_currents"].append(_max_err(theirs_bare, truth))
             diffs["nr_without_currents"].append(_max_err(theirs_bare, ours_bare))
         mean_max = {k: float(np.mean(e)) for k, e in errs.items()}
-        one = plan.to_measurements(*noisy[0])
+        one = parsed(plan.to_measurements(*noisy[0]), exact.layout)
         model = model_of(one)
         for _ in range(ROUNDS):  # interleaved, so a busy spell of the host hits all four
             times["wls"].append(median_ms(lambda: estimate_wls(feeder, one), REPEATS))

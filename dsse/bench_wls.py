@@ -12,10 +12,11 @@ after it, and the median over rounds. ``wls_batch_ms_per_snapshot``:
 ``dsse bench --only wls --feeder DIR`` measures an imported, simulated feeder folder
 instead: up to ``FOLDER_SNAPSHOTS`` of its stored steps (spread over the simulation;
 ``FOLDER_SNAPSHOTS_LARGE`` above 1,500 nodes), each a noisy scenario-1 snapshot in the
-step's own taps, capacitors and switches, estimated once untimed (its estimator built
-and cached, as the service does) and then timed once in each of ``ROUNDS`` rounds;
-``wls_ms_median`` is the median over snapshots of each snapshot's median, the ratio's
-power flow sets the step's load powers, solves and reads the voltages.
+step's own taps, capacitors and switches as the service parses it, estimated once
+untimed (its estimator built and cached, as the service does) and then timed once in
+each of ``ROUNDS`` rounds; ``wls_ms_median`` is the median over snapshots of each
+snapshot's median, the ratio's power flow sets the step's load powers, solves and reads
+the voltages.
 """
 
 from __future__ import annotations
@@ -113,9 +114,10 @@ def bench_wls_folder(folder: Path) -> dict[str, Any]:
     """
     import opendssdirect as dss
 
+    from dsse.bench import parsed
     from dsse.cmd_estimate import one_blas_thread
     from grid.feeder import Feeder
-    from grid.measurements import load_scenario, make_plan
+    from grid.measurements import MeasurementLayout, load_scenario, make_plan
     from grid.wls import estimate_wls, estimator_for
     from training.opendss import PowerFlow
     from training.simulate import TOLERANCE, Truth
@@ -130,12 +132,15 @@ def bench_wls_folder(folder: Path) -> dict[str, Any]:
     rows = np.unique(np.linspace(0, truth.steps - 1, min(cap, truth.steps)).astype(int))
     plan = make_plan(f, load_scenario("1"))
     snapshots = []
+    layout = None
     for k in rows:
         sl = slice(int(k), int(k) + 1)
         vals, sig = plan.sample(truth.voltages_pu[sl], truth.pmu_currents_a[sl],
                                 truth.load_p_kw[sl], truth.load_q_kvar[sl],
                                 noise_rng(0, int(k)), states=truth_states(truth, sl))
-        snapshots.append(plan.to_measurements(vals[0], sig[0]))
+        ms = plan.to_measurements(vals[0], sig[0])
+        layout = layout or MeasurementLayout(ms)  # one layout, as the service interns it
+        snapshots.append(parsed(ms, layout))
     pf = PowerFlow(f)
     dss.Text.Command(f"Set Tolerance={TOLERANCE}")
     p_kw = np.asarray(truth.load_p_kw[rows])
