@@ -74,5 +74,5 @@ def test_wls_reproduces_the_opendss_power_flow(feeder121):
     assert 0.94 < np.abs(truth).min() < 0.99  # a feeder with a real voltage drop
     est = estimate_wls(feeder121, plan.to_measurements(vals, sig))
     assert est.wls is not None and est.wls.converged and est.wls.chi2_passed
-    assert np.abs(est.v_pu - truth).max() < 1e-9
+    assert np.abs(est.v_pu - truth).max() < 1e-8  # within the estimator's tolerance_pu
     assert est.sigma_vm_pu is not None and np.all(est.sigma_vm_pu > 0)
