@@ -114,6 +114,7 @@ def nonlinear_terms(u: np.ndarray, vol: np.ndarray, el_cols: np.ndarray, pw_el: 
 
 @njit(cache=True)
 def gain_rows(alpha: np.ndarray, beta: np.ndarray, ent_keep: np.ndarray, ent_pos: np.ndarray,
+              own_col: np.ndarray,
               ent_on_b: np.ndarray, ent_a_col: np.ndarray, ent_el: np.ndarray,
               dtv: np.ndarray, a_cplx: np.ndarray, hb0: np.ndarray, hb1: np.ndarray,
               ha: np.ndarray) -> None:
@@ -132,8 +133,10 @@ def gain_rows(alpha: np.ndarray, beta: np.ndarray, ent_keep: np.ndarray, ent_pos
         al = alpha[k]
         be = beta[k]
         if ent_on_b[i]:
-            hb0[p] = be.real
-            hb1[p] = -be.imag
+            # its own current directly and through its own element voltage
+            own = be + al * dtv[e, own_col[i]]
+            hb0[p] = own.real
+            hb1[p] = -own.imag
         else:
             c = ent_a_col[i]
             ha[p, 2 * c] += be.real

@@ -162,6 +162,10 @@ _AUG_PIVOT_TOL = 1e-18  # a smaller pivot of the equilibrated augmented LU: exam
 # Newton's steps shrink about quadratically, so the kept gain (used for the covariances
 # too) is that of a point within the next, much smaller, step of the solution.
 _CHORD_STEP_PU = 1e-4
+# the structured gain is kept once the update is below this (its rate is its own: what it
+# leaves out, not how far its point is from the answer)
+_STRUCTURED_KEEP_PU = 1e-3
+_ANDERSON_MEMORY = 3  # updates the kept-gain iteration of the structured gain mixes
 _START_SWEEPS = 2  # current-voltage sweeps of the start (a rough power flow)
 _UNOBSERVABLE_SIGMA_PU = 0.1  # a node whose sigma would exceed this cannot be estimated
 # A Jacobi-scaled gain eigenvalue below this share of the largest is an exact null
@@ -1313,7 +1317,8 @@ class WlsEstimator:
         hb0 = np.zeros(nblk_rows)
         hb1 = np.zeros(nblk_rows)
         ha = np.zeros((nblk_rows, len(part.a_idx)))
-        _wls_kernels.gain_rows(alpha, beta, part.ent_keep, part.ent_pos, part.ent_on_b,
+        _wls_kernels.gain_rows(alpha, beta, part.ent_keep, part.ent_pos,
+                               self.el_cols[self.ent_el[part.ent_keep]], part.ent_on_b,
                                part.ent_a_col, self.ent_el[part.ent_keep], self.dtv,
                                part.a_cplx, hb0, hb1, ha)
         nl0, nv, k2 = self.n_lin_rows, len(h_vm), len(self.split_a)
@@ -1342,28 +1347,34 @@ class WlsEstimator:
             return None
         h_lin, z_lin = self._linear(snap, weight[:nl0])
         x = x0.copy()
-        step = prev_step = math.inf
+        step = math.inf
         fac: _StructuredGain | None = None
+        xs: list[np.ndarray] = []  # Anderson's history while the gain is kept
+        fs: list[np.ndarray] = []
         for it in range(1, opts.max_iterations + 1):
             r_nl, alpha, beta, h_vm, g_nl = self._nl_terms(x.view(complex), snap, weight[nl0:])
             r_lin = z_lin - h_lin @ x
-            # a gain at the start, and again while the updates are large or contract slowly
-            if fac is None or step > _CHORD_STEP_PU or step > 0.05 * prev_step:
+            # a gain at the start and again while the updates are large: once they are
+            # small the rate is the structured gain's own (what it leaves out), which a
+            # new gain at a nearby point would not change
+            if fac is None or step > _STRUCTURED_KEEP_PU:
                 try:
                     fac = self._structured_gain(part, h_lin, alpha, beta, h_vm)
                 except np.linalg.LinAlgError:
                     return None
                 if fac.min_pivot < opts.pivot_tolerance and it == 1:
                     return None
+                xs, fs = [], []
             assert fac is not None
             g_nl += h_lin.T @ r_lin
             dx = fac.solve(g_nl)
             if not np.isfinite(dx).all():
                 return None
-            x += dx
-            prev_step, step = step, _wls_kernels.max_abs_matvec(self.tv, dx.view(complex))
+            step = _wls_kernels.max_abs_matvec(self.tv, dx.view(complex))
             if step < opts.tolerance_pu:
+                x += dx
                 break
+            x = self._anderson(x, dx, xs, fs)
             if step > 10.0:
                 raise ConvergenceError(
                     f"WLS diverged at iteration {it}: a node voltage moved {step:.3g} p.u.")
@@ -1381,6 +1392,27 @@ class WlsEstimator:
         dof = int((weight > 0).sum()) - self.n_state
         return _Solution(u=x, iterations=it, objective=float(r @ r), dof=dof, factor=fac,
                          h=fac.d, r=r)
+
+    @staticmethod
+    def _anderson(x: np.ndarray, dx: np.ndarray, xs: list[np.ndarray], fs: list[np.ndarray]
+                  ) -> np.ndarray:
+        """The next iterate of the kept-gain iteration ``x -> x + dx(x)``, accelerated.
+
+        With a kept gain the iteration converges linearly at the rate of what the gain
+        leaves out. Anderson mixing over the last ``_ANDERSON_MEMORY`` updates combines
+        them as GMRES would the linear iteration's; the fixed point (``dx = 0``, the WLS
+        estimate) is the same.
+        """
+        xs.append(x.copy())
+        fs.append(dx.copy())
+        if len(xs) == 1:
+            return x + dx
+        if len(xs) > _ANDERSON_MEMORY + 1:
+            del xs[0], fs[0]
+        df = np.stack([b - a for a, b in pairwise(fs)], axis=1)
+        dxs = np.stack([b - a for a, b in pairwise(xs)], axis=1)
+        gamma = np.linalg.lstsq(df, dx, rcond=None)[0]
+        return x + dx - (dxs + df) @ gamma
 
     def _statistics_structured(self, sol: _Solution, weight: np.ndarray) -> dict[str, Any]:
         """:meth:`_statistics` from the structured gain's pieces."""
