@@ -4,7 +4,7 @@ BIN := $(VENV)/bin
 HOST ?= 127.0.0.1
 PORT ?= 8000
 
-.PHONY: install install-serve chromium run test lint bench reproduce openapi clean
+.PHONY: install install-serve chromium wrk run test lint bench reproduce openapi clean
 
 $(BIN)/python:
 	$(PY) -m venv $(VENV)
@@ -20,13 +20,20 @@ $(VENV)/.installed-serve: pyproject.toml | $(BIN)/python
 	$(BIN)/pip install --quiet -e .
 	touch $@
 
-install: $(VENV)/.installed-all chromium
+install: $(VENV)/.installed-all chromium wrk
 
 # The browser test and `dsse screenshot` drive Debian's Chromium (never a downloaded one).
 chromium:
 	@if [ ! -x /usr/bin/chromium ]; then \
 	  SUDO=$$([ "$$(id -u)" = 0 ] || echo sudo); \
 	  $$SUDO apt-get update && $$SUDO env DEBIAN_FRONTEND=noninteractive apt-get install -y chromium; \
+	fi
+
+# `dsse bench --only http`, `load` and `soak` drive the server with wrk (Debian's package).
+wrk:
+	@if ! command -v wrk >/dev/null; then \
+	  SUDO=$$([ "$$(id -u)" = 0 ] || echo sudo); \
+	  $$SUDO apt-get update && $$SUDO env DEBIAN_FRONTEND=noninteractive apt-get install -y wrk; \
 	fi
 
 install-serve: $(VENV)/.installed-serve
