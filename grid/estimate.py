@@ -160,14 +160,14 @@ class Estimate:
         """
         f = self.feeder
         sig = [self.sigma_vm_pu, self.sigma_va_deg]
-        plain = sig[0] is None and sig[1] is None
-        cols = [self.vm_pu, self.va_deg] + ([] if plain else [
-            np.full(f.n_nodes, np.nan) if s is None else s for s in sig])
-        # node by node: vm, va(, sigmas) of node 0, then of node 1, ...
-        numbers = round_significant(np.stack(cols, axis=1)).ravel()
-        texts = orjson.dumps(numbers, option=orjson.OPT_SERIALIZE_NUMPY)[1:-1].split(b",")
         tpl = _templates(f)
-        nodes = (tpl.plain if plain else tpl.with_sigmas) % tuple(texts)
+        if sig[0] is None and sig[1] is None:
+            nodes = tpl.plain % _texts(self.vm_pu, self.va_deg)
+        else:
+            svm, sva = (np.full(f.n_nodes, np.nan) if s is None else s for s in sig)
+            filled = tpl.with_these_sigmas(svm, sva)
+            nodes = (filled % _texts(self.vm_pu, self.va_deg) if filled is not None
+                     else tpl.with_sigmas % _texts(self.vm_pu, self.va_deg, svm, sva))
         head = orjson.dumps({"feeder": f.name, "method_used": self.method,
                              "observable": self.observable, "reason": self.reason})
         tail = orjson.dumps({
@@ -201,16 +201,58 @@ def _set_v_pu(self: Estimate, value: np.ndarray | None) -> None:
 Estimate.v_pu = property(_get_v_pu, _set_v_pu, doc="Complex node voltages, per unit.")  # type: ignore[assignment]
 
 
+def _texts(*columns: np.ndarray) -> tuple[bytes, ...]:
+    """The numbers of the columns as the estimate JSON writes them, row by row."""
+    numbers = round_significant(np.stack(columns, axis=1)).ravel()
+    return tuple(orjson.dumps(numbers, option=orjson.OPT_SERIALIZE_NUMPY)[1:-1].split(b","))
+
+
 @dataclass(frozen=True)
 class _Templates:
     """A feeder's node list in the estimate JSON with ``%s`` for each number.
 
     ``plain`` has the magnitude and angle of each node (standard deviations null),
-    ``with_sigmas`` also both standard deviations.
+    ``with_sigmas`` also both standard deviations. ``heads`` is each node's text up to
+    its magnitude (``%`` escaped).
+
+    A network's calibrated sigmas are the same in most of its answers: the node list
+    with those written in, ``%s`` left for the magnitudes and angles only, halves the
+    numbers an answer formats (:meth:`with_these_sigmas`).
     """
 
     plain: bytes
     with_sigmas: bytes
+    heads: tuple[bytes, ...]
+    _filled: dict[bytes, bytes] = field(default_factory=dict)
+    _seen: dict[bytes, int] = field(default_factory=dict)
+
+    _FILLED_KEPT = 8  # distinct sigma columns kept written in
+    _SEEN_KEPT = 256
+
+    def with_these_sigmas(self, sigma_vm: np.ndarray, sigma_va: np.ndarray) -> bytes | None:
+        """The node list with these sigmas written in, once they recur; else None.
+
+        Keyed by the sigmas' bytes, so an answer with other sigmas never gets these.
+        """
+        key = sigma_vm.tobytes() + sigma_va.tobytes()
+        filled = self._filled.get(key)
+        if filled is not None:
+            return filled
+        seen = self._seen.get(key, 0) + 1
+        if seen < 2:  # sigmas of one answer only (WLS's, widened ones): not worth it
+            if len(self._seen) >= self._SEEN_KEPT:
+                self._seen.clear()
+            self._seen[key] = seen
+            return None
+        texts = _texts(sigma_vm, sigma_va)
+        filled = b"".join(head + b',"va_deg":%s,"sigma_vm_pu":' + texts[2 * i]
+                          + b',"sigma_va_deg":' + texts[2 * i + 1] + b"}"
+                          for i, head in enumerate(self.heads))
+        if len(self._filled) >= self._FILLED_KEPT:
+            self._filled.clear()
+        self._filled[key] = filled
+        self._seen.pop(key, None)
+        return filled
 
 
 _TEMPLATES: weakref.WeakKeyDictionary[Feeder, _Templates] = weakref.WeakKeyDictionary()
@@ -219,14 +261,15 @@ _TEMPLATES: weakref.WeakKeyDictionary[Feeder, _Templates] = weakref.WeakKeyDicti
 def _templates(feeder: Feeder) -> _Templates:
     tpl = _TEMPLATES.get(feeder)
     if tpl is None:
-        heads = [(b"," if i else b"") + b'{"bus":' + orjson.dumps(b).replace(b"%", b"%%")
-                 + b',"phase":' + orjson.dumps(p).replace(b"%", b"%%") + b',"vm_pu":%s'
-                 for i, (b, p) in enumerate(zip(feeder.node_bus, feeder.node_phase,
-                                                strict=True))]
+        heads = tuple((b"," if i else b"") + b'{"bus":' + orjson.dumps(b).replace(b"%", b"%%")
+                      + b',"phase":' + orjson.dumps(p).replace(b"%", b"%%") + b',"vm_pu":%s'
+                      for i, (b, p) in enumerate(zip(feeder.node_bus, feeder.node_phase,
+                                                     strict=True)))
         plain = b',"va_deg":%s,"sigma_vm_pu":null,"sigma_va_deg":null}'
         sigmas = b',"va_deg":%s,"sigma_vm_pu":%s,"sigma_va_deg":%s}'
         tpl = _TEMPLATES.setdefault(feeder, _Templates(b"".join(h + plain for h in heads),
-                                                       b"".join(h + sigmas for h in heads)))
+                                                       b"".join(h + sigmas for h in heads),
+                                                       heads))
     return tpl
 
 

@@ -79,16 +79,19 @@ class _Encoding:
     """How every snapshot of one layout becomes the network's input.
 
     Positions index a row of the layout's values; columns index the input vector.
-    Phasors give their rectangular parts at ``phasor_column`` and the next column;
-    powers and magnitudes are copied; every input present has its indicator cleared.
+    A row starts as ``base``: the defaults, with the indicator of every input present
+    cleared. Phasors give their rectangular parts at ``phasor_column`` and
+    ``imag_column`` (the next one); powers and magnitudes are copied.
     """
 
     magnitude: np.ndarray
     angle: np.ndarray
     phasor_column: np.ndarray
+    imag_column: np.ndarray
     raw_position: np.ndarray
     raw_column: np.ndarray
-    present_column: np.ndarray
+    base: np.ndarray
+    none_given: bool  # no input of the model is in the layout
     imputed: tuple[str, ...]
     ignored: tuple[str, ...]
 
@@ -401,10 +404,15 @@ class P2N2Model:
             found[i] = None
         enc = None
         if ok:
-            arr = [np.asarray(a, dtype=np.intp) for a in (mag, ang, col, raw_pos, raw_col,
-                                                          present)]
-            enc = _Encoding(*arr, imputed=tuple(mid for i, mid in enumerate(self.layout.ids)
-                                                if i not in found),
+            base = self._base.copy()
+            base[present] = 0.0
+            base.flags.writeable = False
+            mag_a, ang_a, col_a, pos_a, rcol_a = (np.asarray(a, dtype=np.intp) for a in (
+                mag, ang, col, raw_pos, raw_col))
+            enc = _Encoding(mag_a, ang_a, col_a, col_a + 1, pos_a, rcol_a, base,
+                            none_given=not present,
+                            imputed=tuple(mid for i, mid in enumerate(self.layout.ids)
+                                          if i not in found),
                             ignored=tuple(ignored))
         self._encodings[layout] = enc
         return enc
@@ -422,7 +430,6 @@ class P2N2Model:
             a value beyond float32, or none of the model's inputs given).
         """
         n_feat = self.layout.n_features
-        x = np.tile(self._base, (len(batch), 1))
         imputed_all: list[list[str] | None] = [None] * len(batch)
         ignored_all: list[list[str]] = [[] for _ in batch]
         groups: dict[_Encoding, list[int]] = {}
@@ -434,43 +441,60 @@ class P2N2Model:
                 generic.append(b)
             else:
                 groups.setdefault(enc, []).append(b)
-        for enc, rows in groups.items():
-            whole = len(rows) == len(batch)  # then fill x itself, by columns only
-            sub = x if whole else x[rows]
-            vals = (batch[rows[0]].values[None, :] if len(rows) == 1  # type: ignore[attr-defined]
-                    else np.stack([batch[b].values for b in rows]))  # type: ignore[attr-defined]
-            if len(enc.magnitude):
-                mag, ang = vals[:, enc.magnitude], np.radians(vals[:, enc.angle])
-                sub[:, enc.phasor_column] = mag * np.cos(ang)
-                sub[:, enc.phasor_column + 1] = mag * np.sin(ang)
-            sub[:, enc.raw_column] = vals[:, enc.raw_position]
-            sub[:, enc.present_column] = 0.0
-            if not whole:
+        problems: dict[int, list[str]] = {}
+        empty: list[int] = []  # rows with none of the model's inputs
+        if len(groups) == 1 and not generic:  # the common case: one layout, filled in place
+            (enc, rows), = groups.items()
+            x = np.empty((len(batch), self.layout.size))
+            x[:] = enc.base
+            self._fill(enc, x, batch, rows)
+        else:
+            x = np.tile(self._base, (len(batch), 1))
+            for enc, rows in groups.items():
+                sub = np.empty((len(rows), self.layout.size))
+                sub[:] = enc.base
+                self._fill(enc, sub, batch, rows)
                 x[rows] = sub
+        for enc, rows in groups.items():
+            imputed, ignored = list(enc.imputed), list(enc.ignored)
             for b in rows:
-                imputed_all[b] = list(enc.imputed)
-                ignored_all[b] = list(enc.ignored)
+                imputed_all[b] = imputed.copy()
+                ignored_all[b] = ignored.copy()
+            if enc.none_given:
+                empty += rows
         if generic:
             self._encode_each(batch, generic, x, ignored_all)
-        problems: dict[int, list[str]] = {}
-        big = np.abs(x) > _F32_MAX
-        if big.any():
-            for b, col in zip(*np.nonzero(big), strict=True):
+            ind = x[:, n_feat:]
+            ids = self.layout.ids
+            for b in generic:
+                imputed_all[b] = [ids[j] for j in np.flatnonzero(ind[b])]
+                if ind[b].all():
+                    empty.append(b)
+        if np.abs(x).max(initial=0.0) > _F32_MAX:
+            for b, col in zip(*np.nonzero(np.abs(x) > _F32_MAX), strict=True):
                 mid = self.layout.features[col][0] if col < n_feat else self.layout.ids[col]
                 problems.setdefault(int(b), []).append(
                     f"measurement {mid!r}: a value is too large for the P2N2 model (beyond "
                     "float32)")
-        ind = x[:, n_feat:]
-        for b in np.flatnonzero(ind.all(axis=1)):
-            problems.setdefault(int(b), []).append(
+        for b in sorted(empty):
+            problems.setdefault(b, []).append(
                 "none of the P2N2 model's inputs is in the snapshot; it cannot estimate from "
                 "defaults alone")
-        ids = self.layout.ids
-        for b in generic:
-            imputed_all[b] = [ids[j] for j in np.flatnonzero(ind[b])]
         if problems:
             x[list(problems)] = self._base  # refused rows: keep the cast below finite
         return x.astype(np.float32), imputed_all, ignored_all, problems  # type: ignore[return-value]
+
+    @staticmethod
+    def _fill(enc: _Encoding, x: np.ndarray, batch: Sequence[Sequence[Measurement]],
+              rows: list[int]) -> None:
+        """Write the values of ``batch[rows]`` (blocks of ``enc``'s layout) into ``x``."""
+        vals = (batch[rows[0]].values[None, :] if len(rows) == 1  # type: ignore[attr-defined]
+                else np.stack([batch[b].values for b in rows]))  # type: ignore[attr-defined]
+        if len(enc.magnitude):
+            mag, ang = vals[:, enc.magnitude], np.radians(vals[:, enc.angle])
+            x[:, enc.phasor_column] = mag * np.cos(ang)
+            x[:, enc.imag_column] = mag * np.sin(ang)
+        x[:, enc.raw_column] = vals[:, enc.raw_position]
 
     def _encode_each(self, batch: Sequence[Sequence[Measurement]], rows: list[int],
                      x: np.ndarray, ignored_all: list[list[str]]) -> None:
@@ -558,28 +582,33 @@ class P2N2Model:
                               model=dict(self.info), imputed=prep.imputed[b],
                               ignored=prep.ignored[b], elapsed_ms=each_ms, reason="P2N2",
                               polar=(vm[row], va[row]),
-                              sigma_vm_pu=None if sig_vm is None else sig_vm[row],
-                              sigma_va_deg=None if sig_va is None else sig_va[row],
+                              sigma_vm_pu=None if sig_vm is None else (
+                                  sig_vm if sig_vm.ndim == 1 else sig_vm[row]),
+                              sigma_va_deg=None if sig_va is None else (
+                                  sig_va if sig_va.ndim == 1 else sig_va[row]),
                               warnings=warnings[row])
         return out
 
     def _trust(self, prep: _Prepared) -> tuple[np.ndarray | None, np.ndarray | None,
                                                 list[list[dict[str, Any]]]]:
-        """The sigmas of the prepared rows and their warnings (see the module docstring)."""
+        """The sigmas of the prepared rows and their warnings (see the module docstring).
+
+        The sigmas are ``(rows, nodes)``, or the calibrated ones ``(nodes,)`` (read-only)
+        where they hold for every row.
+        """
         cal = self.calibration
         n = len(prep.ok)
         if cal is None:
             return None, None, [[{"code": "uncalibrated", "message": "the P2N2 model has no "
                                   "calibration (re-export it or run 'dsse calibrate'): this "
                                   "answer has no standard deviations"}] for _ in range(n)]
-        counts = np.fromiter((len(prep.imputed[b]) for b in prep.ok), dtype=float, count=n)
         warnings: list[list[dict[str, Any]]] = [[] for _ in range(n)]
         x = prep.x[:, :self.layout.n_features]
         outside = cal.lo is not None and bool(
             (x > self._hi_margin).any() or (x < self._lo_margin).any())
-        if not outside and not counts.any():  # the common case: the calibrated sigmas
-            return (np.broadcast_to(self._sigma_vm, (n, self.feeder.n_nodes)),
-                    np.broadcast_to(self._sigma_va, (n, self.feeder.n_nodes)), warnings)
+        if not outside and not any(prep.imputed[b] for b in prep.ok):
+            return self._sigma_vm, self._sigma_va, warnings  # the common case: calibrated
+        counts = np.fromiter((len(prep.imputed[b]) for b in prep.ok), dtype=float, count=n)
         f_vm, f_va = cal.scale_for_missing(counts)
         widen = np.ones(n)
         shift_pu = np.zeros(n)

@@ -45,6 +45,7 @@ from grid.measurements import (
 )
 from service.p2n2 import MANIFEST, ONNX_FILE, P2N2Model
 from service.snapshot import SnapshotParser
+from service.templates import SnapshotTemplates
 
 SIGMA_MATCH = 1.25
 """A snapshot's pseudo-measurement sigmas match a plan's when their median ratio (relative
@@ -67,6 +68,8 @@ class FeederEntry:
         plan: the measurement plan of the model's scenario (scenario 1 without a model);
             its sigmas fill those a snapshot leaves out.
         parser: the snapshot parser.
+        templates: the bodies the estimate route reads without decoding them
+            (:mod:`service.templates`).
         reason: why it is unavailable or why a method is missing; "" when complete.
     """
 
@@ -76,6 +79,7 @@ class FeederEntry:
     model: P2N2Model | PlanModels | None = None
     plan: MeasurementPlan | None = None
     parser: SnapshotParser | None = None
+    templates: SnapshotTemplates = field(default_factory=SnapshotTemplates)
     reason: str = ""
 
     @property

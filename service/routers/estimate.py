@@ -1,7 +1,9 @@
 """``POST /v1/feeders/{feeder}/estimate`` and ``.../estimate/batch``.
 
 The hot path: read the body within its limit, decode it with orjson, check it with the
-snapshot parser, estimate, and answer ``Estimate.to_json_bytes()``. P2N2 runs on the
+snapshot parser, estimate, and answer ``Estimate.to_json_bytes()``. A body that repeats
+one read before with only its numbers changed skips the decoding and the parser
+(:mod:`service.templates`). P2N2 runs on the
 event loop, its inference awaited from the model's batcher where one is slow enough to
 be worth stacking with concurrent requests' (:mod:`service.batching`); WLS, ``auto`` and
 batches run on the process's estimation pool (:mod:`service.executor`: a few threads
@@ -82,11 +84,19 @@ async def estimate(request: Request) -> Response:
     method = method_query(request)
     settings, metrics = request.app.state.settings, request.app.state.metrics
     check_json_content_type(request)
-    body = decode_json(await read_body(request, settings.max_body_bytes))
-    named, problems = snapshot_header(body, entry.name)
-    chosen = pick_method(method, named)
-    request.state.estimate_method = chosen
-    measurements = _parse(entry, body, problems)
+    raw = await read_body(request, settings.max_body_bytes)
+    known = entry.templates.read(raw)  # a body seen before with other numbers: no decoding
+    if known is not None:
+        named, measurements = known
+        chosen = pick_method(method, named)
+        request.state.estimate_method = chosen
+    else:
+        body = decode_json(raw)
+        named, problems = snapshot_header(body, entry.name)
+        chosen = pick_method(method, named)
+        request.state.estimate_method = chosen
+        measurements = _parse(entry, body, problems)
+        entry.templates.learn(raw, body, named, measurements)
     t0 = time.perf_counter()
     try:
         if chosen == "p2n2":

@@ -96,3 +96,18 @@ def test_to_json_bytes_is_orjson_of_to_json(ieee123: Feeder) -> None:
     ]
     for e in cases:
         assert e.to_json_bytes() == orjson.dumps(e.to_json())
+
+
+def test_recurring_sigmas_are_written_once_and_answers_stay_exact(ieee123: Feeder) -> None:
+    rng = np.random.default_rng(5)
+    n = ieee123.n_nodes
+    sv, sa = rng.random(n) * 1e-3, rng.random(n) * 0.1
+    sv[3] = np.nan  # a node without a sigma writes null
+    for k in range(4):  # the calibrated sigmas of a network recur from the second answer on
+        v = (1 + 0.05 * rng.standard_normal(n)) * np.exp(1j * rng.uniform(-3, 3, n))
+        same = Estimate(feeder=ieee123, v_pu=v, method="p2n2", sigma_vm_pu=sv,
+                        sigma_va_deg=sa, elapsed_ms=k)
+        other = Estimate(feeder=ieee123, v_pu=v, method="p2n2", sigma_vm_pu=sv * (2 + k),
+                         sigma_va_deg=sa, elapsed_ms=k)
+        for e in (same, other):
+            assert e.to_json_bytes() == orjson.dumps(e.to_json())
