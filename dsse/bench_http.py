@@ -17,8 +17,8 @@ Figures (group ``http``)::
                                                         a process of its own, no middleware
                                                         (dsse.bench_echo), same request and
                                                         answer sizes, in the same rounds
-    p2n2_request_us                                     where a P2N2 request's time goes,
-                                                        timed in-process step by step
+    p2n2_request_ms                                     where a P2N2 request's time goes,
+                                                        timed in-process step by step (ms)
     http_p2n2_mean_batch                                snapshots per inference the
                                                         server's batcher ran (/metrics)
     http_wls_p50_ms, http_auto_p50_ms                   one connection, one request after
@@ -55,6 +55,7 @@ from pathlib import Path
 from typing import Any
 
 import httpx
+import numpy as np
 
 from dsse.bench import bench
 
@@ -410,13 +411,17 @@ def _mean_batch(metrics_text: str) -> float | None:
     return round(found["dsse_p2n2_batched_rows_total"] / calls, 2) if calls else None
 
 
-def request_breakdown_us(models: Path, raw: bytes, repeats: int = 400) -> dict[str, float]:
-    """Median µs of each step of a P2N2 estimate request, timed in this process.
+def request_breakdown_ms(models: Path, raw: bytes, repeats: int = 400) -> dict[str, float]:
+    """Median ms of each step of a P2N2 estimate request, timed in this process.
 
-    The steps the estimate route runs for ``method=p2n2`` beyond receiving the body:
-    decode (orjson), the snapshot's header fields, parse and validate the measurements,
-    the model's check of them, feature building (encode), the ONNX inference (one row),
-    building the estimate, and the answer's JSON.
+    The steps the estimate route runs for ``method=p2n2`` beyond receiving the body, as
+    it runs them for a body it has not seen: decode (orjson), the snapshot's header
+    fields, parse and validate the measurements; and, for a body that repeats a known
+    one with other numbers, ``template_read`` instead of those three
+    (:mod:`service.templates`). Then the model's check, feature building (encode), the
+    ONNX inference of one row and, per row, of the 8 rows of 8 concurrent requests the
+    batcher stacks, building the estimate with its sigmas and the out-of-range guard,
+    and the answer's JSON. ``sum`` is the steps of a known body, the inference batched.
     """
     import orjson
 
@@ -428,24 +433,35 @@ def request_breakdown_us(models: Path, raw: bytes, repeats: int = 400) -> dict[s
     model, parser = entry.model, entry.parser
     assert model is not None and parser is not None
     body = orjson.loads(raw)
+    named, _ = snapshot_header(body, FEEDER)
     ms = parser.parse(body)
+    for _ in range(2):  # a recurring body is kept as a template
+        entry.templates.learn(raw, body, named, ms)
+    if entry.templates.read(raw) is None:
+        raise RuntimeError("the bench's snapshot body was not kept as a template")
     prep = model._prepare([ms])
     vm, va = model._run(prep.x)
+    x8 = np.repeat(prep.x, 8, axis=0)
     (est,) = model._finish(prep, vm, va)
     steps: dict[str, Any] = {
         "decode_json": lambda: orjson.loads(raw),
         "snapshot_header": lambda: snapshot_header(body, FEEDER),
         "parse_validate": lambda: parser.parse(body),
+        "template_read": lambda: entry.templates.read(raw),
         "model_check": lambda: model.check(ms, allow_unknown=False),
         "encode_features": lambda: model._prepare([ms]),
         "onnx_inference": lambda: model._run(prep.x),
+        "onnx_inference_per_row_of_8": lambda: model._run(x8),
         "build_estimate": lambda: model._finish(model._prepare([ms]), vm, va),
         "answer_json": lambda: est.to_json_bytes(),
     }
-    out = {k: round(median_ms(fn, repeats, warmup=20) * 1e3, 1) for k, fn in steps.items()}
-    out["build_estimate"] = round(out["build_estimate"] - out["encode_features"], 1)
-    out["sum"] = round(sum(out.values()), 1)
-    return out
+    out = {k: median_ms(fn, repeats, warmup=20) for k, fn in steps.items()}
+    out["onnx_inference_per_row_of_8"] /= 8
+    out["build_estimate"] -= out["encode_features"]
+    known = ("template_read", "model_check", "encode_features", "onnx_inference_per_row_of_8",
+             "build_estimate", "answer_json")
+    out["sum"] = sum(out[k] for k in known)
+    return {k: round(v, 4) for k, v in out.items()}
 
 
 @bench("http")
@@ -492,13 +508,13 @@ def bench_http(model_dir: Path) -> dict[str, Any]:
                     raise RuntimeError(f"{run.errors} of {run.requests} batches failed")
                 batch_ms, batch_by = run.p50_ms, "wrk"
             json_times, json_server_ms = _post_times(est + "/batch", batch_json, 4)
-        breakdown = request_breakdown_us(models, body.read_bytes())
+        breakdown = request_breakdown_ms(models, body.read_bytes())
         out.update({
             "http_load_generator": p2n2.generator,
             "http_p2n2_us_per_request": round(1e6 / p2n2.rps, 1),
             "http_bare_echo_us_per_request": round(1e6 / bare.rps, 1),
             "http_p2n2_beyond_bare_echo_us": round(1e6 / p2n2.rps - 1e6 / bare.rps, 1),
-            "p2n2_request_us": breakdown,
+            "p2n2_request_ms": breakdown,
             "http_p2n2_requests": p2n2.requests,
             "http_p2n2_errors": p2n2.errors,
             "http_p2n2_rps": round(p2n2.rps, 1),

@@ -16,7 +16,7 @@ the checks refuse) is read the ordinary way, which gives every answer and every 
 What it saves: decoding the whole body into Python objects and walking its measurement
 dicts. For the 21 kB IEEE 123 scenario-1 snapshot that is some 170 µs (orjson 75, the
 parser 95) against some 90 µs here, measured on the bench machine;
-``dsse bench --only http`` times both ways (``p2n2_request_us``).
+``dsse bench --only http`` times both ways (``p2n2_request_ms``).
 """
 
 from __future__ import annotations
