@@ -40,6 +40,8 @@ def serve(
         os.environ["DSSE_MODELS_DIR"] = str(models.resolve())
     if log_level is not None:
         os.environ["DSSE_LOG_LEVEL"] = log_level
+    # WLS and auto in a worker process of their own, off the event loop's GIL
+    os.environ.setdefault("DSSE_ESTIMATE_PROCESSES", "1")
     from service.settings import load_settings
 
     try:

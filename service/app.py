@@ -7,6 +7,7 @@ worker. Run it with ``dsse serve`` (uvicorn with this factory).
 
 from __future__ import annotations
 
+import asyncio
 import gc
 import logging
 import sys
@@ -26,6 +27,7 @@ from service.executor import EstimationPool
 from service.latest import LatestEstimates
 from service.metrics import Metrics
 from service.middleware import RequestContextMiddleware
+from service.procpool import ProcessEstimates
 from service.registry import Registry
 from service.routers import estimate, feeders, ops, ui
 from service.routers.common import DirectRoutes, RequestOnlyRoute
@@ -78,10 +80,19 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         import scipy.linalg  # noqa: F401
 
         threadpool_limits(limits=1, user_api="blas")
-        app.state.pool = EstimationPool(settings.estimate_threads, settings.max_queue)
+        procs = settings.estimate_processes
+        app.state.pool = EstimationPool(max(settings.estimate_threads, procs),
+                                        settings.max_queue)
+        if procs:
+            app.state.procs = ProcessEstimates(procs, settings.models_dir,
+                                               settings.max_measurements, settings.onnx_threads)
+            # the workers load the registry while this process does
+            starting = asyncio.ensure_future(run_in_threadpool(app.state.procs.start))
         app.state.registry = await run_in_threadpool(
             Registry.load, settings.models_dir, settings.max_measurements, settings.onnx_threads,
             settings.onnx_batch_threads)
+        if procs:
+            await starting
         # The feeders and models live as long as the process: keep the collector from
         # walking them on every full collection (shorter pauses on the hot path).
         gc.collect()
@@ -89,6 +100,9 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         yield
         app.state.registry = None
         app.state.pool.shutdown()
+        if app.state.procs is not None:
+            app.state.procs.shutdown()
+            app.state.procs = None
 
     app = FastAPI(title="dsse", version=_version(), description=DESCRIPTION, lifespan=lifespan)
     app.state.settings = settings
@@ -96,6 +110,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     app.state.latest = LatestEstimates()
     app.state.registry = None
     app.state.pool = None
+    app.state.procs = None
     install_handlers(app)
     app.include_router(estimate.router)
     app.include_router(feeders.router)

@@ -33,6 +33,11 @@ class Settings(BaseSettings):
         estimate_threads: threads of the process's estimation pool, which runs WLS,
             ``auto`` and batches (:mod:`service.executor`); one by default, as the GIL
             lets one run at a time: use ``dsse serve --workers`` for more cores.
+        estimate_processes: worker processes that run single WLS and ``auto`` estimates
+            off the server's GIL (:mod:`service.procpool`), each with its own copy of the
+            feeders and models; 0 runs them on the pool's threads. ``dsse serve`` makes
+            it 1 unless set. The pool then has as many threads as processes, waiting on
+            them.
         max_queue: estimates that may wait for the pool beyond those running; a request
             finding it full is answered 503 with ``Retry-After``.
         log_level: level of the service's logs.
@@ -53,6 +58,7 @@ class Settings(BaseSettings):
     onnx_threads: int = Field(default=1, ge=1)
     onnx_batch_threads: int = Field(default_factory=lambda: min(os.cpu_count() or 1, 4), ge=1)
     estimate_threads: int = Field(default=1, ge=1)
+    estimate_processes: int = Field(default=0, ge=0)
     max_queue: int = Field(default=64, ge=0)
     log_level: LogLevel = "info"
     echo_endpoint: bool = False

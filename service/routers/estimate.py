@@ -101,6 +101,9 @@ async def estimate(request: Request) -> Response:
     try:
         if chosen == "p2n2":
             est = await policy.estimate_p2n2(entry.feeder, entry.model, measurements)  # type: ignore
+        elif request.app.state.procs is not None:  # in a worker process, off this GIL
+            est = await _pool_run(request, entry.name, chosen, request.app.state.procs.estimate,
+                                  entry.name, entry.feeder, measurements, chosen)
         else:
             est = await _pool_run(request, entry.name, chosen, policy.estimate, entry.feeder,
                                   entry.model, measurements, chosen)

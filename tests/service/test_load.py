@@ -67,10 +67,11 @@ def _without_elapsed(raw: bytes) -> dict[str, Any]:
     return doc
 
 
+@pytest.mark.parametrize("processes", [0, 1])
 @pytest.mark.parametrize("method", ["auto", "wls"])
 def test_an_answer_is_the_same_alone_and_among_16_concurrent(standin_models: Path,
-                                                             method: str) -> None:
-    with live_server(models_dir=standin_models) as base:
+                                                             method: str, processes: int) -> None:
+    with live_server(models_dir=standin_models, estimate_processes=processes) as base:
         (alone,) = asyncio.run(_post_many(base, 1, method))
         crowd = asyncio.run(_post_many(base, 16, method))
     assert alone.status_code == 200, alone.text
@@ -82,9 +83,11 @@ def test_an_answer_is_the_same_alone_and_among_16_concurrent(standin_models: Pat
         assert json.dumps(_without_elapsed(r.content)) == json.dumps(expected)
 
 
-def test_a_full_queue_is_refused_with_503_retry_after_and_counted(standin_models: Path
-                                                                   ) -> None:
-    with live_server(models_dir=standin_models, max_queue=0, estimate_threads=1) as base:
+@pytest.mark.parametrize("processes", [0, 1])
+def test_a_full_queue_is_refused_with_503_retry_after_and_counted(standin_models: Path,
+                                                                   processes: int) -> None:
+    with live_server(models_dir=standin_models, max_queue=0, estimate_threads=1,
+                     estimate_processes=processes) as base:
         for _ in range(5):  # one thread, no queue: of 16 at once, most find it busy
             answers = asyncio.run(_post_many(base, 16, "auto"))
             refused = [r for r in answers if r.status_code == 503]
@@ -145,3 +148,24 @@ def test_the_pool_refuses_beyond_its_bound_and_recovers() -> None:
     pool.shutdown()
     with pytest.raises(ValueError, match="threads"):
         EstimationPool(threads=0)
+
+
+def test_worker_processes_answer_and_refuse_as_the_threads_do(standin_models: Path) -> None:
+    """WLS and auto in a worker process: the same answers, the same errors."""
+    scenario3 = (ROOT / "examples" / "snapshot-scenario3.json").read_bytes()
+    bad = json.loads(BODY)
+    bad["measurements"] = bad["measurements"][:6]  # PMU voltages only: not observable
+    cases = [(m, body) for m in ("auto", "wls")
+             for body in (BODY, scenario3, json.dumps(bad).encode())]
+    got: dict[int, list[tuple[int, Any]]] = {}
+    for processes in (0, 1):
+        with live_server(models_dir=standin_models, estimate_processes=processes) as base:
+            answers = []
+            for method, body in cases:
+                r = httpx.post(f"{base}{URL}?method={method}", content=body, timeout=60,
+                               headers={"content-type": "application/json"})
+                answers.append((r.status_code, _without_elapsed(r.content)
+                                if r.status_code == 200 else r.json()))
+            got[processes] = answers
+    assert got[1] == got[0]
+    assert {code for code, _ in got[0]} >= {200, 422}  # answers and refusals both compared

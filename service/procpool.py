@@ -1,0 +1,164 @@
+"""Estimation in worker processes: WLS and ``auto`` off the server's interpreter lock.
+
+WLS (and ``auto``, whose P2N2 part runs with it) is Python and numpy holding the GIL
+most of its ~5 ms. Run on a thread of the server process it holds the lock against the
+event loop: every probe, P2N2 request and body the loop reads waits for the lock, up to
+the interpreter's switch interval each time, and every hand-over slows the estimate in
+turn (a flood of ``/healthz`` cut ``auto``'s rate by two thirds). With
+``DSSE_ESTIMATE_PROCESSES`` (default 1 under ``dsse serve``) those estimates run in that
+many worker processes of their own, each holding its own copy of the registry (feeders
+and models, loaded once at start-up): the event loop keeps the server's lock to itself.
+
+A job crosses as small, plain data: the feeder's name, the method, and the snapshot as
+its layout (a token, with the layout's pickled bytes for a worker that has not seen it,
+so that each worker keeps one object per layout and its per-layout caches hold) and its
+two rows of numbers. The answer comes back as the estimate's fields (the parent puts its
+own feeder back) or the error's class and fields. The code and inputs are those a thread
+would run, so the answer is the same.
+"""
+
+from __future__ import annotations
+
+import gc
+import itertools
+import multiprocessing
+import os
+import pickle
+import threading
+import weakref
+from collections.abc import Sequence
+from concurrent.futures import ProcessPoolExecutor
+from concurrent.futures.process import BrokenProcessPool
+from pathlib import Path
+from typing import Any
+
+from grid.errors import DsseError
+from grid.estimate import Estimate
+from grid.measurements import Measurement, MeasurementBlock, MeasurementLayout
+from service.errors import ApiError
+
+# --- in a worker -----------------------------------------------------------------------------
+
+_REGISTRY: Any = None
+_LAYOUTS: dict[int, MeasurementLayout] = {}
+
+
+def _init_worker(models_dir: str, max_measurements: int, onnx_threads: int) -> None:
+    """Load the registry once, as the server does, with one BLAS thread."""
+    import scipy.linalg  # noqa: F401  (its own OpenBLAS: loaded before the limit)
+    from threadpoolctl import threadpool_limits
+
+    from service.registry import Registry
+
+    threadpool_limits(limits=1, user_api="blas")
+    global _REGISTRY
+    _REGISTRY = Registry.load(Path(models_dir), max_measurements, onnx_threads, onnx_threads)
+    gc.collect()
+    gc.freeze()
+
+
+def _pid() -> int:
+    return os.getpid()
+
+
+def _estimate_job(feeder: str, method: str, payload: tuple[Any, ...]) -> tuple[str, Any]:
+    """Estimate one snapshot in the worker: ("ok", estimate fields) or ("error", ...)."""
+    from service import policy
+
+    entry = _REGISTRY.entries[feeder]
+    if payload[0] == "block":
+        _, token, data, values, sigmas = payload
+        layout = _LAYOUTS.get(token)
+        if layout is None:
+            layout = _LAYOUTS.setdefault(token, pickle.loads(data))  # from our parent
+        measurements: Sequence[Measurement] = MeasurementBlock(layout, values, sigmas)
+    else:
+        measurements = payload[1]
+    try:
+        est = policy.estimate(entry.feeder, entry.model, measurements, method)
+    except DsseError as exc:
+        return "error", (type(exc), exc.args, exc.__dict__)
+    return "ok", {k: v for k, v in est.__dict__.items() if k != "feeder"}
+
+
+# --- in the server ---------------------------------------------------------------------------
+
+
+class ProcessEstimates:
+    """Worker processes that estimate single snapshots (see the module docstring).
+
+    Args:
+        processes: worker processes.
+        models_dir: the models folder they load.
+        max_measurements: as the server's registry.
+        onnx_threads: onnxruntime threads of their models' sessions.
+
+    Call :meth:`start` before :meth:`estimate`, and :meth:`shutdown` at the end.
+    """
+
+    def __init__(self, processes: int, models_dir: Path, max_measurements: int,
+                 onnx_threads: int = 1) -> None:
+        if processes < 1:
+            raise ValueError("ProcessEstimates needs at least one process")
+        self.processes = processes
+        self._initargs = (str(models_dir), max_measurements, onnx_threads)
+        self._lock = threading.Lock()
+        self._pool = self._new_pool()
+        self._tokens: weakref.WeakKeyDictionary[MeasurementLayout, tuple[int, bytes]] = \
+            weakref.WeakKeyDictionary()
+        self._counter = itertools.count(1)
+
+    def _new_pool(self) -> ProcessPoolExecutor:
+        # spawn: a fresh interpreter (the server's threads and onnxruntime sessions are
+        # not fork-safe)
+        return ProcessPoolExecutor(self.processes, mp_context=multiprocessing.get_context(
+            "spawn"), initializer=_init_worker, initargs=self._initargs)
+
+    def start(self) -> list[int]:
+        """Start every worker and wait until each has loaded the registry; their pids."""
+        futures = [self._pool.submit(_pid) for _ in range(self.processes)]
+        return sorted({f.result() for f in futures})
+
+    def shutdown(self) -> None:
+        """Finish the running jobs and stop the workers."""
+        self._pool.shutdown(wait=True, cancel_futures=True)
+
+    def estimate(self, feeder: str, feeder_obj: Any, measurements: Sequence[Measurement],
+                 method: str) -> Estimate:
+        """``policy.estimate`` of one snapshot in a worker; blocks the calling thread.
+
+        Raises:
+            DsseError: what the estimate raised, as it raised it.
+            ApiError: 503 where a worker died (the workers are started afresh).
+        """
+        pool = self._pool
+        try:
+            kind, state = pool.submit(_estimate_job, feeder, method,
+                                      self._pack(measurements)).result()
+        except BrokenProcessPool:
+            with self._lock:
+                if self._pool is pool:
+                    self._pool = self._new_pool()
+            raise ApiError(503, "estimator_restarted", "an estimation worker process died; "
+                           "it is being started afresh: retry shortly",
+                           headers={"Retry-After": "5"}) from None
+        if kind == "error":
+            cls, args, fields = state
+            exc = cls.__new__(cls)
+            exc.args = args
+            exc.__dict__.update(fields)
+            raise exc
+        est = Estimate.__new__(Estimate)
+        est.__dict__.update(state)
+        est.__dict__["feeder"] = feeder_obj
+        return est
+
+    def _pack(self, measurements: Sequence[Measurement]) -> tuple[Any, ...]:
+        if isinstance(measurements, MeasurementBlock):
+            lay = measurements.layout
+            token = self._tokens.get(lay)
+            if token is None:
+                token = (next(self._counter), pickle.dumps(lay, protocol=pickle.HIGHEST_PROTOCOL))
+                self._tokens[lay] = token
+            return ("block", token[0], token[1], measurements.values, measurements.sigmas)
+        return ("list", list(measurements))
