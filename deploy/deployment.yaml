@@ -52,12 +52,13 @@ spec:
                   optional: true
           resources:
             # from `dsse bench --only load`: one worker saturates one core; its RSS is
-            # ~190 MiB serving IEEE 123 (plus ~MiBs per extra feeder, bench group feeders)
+            # ~210 MiB serving IEEE 123 and its estimation process's (DSSE_ESTIMATE_PROCESSES)
+            # ~180 MiB (plus ~MiBs per extra feeder in each, bench group feeders)
             requests:
               cpu: "1"
-              memory: 256Mi
+              memory: 448Mi
             limits:
-              memory: 512Mi
+              memory: 768Mi
           startupProbe:
             # loading the feeders (ONNX sessions, WLS structure) takes seconds per feeder
             httpGet:

@@ -181,10 +181,18 @@ def worker_pids(pid: int) -> list[int]:
     return workers or [pid]
 
 
-def cpu_s(pid: int) -> float:
-    """User + system CPU seconds of a process."""
+def cpu_s(pid: int, children: bool = False) -> float:
+    """User + system CPU seconds of a process; with ``children``, its children's too.
+
+    A ``dsse serve`` worker's children are its estimation processes.
+    """
     fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
-    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+    own = (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+    if not children:
+        return own
+    kids = [int(c) for t in Path(f"/proc/{pid}/task").iterdir()
+            for c in (t / "children").read_text().split()]
+    return own + sum(cpu_s(c) for c in kids if Path(f"/proc/{c}").exists())
 
 
 @contextmanager

@@ -15,8 +15,9 @@ Figures::
     load_auto_p50_ms_c16, load_auto_p99_ms_c16
     load_auto_rps_c16_workers2                 two workers, 16 connections
     load_workers2_vs_1                         the ratio (goal >= 1.6 on two cores)
-    load_workers2_cpu_share                    each worker's share of the CPU time the
-                                               two spent in those rounds (both serve)
+    load_workers2_cpu_share                    each worker's share (with its estimation
+                                               process) of the CPU time the two spent in
+                                               those rounds (both serve)
     http_healthz_p99_under_load_ms             /healthz (and /readyz) from a second client
     http_readyz_p99_under_load_ms              while wrk runs auto at 16 connections
     load_auto_non2xx_c16                       non-2xx answers (503: queue full) in those
@@ -124,10 +125,10 @@ def bench_load(model_dir: Path) -> dict[str, Any]:
             for _ in range(ROUNDS):
                 c1.append(load_wrk(one + path, body, ROUND_S, connections=1))
                 c16.append(load_wrk(one + path, body, ROUND_S, connections=16))
-                before = {p: cpu_s(p) for p in workers}
+                before = {p: cpu_s(p, children=True) for p in workers}
                 w2.append(load_wrk(two + path, body, ROUND_S, connections=16))
                 for p in workers:
-                    cpu[p] += cpu_s(p) - before[p]
+                    cpu[p] += cpu_s(p, children=True) - before[p]
             lat, under = probes_under_load(one, one + path, body, 2 * ROUND_S)
         rps1 = statistics.median(r.rps for r in c1)
         rps16 = statistics.median(r.rps for r in c16)
