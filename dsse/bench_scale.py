@@ -15,6 +15,8 @@ Figures::
     load_auto_p50_ms_c16, load_auto_p99_ms_c16
     load_auto_rps_c16_workers2                 two workers, 16 connections
     load_workers2_vs_1                         the ratio (goal >= 1.6 on two cores)
+    load_p2n2_rps_c16, ..._workers2, load_p2n2_workers2_vs_1
+                                               the same for p2n2 (rounds of half the time)
     load_workers2_cpu_share                    each worker's share (with its estimation
                                                process) of the CPU time the two spent in
                                                those rounds (both serve)
@@ -119,7 +121,8 @@ def bench_load(model_dir: Path) -> dict[str, Any]:
                                 headers={"content-type": "application/json"}).json()["reason"]
             for base in (one, two):  # warm-up
                 load_wrk(base + path, body, 2, connections=16)
-            c1, c16, w2 = [], [], []
+            c1, c16, w2, p1, p2 = [], [], [], [], []
+            p2n2 = path.replace("method=auto", "method=p2n2")
             workers = worker_pids(two_pid)
             cpu = dict.fromkeys(workers, 0.0)
             for _ in range(ROUNDS):
@@ -129,10 +132,13 @@ def bench_load(model_dir: Path) -> dict[str, Any]:
                 w2.append(load_wrk(two + path, body, ROUND_S, connections=16))
                 for p in workers:
                     cpu[p] += cpu_s(p, children=True) - before[p]
+                p1.append(load_wrk(one + p2n2, body, ROUND_S / 2, connections=16))
+                p2.append(load_wrk(two + p2n2, body, ROUND_S / 2, connections=16))
             lat, under = probes_under_load(one, one + path, body, 2 * ROUND_S)
         rps1 = statistics.median(r.rps for r in c1)
         rps16 = statistics.median(r.rps for r in c16)
         rps_w2 = statistics.median(r.rps for r in w2)
+        p2n2_1, p2n2_2 = (statistics.median(r.rps for r in runs) for runs in (p1, p2))
         total_cpu = sum(cpu.values()) or 1.0
         out.update({
             "load_auto_reason": reason,
@@ -145,9 +151,13 @@ def bench_load(model_dir: Path) -> dict[str, Any]:
             "load_auto_rps_c16_workers2": round(rps_w2, 1),
             "load_workers2_vs_1": round(rps_w2 / rps16, 3),
             "load_workers2_processes": len(workers),
+            "load_p2n2_rps_c16": round(p2n2_1, 1),
+            "load_p2n2_rps_c16_workers2": round(p2n2_2, 1),
+            "load_p2n2_workers2_vs_1": round(p2n2_2 / p2n2_1, 3),
             "load_workers2_cpu_share": [round(c / total_cpu, 3) for c in cpu.values()],
             "load_auto_non2xx_c16": sum(r.non2xx for r in c16 + w2) + under.non2xx,
             "load_auto_socket_errors_c16": sum(r.errors - r.non2xx for r in c16 + w2 + [under]),
+            "load_p2n2_errors_c16": sum(r.errors for r in p1 + p2),
             "load_auto_rps_under_probes": round(under.rps, 1),
             "http_healthz_p99_under_load_ms": round(_p99(lat["healthz"]), 2),
             "http_healthz_p50_under_load_ms": round(statistics.median(lat["healthz"]), 2),
