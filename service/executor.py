@@ -111,6 +111,45 @@ class EstimationPool:
         fut.add_done_callback(lambda _f: self._done())
         return fut
 
+    def submit_started(self, feeder: str, start: Callable[[], Future[T]]) -> Future[T]:
+        """Count in a job that runs elsewhere: ``start()`` begins it and gives its future.
+
+        For work that does not need one of the pool's threads to wait on it (an estimate
+        in a worker process, :mod:`service.procpool`): the same bound, the same refusal.
+
+        Raises:
+            Overloaded: ``max_queue`` jobs already wait.
+        """
+        with self._lock:
+            if self._pending >= self.threads + self.max_queue:
+                self.rejected += 1
+                raise Overloaded(feeder, self.waiting, self.retry_after_s())
+            ahead = self._pending
+            self._pending += 1
+        t0 = time.perf_counter()
+        try:
+            fut = start()
+        except BaseException:
+            self._done()
+            raise
+
+        def finished(_f: Future[T]) -> None:
+            # its time in the queue aside: the share of the wait that was its own run
+            took = (time.perf_counter() - t0) / (ahead / self.threads + 1)
+            self._service_s += 0.1 * (took - self._service_s)
+            self._done()
+
+        fut.add_done_callback(finished)
+        return fut
+
+    async def run_started(self, feeder: str, start: Callable[[], Future[T]]) -> T:
+        """:meth:`submit_started`, awaited.
+
+        Raises:
+            Overloaded: the queue is full.
+        """
+        return await asyncio.wrap_future(self.submit_started(feeder, start))
+
     async def run(self, feeder: str, fn: Callable[..., T], *args: Any) -> T:
         """``fn(*args)`` on the pool, awaited; a cancelled caller lets it finish there.
 

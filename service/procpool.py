@@ -27,7 +27,7 @@ import pickle
 import threading
 import weakref
 from collections.abc import Sequence
-from concurrent.futures import ProcessPoolExecutor
+from concurrent.futures import Future, ProcessPoolExecutor
 from concurrent.futures.process import BrokenProcessPool
 from pathlib import Path
 from typing import Any
@@ -125,33 +125,61 @@ class ProcessEstimates:
 
     def estimate(self, feeder: str, feeder_obj: Any, measurements: Sequence[Measurement],
                  method: str) -> Estimate:
-        """``policy.estimate`` of one snapshot in a worker; blocks the calling thread.
+        """:meth:`submit`, waited for."""
+        return self.submit(feeder, feeder_obj, measurements, method).result()
 
-        Raises:
-            DsseError: what the estimate raised, as it raised it.
-            ApiError: 503 where a worker died (the workers are started afresh).
+    def submit(self, feeder: str, feeder_obj: Any, measurements: Sequence[Measurement],
+               method: str) -> Future[Estimate]:
+        """``policy.estimate`` of one snapshot in a worker: its future.
+
+        The future's error is what the estimate raised, as it raised it (a
+        :class:`~grid.errors.DsseError`), or a 503 :class:`ApiError` where a worker died
+        (the workers are then started afresh).
+
+        Args:
+            feeder: the feeder's name.
+            feeder_obj: this process's feeder of that name (the estimate's ``feeder``).
+            measurements: the snapshot, parsed.
+            method: ``auto`` or ``wls`` (or ``p2n2``).
         """
         pool = self._pool
+        out: Future[Estimate] = Future()
         try:
-            kind, state = pool.submit(_estimate_job, feeder, method,
-                                      self._pack(measurements)).result()
+            job = pool.submit(_estimate_job, feeder, method, self._pack(measurements))
         except BrokenProcessPool:
-            with self._lock:
-                if self._pool is pool:
-                    self._pool = self._new_pool()
-            raise ApiError(503, "estimator_restarted", "an estimation worker process died; "
-                           "it is being started afresh: retry shortly",
-                           headers={"Retry-After": "5"}) from None
-        if kind == "error":
-            cls, args, fields = state
-            exc = cls.__new__(cls)
-            exc.args = args
-            exc.__dict__.update(fields)
-            raise exc
-        est = Estimate.__new__(Estimate)
-        est.__dict__.update(state)
-        est.__dict__["feeder"] = feeder_obj
-        return est
+            out.set_exception(self._restarted(pool))
+            return out
+
+        def done(f: Future[tuple[str, Any]]) -> None:
+            try:
+                kind, state = f.result()
+            except BrokenProcessPool:
+                out.set_exception(self._restarted(pool))
+                return
+            except BaseException as exc:  # the job could not be run or sent back
+                out.set_exception(exc)
+                return
+            if kind == "error":
+                cls, args, fields = state
+                exc = cls.__new__(cls)
+                exc.args = args
+                exc.__dict__.update(fields)
+                out.set_exception(exc)
+                return
+            est = Estimate.__new__(Estimate)
+            est.__dict__.update(state)
+            est.__dict__["feeder"] = feeder_obj
+            out.set_result(est)
+
+        job.add_done_callback(done)
+        return out
+
+    def _restarted(self, broken: ProcessPoolExecutor) -> ApiError:
+        with self._lock:
+            if self._pool is broken:
+                self._pool = self._new_pool()
+        return ApiError(503, "estimator_restarted", "an estimation worker process died; it "
+                        "is being started afresh: retry shortly", headers={"Retry-After": "5"})
 
     def _pack(self, measurements: Sequence[Measurement]) -> tuple[Any, ...]:
         if isinstance(measurements, MeasurementBlock):

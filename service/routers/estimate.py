@@ -102,8 +102,9 @@ async def estimate(request: Request) -> Response:
         if chosen == "p2n2":
             est = await policy.estimate_p2n2(entry.feeder, entry.model, measurements)  # type: ignore
         elif request.app.state.procs is not None:  # in a worker process, off this GIL
-            est = await _pool_run(request, entry.name, chosen, request.app.state.procs.estimate,
-                                  entry.name, entry.feeder, measurements, chosen)
+            procs = request.app.state.procs
+            est = await _pool_run(request, entry.name, chosen, None, lambda: procs.submit(
+                entry.name, entry.feeder, measurements, chosen))
         else:
             est = await _pool_run(request, entry.name, chosen, policy.estimate, entry.feeder,
                                   entry.model, measurements, chosen)
@@ -141,11 +142,18 @@ async def estimate_batch(request: Request) -> Response:
                            method)
 
 
-async def _pool_run(request: Request, feeder: str, method: str, fn: Callable[..., T],
+async def _pool_run(request: Request, feeder: str, method: str, fn: Callable[..., T] | None,
                     *args: Any) -> T:
-    """``fn(*args)`` on the app's estimation pool; a full queue is counted and refused."""
+    """``fn(*args)`` on the app's estimation pool; a full queue is counted and refused.
+
+    With ``fn`` None, ``args[0]`` starts the job elsewhere and gives its future (a worker
+    process's estimate), counted against the same bound.
+    """
+    pool = request.app.state.pool
     try:
-        return await request.app.state.pool.run(feeder, fn, *args)  # type: ignore[no-any-return]
+        if fn is None:
+            return await pool.run_started(feeder, args[0])  # type: ignore[no-any-return]
+        return await pool.run(feeder, fn, *args)  # type: ignore[no-any-return]
     except Overloaded:
         request.state.estimate_method = method
         request.app.state.metrics.overloaded.labels(feeder, "queue_full").inc()
