@@ -1,7 +1,9 @@
 """``POST /v1/feeders/{feeder}/estimate`` and ``.../estimate/batch``.
 
 The hot path: read the body within its limit, decode it with orjson, check it with the
-snapshot parser, estimate, and answer ``Estimate.to_json_bytes()``. P2N2 runs on the
+snapshot parser, estimate, and answer ``Estimate.to_json_bytes()``. A body that repeats
+one read before with only its numbers changed skips the decoding and the parser
+(:mod:`service.templates`). P2N2 runs on the
 event loop, its inference awaited from the model's batcher where one is slow enough to
 be worth stacking with concurrent requests' (:mod:`service.batching`); WLS, ``auto`` and
 batches run on the process's estimation pool (:mod:`service.executor`: a few threads
@@ -82,15 +84,27 @@ async def estimate(request: Request) -> Response:
     method = method_query(request)
     settings, metrics = request.app.state.settings, request.app.state.metrics
     check_json_content_type(request)
-    body = decode_json(await read_body(request, settings.max_body_bytes))
-    named, problems = snapshot_header(body, entry.name)
-    chosen = pick_method(method, named)
-    request.state.estimate_method = chosen
-    measurements = _parse(entry, body, problems)
+    raw = await read_body(request, settings.max_body_bytes)
+    known = entry.templates.read(raw)  # a body seen before with other numbers: no decoding
+    if known is not None:
+        named, measurements = known
+        chosen = pick_method(method, named)
+        request.state.estimate_method = chosen
+    else:
+        body = decode_json(raw)
+        named, problems = snapshot_header(body, entry.name)
+        chosen = pick_method(method, named)
+        request.state.estimate_method = chosen
+        measurements = _parse(entry, body, problems)
+        entry.templates.learn(raw, body, named, measurements)
     t0 = time.perf_counter()
     try:
         if chosen == "p2n2":
             est = await policy.estimate_p2n2(entry.feeder, entry.model, measurements)  # type: ignore
+        elif request.app.state.procs is not None:  # in a worker process, off this GIL
+            procs = request.app.state.procs
+            est = await _pool_run(request, entry.name, chosen, None, lambda: procs.submit(
+                entry.name, entry.feeder, measurements, chosen))
         else:
             est = await _pool_run(request, entry.name, chosen, policy.estimate, entry.feeder,
                                   entry.model, measurements, chosen)
@@ -128,11 +142,18 @@ async def estimate_batch(request: Request) -> Response:
                            method)
 
 
-async def _pool_run(request: Request, feeder: str, method: str, fn: Callable[..., T],
+async def _pool_run(request: Request, feeder: str, method: str, fn: Callable[..., T] | None,
                     *args: Any) -> T:
-    """``fn(*args)`` on the app's estimation pool; a full queue is counted and refused."""
+    """``fn(*args)`` on the app's estimation pool; a full queue is counted and refused.
+
+    With ``fn`` None, ``args[0]`` starts the job elsewhere and gives its future (a worker
+    process's estimate), counted against the same bound.
+    """
+    pool = request.app.state.pool
     try:
-        return await request.app.state.pool.run(feeder, fn, *args)  # type: ignore[no-any-return]
+        if fn is None:
+            return await pool.run_started(feeder, args[0])  # type: ignore[no-any-return]
+        return await pool.run(feeder, fn, *args)  # type: ignore[no-any-return]
     except Overloaded:
         request.state.estimate_method = method
         request.app.state.metrics.overloaded.labels(feeder, "queue_full").inc()
