@@ -39,19 +39,45 @@ def evaluate(
 def reproduce(
     quick: Annotated[bool, typer.Option(help="A short year and few epochs (minutes).")] = False,
     out: Annotated[Path, typer.Option(help="Report folder.")] = Path("reports"),
-    model_dir: Annotated[Path, typer.Option(help="Model folder to ship P2N2 into.")] =
+    model_dir: Annotated[Path, typer.Option(help="Model folder to ship the lab P2N2 into.")] =
         Path("models/ieee123"),
-    feeder: Annotated[Path, typer.Option(help="OpenDSS feeder.")] =
-        Path("feeders/ieee123/master.dss"),
+    feeder: Annotated[Path, typer.Option(
+        help="An OpenDSS file: the lab study on that feeder; a model folder (dsse "
+             "import-feeder's, with its conditions.json): the whole study on it alone, "
+             "written to --out.")] = Path("feeders/ieee123/master.dss"),
     seed: Annotated[int, typer.Option(help="Seed of splits, noise and weights.")] = 0,
-    ship: Annotated[bool, typer.Option(help="Export scenario 1's P2N2 to the model folder.")]
+    ship: Annotated[bool, typer.Option(help="Export the trained models (full runs): the lab's "
+                                       "to --model-dir, the field's to --field-model-dir, "
+                                       "a folder's into it.")] = True,
+    field: Annotated[bool, typer.Option(help="Run the field study beside the lab study.")]
         = True,
+    field_model_dir: Annotated[Path, typer.Option(help="Model folder of the field study.")] =
+        Path("models/ieee123-field"),
 ) -> None:
-    """Simulate, train PAWNN and P2N2 for scenarios 1-3, score every method, write reports."""
+    """Simulate, train PAWNN and P2N2 for scenarios 1-3, score every method, write reports.
+
+    Without --feeder DIR: the lab study (IEEE 123 without regulators, the paper's setting)
+    and, unless --no-field, the field study (IEEE 123 with its regulators, field
+    conditions). With --feeder DIR: the study on that model folder under its conditions.
+    """
+    if feeder.is_dir():
+        from training.study import reproduce_folder
+
+        res = reproduce_folder(feeder, out, quick=quick, seed=seed, ship=ship)
+        summary = {sc: {m: r[m].get("nu") for m in ("mean", "ridge", "wls", "pawnn", "p2n2",
+                                                    "auto") if m in r}
+                   for sc, r in res["scenarios"].items()}
+        emit({"nu": summary, "report": str(out / "README.md"), "seconds": res["seconds"]})
+        return
     from training.reproduce import reproduce as run
 
     res = run(out_dir=out, feeder_dss=feeder, model_dir=model_dir, quick=quick, seed=seed,
-              ship=ship)
-    summary = {sc: {m: r[m].get("nu") for m in ("mean", "ridge", "wls", "pawnn", "p2n2")
+              ship=ship, field=field, field_model_dir=field_model_dir)
+    summary = {sc: {m: r[m].get("nu") for m in ("mean", "ridge", "wls", "pawnn", "p2n2", "auto")
                     if m in r} for sc, r in res["scenarios"].items()}
-    emit({"nu": summary, "report": str(out / "README.md"), "seconds": res["meta"]["seconds"]})
+    doc: dict[str, object] = {"nu": summary}
+    if "field" in res:
+        doc["field_nu"] = {sc: {m: r[m].get("nu") for m in ("mean", "ridge", "wls", "pawnn",
+                                                            "p2n2", "auto") if m in r}
+                           for sc, r in res["field"].items()}
+    emit({**doc, "report": str(out / "README.md"), "seconds": res["meta"]["seconds"]})

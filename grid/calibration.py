@@ -26,6 +26,12 @@ by the factor ``1 + max excess_sigmas`` and, where a voltage input (in p.u.) is 
 by that excess in p.u. added in quadrature to the magnitudes' sigmas (every node's voltage
 level moves with a PMU's magnitude).
 
+**Discrete states** (tap positions, capacitor and switch states) are exact, not noisy: a
+state outside the training range is out of range whatever the margin (``margin`` 0), so a
+switch state, and with it a network configuration, the model never saw always warns
+(``"state": true`` in the warning); ``auto`` then lets WLS, which takes the admittance
+of the reported state, carry the answer.
+
 **Combining two estimates.** :func:`inverse_variance` combines two estimates of the same
 quantity node by node.
 """
@@ -48,6 +54,8 @@ about ±4 standard deviations of the measurement noise; heavy-tailed pseudo load
 leave it by 1-2.3 standard deviations in 3 of 3,504 held-out lab snapshots, none by 3.
 A PMU magnitude of 1.03 p.u. where training saw 1.0 ± 0.33 % noise is 5 out."""
 VOLTAGE_FEATURES = frozenset({"v_re_pu", "v_im_pu", "vm_pu"})
+STATE_KINDS = frozenset({"tap_position", "capacitor_state", "switch_state"})
+"""Input kinds that are discrete states (exact): out of range as soon as they leave it."""
 CALIBRATION_FORMAT = "dsse-calibration/1"
 
 
@@ -135,6 +143,7 @@ class Calibration:
         rows: validation snapshots used.
         lo, hi, std: per input feature, the training range and standard deviation.
         voltage: per input feature, whether it is a voltage in p.u.
+        state: per input feature, whether it is a discrete state (:data:`STATE_KINDS`).
         margin_std: the guard's margin (training standard deviations beyond the range).
         info: the rest of the manifest's calibration document.
     """
@@ -149,6 +158,7 @@ class Calibration:
     hi: np.ndarray | None = None
     std: np.ndarray | None = None
     voltage: np.ndarray | None = None
+    state: np.ndarray | None = None
     margin_std: float = RANGE_MARGIN_STD
     info: dict[str, Any] = field(default_factory=dict)
 
@@ -163,6 +173,26 @@ class Calibration:
             return np.zeros_like(x_features)
         over = np.maximum(x_features - self.hi, self.lo - x_features)
         return np.maximum(over, 0.0) / self.std
+
+    def margins(self) -> np.ndarray:
+        """Per input feature, the guard's margin in training standard deviations.
+
+        Raises:
+            ValueError: the calibration has no training range.
+        """
+        if self.std is None:
+            raise ValueError("the calibration has no training range")
+        m = np.full(self.std.shape, self.margin_std)
+        if self.state is not None:
+            m[self.state] = 0.0
+        return m
+
+    def outside(self, x_features: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(excess in training standard deviations, out of range) per snapshot and feature."""
+        excess = self.excess(x_features)
+        if self.lo is None:
+            return excess, np.zeros(excess.shape, dtype=bool)
+        return excess, excess > self.margins()[None, :]
 
     def to_json(self) -> dict[str, Any]:
         """The manifest's ``calibration`` document (ranges live in the inputs)."""
@@ -206,7 +236,7 @@ class Calibration:
             raise ValueError("calibration sigmas must be finite and positive")
         mv = np.asarray(doc.get("missing_scale_vm", [1.0]), dtype=float)
         ma = np.asarray(doc.get("missing_scale_va", [1.0]), dtype=float)
-        lo = hi = std = volt = None
+        lo = hi = std = volt = state = None
         inputs = manifest.get("inputs") or []
         if inputs and all(isinstance(i, dict) and "min" in i and "max" in i for i in inputs):
             lo = np.concatenate([np.asarray(i["min"], dtype=float) for i in inputs])
@@ -220,11 +250,13 @@ class Calibration:
             if len(names) != lo.size:
                 raise ValueError("the inputs' ranges do not match their features")
             volt = np.asarray([n in VOLTAGE_FEATURES for n in names])
+            state = np.concatenate([np.full(len(i["min"]), i.get("type") in STATE_KINDS)
+                                    for i in inputs]).astype(bool)
         info = {k: v for k, v in doc.items() if k not in (
             "sigma_vm_pu", "sigma_va_deg", "missing_scale_vm", "missing_scale_va")}
         return cls(sigma_vm_pu=sv, sigma_va_deg=sa, missing_scale_vm=mv, missing_scale_va=ma,
                    coverage=float(doc.get("coverage", COVERAGE)), rows=int(doc.get("rows", 0)),
-                   lo=lo, hi=hi, std=std, voltage=volt,
+                   lo=lo, hi=hi, std=std, voltage=volt, state=state,
                    margin_std=float(doc.get("range_margin_std", RANGE_MARGIN_STD)), info=info)
 
 

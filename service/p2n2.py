@@ -198,8 +198,9 @@ class P2N2Model:
             self._sigma_vm.flags.writeable = self._sigma_va.flags.writeable = False
             if cal.lo is not None:
                 # float32 bounds of the guard: the encoded inputs are float32
-                self._hi_margin = (cal.hi + cal.margin_std * cal.std).astype(np.float32)  # type: ignore[operator]
-                self._lo_margin = (cal.lo - cal.margin_std * cal.std).astype(np.float32)  # type: ignore[operator]
+                margin = cal.margins() * cal.std  # type: ignore[operator]
+                self._hi_margin = (cal.hi + margin).astype(np.float32)  # type: ignore[operator]
+                self._lo_margin = (cal.lo - margin).astype(np.float32)  # type: ignore[operator]
         self._prepare_encoding()
         self._smoke_test()
 
@@ -585,8 +586,7 @@ class P2N2Model:
         shift_pu = np.zeros(n)
         if outside:
             x = x.astype(float)
-            excess = cal.excess(x)
-            out = excess > cal.margin_std
+            excess, out = cal.outside(x)
             if out.any():
                 rows, cols = np.nonzero(out)
                 feats = self.layout.features
@@ -594,13 +594,19 @@ class P2N2Model:
                     mid, feat = feats[c]
                     e = float(excess[r, c])
                     lo, hi = float(cal.lo[c]), float(cal.hi[c])  # type: ignore[index]
-                    warnings[r].append({
-                        "code": "input_out_of_range", "input": mid, "feature": feat,
-                        "value": float(x[r, c]), "range": [lo, hi],
-                        "excess_sigmas": round(e, 3),
-                        "message": f"input {mid!r} ({feat} = {x[r, c]:.6g}) lies {e:.1f} "
-                                   f"training standard deviations outside the range "
-                                   f"[{lo:.6g}, {hi:.6g}] the model was trained on"})
+                    item = {"code": "input_out_of_range", "input": mid, "feature": feat,
+                            "value": float(x[r, c]), "range": [lo, hi],
+                            "excess_sigmas": round(e, 3),
+                            "message": f"input {mid!r} ({feat} = {x[r, c]:.6g}) lies {e:.1f} "
+                                       f"training standard deviations outside the range "
+                                       f"[{lo:.6g}, {hi:.6g}] the model was trained on"}
+                    if cal.state is not None and cal.state[c]:
+                        item["state"] = True
+                        item["message"] = (f"state {mid!r} ({feat} = {x[r, c]:.6g}) was never "
+                                           f"seen in training (range [{lo:.6g}, {hi:.6g}]): "
+                                           "the network has not learned this configuration "
+                                           "of the feeder")
+                    warnings[r].append(item)
                     widen[r] = max(widen[r], 1.0 + e)
                     if cal.voltage[c]:  # type: ignore[index]
                         shift_pu[r] = max(shift_pu[r], e * float(cal.std[c]))  # type: ignore[index]

@@ -11,7 +11,9 @@ The answer is the better of what is known, with the reason saying which and why:
   bound for fully correlated errors.
 - some P2N2 input outside its training range (the network extrapolates): its sigmas are
   widened (:mod:`grid.calibration`); where WLS then weighs more (P2N2's median weight
-  below one half), or failed its chi-square test, WLS answers alone, carrying P2N2's
+  below one half), or failed its chi-square test, or the input is a discrete state the
+  network never saw (a switch position: another network configuration, which WLS models
+  through the state's admittance), WLS answers alone, carrying P2N2's
   ``input_out_of_range`` warnings (and ``wls_chi2_failed`` if so); else the combination
   does, with the warnings.
 - the two disagree beyond their sigmas (:data:`DISAGREE_Z`): WLS answers, with an
@@ -247,6 +249,10 @@ def _choose(fast: Outcome, w: Outcome) -> Outcome:
     out_of_range = [x for x in fast.warnings if x.get("code") == "input_out_of_range"]
     range_note = (f"; {len(out_of_range)} input(s) outside the model's training range, its "
                   "sigmas widened" if out_of_range else "")
+    states = [x["input"] for x in out_of_range if x.get("state")]
+    if states:
+        range_note += (f" (state(s) never seen in training: {', '.join(states)}; the network "
+                       "has not learned this configuration)")
     if isinstance(w, NotObservableError):
         fast.observable = False
         fast.reason = (f"not observable: {_nodes(w.nodes)} cannot be estimated by WLS; P2N2 "
@@ -274,7 +280,7 @@ def _choose(fast: Outcome, w: Outcome) -> Outcome:
     iters = f" in {diag.iterations} iterations" if diag is not None else ""
     have_sigmas = not (fast.sigma_vm_pu is None or fast.sigma_va_deg is None
                        or w.sigma_vm_pu is None or w.sigma_va_deg is None)
-    if out_of_range and (chi2_failed or not have_sigmas
+    if out_of_range and (chi2_failed or not have_sigmas or bool(states)
                          or _p2n2_weight(fast, w) < 0.5):
         # the network extrapolates: WLS, which needs no training range, carries the answer
         w.warnings = list(fast.warnings) + w.warnings
@@ -283,6 +289,10 @@ def _choose(fast: Outcome, w: Outcome) -> Outcome:
         w.reason = (f"{len(out_of_range)} input(s) outside P2N2's training range (first "
                     f"{first['input']}, {first['excess_sigmas']:.1f} training standard "
                     f"deviations out): WLS answered (converged{iters})" + _chi2_note(w))
+        if states:
+            w.reason = (f"state(s) never seen in P2N2's training ({', '.join(states)}): the "
+                        f"network has not learned this configuration; WLS answered at the "
+                        f"reported state (converged{iters})" + _chi2_note(w))
         return w
     if chi2_failed:
         fast.observable = True

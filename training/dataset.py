@@ -28,6 +28,7 @@ from pathlib import Path
 
 import numpy as np
 
+from grid.calibration import STATE_KINDS
 from grid.features import FEATURES, InputLayout
 from grid.feeder import Feeder
 from grid.measurements import MeasurementPlan, Scenario, load_scenario, make_plan
@@ -197,6 +198,12 @@ class Dataset:
         std = x.astype(np.float64).std(axis=0)
         mean[nf:], std[nf:] = 0.0, 1.0
         std[:nf] = np.maximum(std[:nf], _MIN_STD * np.maximum(np.abs(mean[:nf]), 1.0))
+        # a discrete state scales by at least one step: a state constant over the year (a
+        # switch that never moved) would otherwise be divided by ~0 and turn float32
+        # rounding into input (the guard catches the states training never saw)
+        state = np.repeat([k in STATE_KINDS for k in self.layout.kinds],
+                          [len(FEATURES[k]) for k in self.layout.kinds])
+        std[:nf][state] = np.maximum(std[:nf][state], 1.0)
         self.set_normalization(mean, std)
 
     def set_normalization(self, mean: np.ndarray, std: np.ndarray) -> None:

@@ -8,6 +8,16 @@ a profile seed no model saw, a second load-variability level (50 %), and the err
 against the number of missing meters. Writes ``results.json``, ``README.md`` (the
 paper's Tables I and II beside ours) and the figures; ships scenario 1's P2N2 to
 ``models/ieee123`` unless told not to.
+
+Beside it (``field``, on by default) the *field study* (:mod:`training.study`): the IEEE
+123 reference feeder with its regulators and switches (``feeders/ieee123-reference``,
+PMUs at 149 and 60) under :meth:`Conditions.field` (source over 0.95-1.05 p.u., controls
+acting, PV at 30 %), scenarios 1-3 with the tap, capacitor and switch states in the plan
+and as network inputs, every method on the random split (``field``), the chronological
+split (``field_chronological``) and a fresh-seed field year (``field_fresh_seed``);
+``field_meta`` holds its conditions, what moved in the year and its timings. Its models
+ship to ``models/ieee123-field`` (scenario 1 default, 2 and 3 as plan models) with the
+folder's ``conditions.json``.
 """
 
 from __future__ import annotations
@@ -79,6 +89,14 @@ def _config(arch: str, quick: bool, budget_s: float | None, **over: Any) -> Any:
     return cfg
 
 
+FIELD_DSS = "feeders/ieee123-reference/IEEE123Master.dss"
+FIELD_PMUS = ("149", "60")
+FIELD_NAME = "ieee123-field"
+FIELD_SECTIONS = {"field": "scenarios", "field_chronological": "chronological",
+                  "field_fresh_seed": "fresh_seed"}
+"""The field study's sections of ``results.json`` and the study's test set each holds."""
+
+
 def reproduce(
     out_dir: str | Path = "reports",
     feeder_dss: str | Path = "feeders/ieee123/master.dss",
@@ -89,6 +107,10 @@ def reproduce(
     progress: bool = True,
     budget_s: float | None = 400.0,
     workers: int = 2,
+    field: bool = True,
+    field_dss: str | Path = FIELD_DSS,
+    field_model_dir: str | Path = f"models/{FIELD_NAME}",
+    field_budget_s: float | None = 240.0,
 ) -> dict[str, Any]:
     """Run the whole study; returns the results document (also written to ``out_dir``).
 
@@ -102,6 +124,10 @@ def reproduce(
         progress: progress bars.
         budget_s: training time limit of each network (full runs).
         workers: networks trained at once, each in its own process on one thread.
+        field: run the field study too (module docstring).
+        field_dss: the field feeder's OpenDSS entry file.
+        field_model_dir: the field models' folder (``feeder.json``, ``conditions.json``).
+        field_budget_s: training time limit of each field network (full runs).
     """
     from training.export import export
     from training.opendss import import_feeder, write_feeder
@@ -220,6 +246,11 @@ def reproduce(
                    manifest_name=f"manifest.{name}.json",
                    extra={"reproduce": {"split": "random", "seed": seed}})
 
+    if field:
+        results.update(field_study(field_dss, field_model_dir, tmp, quick=quick, seed=seed,
+                                   ship=ship, progress=progress, budget_s=field_budget_s,
+                                   workers=workers))
+
     from grid.topology import Topology
 
     topo = Topology.from_feeder(Feeder.load(work))
@@ -236,6 +267,38 @@ def reproduce(
     (out / "README.md").write_text(render_readme(results))
     shutil.rmtree(tmp, ignore_errors=True)
     return results
+
+
+def field_study(field_dss: str | Path, model_dir: str | Path, tmp: Path, quick: bool, seed: int,
+                ship: bool, progress: bool, budget_s: float | None, workers: int,
+                ) -> dict[str, Any]:
+    """The field study's sections of ``results.json`` (module docstring).
+
+    The study runs in ``model_dir`` where its ``feeder.json`` is this feeder's (its truth
+    is then cached there) or where the models are to be shipped; else in ``tmp``.
+    """
+    from training.conditions import load_conditions, save_conditions
+    from training.opendss import import_feeder, write_feeder
+    from training.study import folder_study, ship_models
+
+    doc = import_feeder(field_dss, list(FIELD_PMUS), name=FIELD_NAME)
+    cond = Conditions.field(seed=seed)
+    work = Path(model_dir)
+    same = ((work / "feeder.json").is_file() and Feeder.load(work).same_network(Feeder(doc))
+            and load_conditions(work) in (None, cond))
+    if not same and not (ship and not quick):
+        work = tmp / FIELD_NAME
+    if not same:
+        write_feeder(doc, work)
+    save_conditions(work, cond)
+    res, trained = folder_study(work, quick=quick, seed=seed, progress=progress,
+                                budget_s=budget_s, workers=workers)
+    if ship and not quick:
+        ship_models(trained, work, seed)
+    out: dict[str, Any] = {key: res[sec] for key, sec in FIELD_SECTIONS.items()}
+    out["field_meta"] = {k: res[k] for k in ("conditions", "truth", "fresh_truth", "feeder",
+                                             "steps", "wls_max", "timings", "seconds")}
+    return out
 
 
 def _baselines_on(ds: Dataset, split: Any, test_ds: Dataset, rows: np.ndarray, seed: int,
@@ -369,11 +432,54 @@ def render_readme(results: dict[str, Any]) -> str:
     lines.append(f"- layers: {topo.get('layers')}")
     lines += ["", "## Against the goals", ""]
     lines += _goal_lines(results)
+    if "field" in results:
+        lines += ["", *field_readme(results)]
     lines += ["", "## Figures", ""]
     for f in meta["figures"]:
         lines.append(f"![{f}]({f})")
     lines += ["", "## What differs from the paper, and why", "", DIFFERENCES, ""]
     return "\n".join(lines)
+
+
+def field_readme(results: dict[str, Any]) -> list[str]:
+    """The field study's part of the report: its table beside the lab's, every figure."""
+    from training.study import condition_lines, goal_lines
+
+    fm, lab, fld = results["field_meta"], results["scenarios"], results["field"]
+    feeder = fm["feeder"]
+    lines = ["## The field study: IEEE 123 with its regulators, under field conditions", "",
+             f"`{feeder['name']}`: the IEEE 123 reference feeder with its seven regulators, "
+             f"four capacitors and eight switches ({feeder['nodes']} nodes, "
+             f"{feeder['buses']} buses), PMUs at {', '.join(feeder['pmu_buses'])}; "
+             f"{fm['steps']} simulated 15-minute steps, {fm['seconds']:.0f} s. Every plan "
+             "holds the tap, capacitor and switch states as SCADA reports them, and the "
+             "networks take them as inputs beside the PMUs (bus 149's is the substation's). "
+             "WLS and auto are scored on the first "
+             f"{fm['wls_max']} snapshots of each test set.", ""]
+    lines += condition_lines(fm)
+    lines += ["", "### ν (p.u.²), lab beside field (random 90/10 split)", "",
+              "| scenario | WLS lab | P2N2 lab | auto lab | WLS field | ridge field | "
+              "P2N2 field | auto field | P2N2 coverage_90 field |",
+              "|---|---|---|---|---|---|---|---|---|"]
+    for s in ("1", "2", "3"):
+        a, b = lab.get(s, {}), fld.get(s, {})
+        lines.append(
+            f"| {s} | {_fmt(a.get('wls', {}).get('nu'))} | {_fmt(a.get('p2n2', {}).get('nu'))} "
+            f"| {_fmt(a.get('auto', {}).get('nu'))} | {_fmt(b.get('wls', {}).get('nu'))} | "
+            f"{_fmt(b.get('ridge', {}).get('nu'))} | **{_fmt(b.get('p2n2', {}).get('nu'))}** | "
+            f"{_fmt(b.get('auto', {}).get('nu'))} | "
+            f"{_fmt(b.get('p2n2', {}).get('coverage_90'), '.3f')} |")
+    for key, title in (("field", "Random 90/10 split"),
+                       ("field_chronological", "Chronological split (January-November / "
+                        "December)"),
+                       ("field_fresh_seed", "A fresh-seed field year (no model saw it)")):
+        lines += ["", f"### Field: {title}", "", *_method_table(results[key])]
+        lines += ["", *_trust_lines(results[key])]
+    lines += ["", "### Field: against the goals", ""]
+    lines += goal_lines({"scenarios": results["field"],
+                         "chronological": results["field_chronological"],
+                         "fresh_seed": results["field_fresh_seed"]})
+    return lines
 
 
 def _trust_lines(block: dict[str, Any]) -> list[str]:

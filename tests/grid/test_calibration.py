@@ -84,3 +84,26 @@ def test_inverse_variance_prefers_the_precise_estimate() -> None:
     assert x[1] == pytest.approx(1.00)
     assert s[1] == pytest.approx(1e-3)  # fully correlated: no gain claimed
     assert 1e-4 <= s[0] <= 1e-3
+
+
+def test_a_state_never_seen_in_training_is_out_of_range_at_once() -> None:
+    """Discrete states are exact: one step beyond the range is out, a noisy input is not."""
+    cal = fit_calibration(np.random.default_rng(0).normal(0, 1e-4, (100, 2)),
+                          np.random.default_rng(1).normal(0, 1e-2, (100, 2)))
+    inputs = [{"id": "p", "type": "power", "features": ["p_kw", "q_kvar"], "min": [0.0, 0.0],
+               "max": [10.0, 5.0], "std": [2.0, 1.0]},
+              {"id": "sw", "type": "switch_state", "features": ["closed"], "min": [1.0],
+               "max": [1.0], "std": [1.0]},
+              {"id": "tap", "type": "tap_position", "features": ["tap"], "min": [-3.0],
+               "max": [5.0], "std": [2.0]}]
+    back = Calibration.from_manifest({"calibration": cal.to_json(), "inputs": inputs}, 2)
+    assert back is not None and back.state.tolist() == [False, False, True, True]  # type: ignore[union-attr]
+    assert back.margins().tolist() == [3.0, 3.0, 0.0, 0.0]
+    x = np.array([[12.0, 5.0, 1.0, 5.0],    # power 1 std beyond: inside the margin
+                  [10.0, 5.0, 0.0, 5.0],    # the switch open: never seen
+                  [10.0, 5.0, 1.0, 6.0],    # one tap step beyond the range
+                  [30.0, 5.0, 1.0, -3.0]])  # power 10 std beyond
+    excess, out = back.outside(x)
+    assert out.tolist() == [[False, False, False, False], [False, False, True, False],
+                            [False, False, False, True], [True, False, False, False]]
+    assert excess[1, 2] == pytest.approx(1.0) and excess[2, 3] == pytest.approx(0.5)
