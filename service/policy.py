@@ -326,27 +326,49 @@ be right. WLS's error is mostly common to every node, so the median is about one
 draw; beyond 4 in 1 of 16,000 snapshots that are fine."""
 
 
+def _wls_sigma_known(w: Estimate) -> np.ndarray:
+    """Nodes whose WLS standard deviations are usable (finite and positive).
+
+    A WLS sigma of zero from noisy measurements is not a certainty but a missing figure;
+    inverse-variance weighting would hand such a node to WLS alone. Where it is missing
+    the node keeps P2N2's answer (and its sigma), and it takes no part in the weight and
+    disagreement medians.
+    """
+    sv, sa = np.asarray(w.sigma_vm_pu, dtype=float), np.asarray(w.sigma_va_deg, dtype=float)
+    return np.isfinite(sv) & (sv > 0) & np.isfinite(sa) & (sa > 0)
+
+
 def _disagreement(fast: Estimate, w: Estimate) -> float:
     """Median over nodes of the magnitude difference in combined standard deviations."""
-    s = np.sqrt(np.square(fast.sigma_vm_pu) + np.square(w.sigma_vm_pu))  # type: ignore[arg-type]
-    return float(np.median(np.abs(fast.vm_pu - w.vm_pu) / s))
+    ok = _wls_sigma_known(w)
+    if not ok.any():
+        return 0.0
+    s = np.sqrt(np.square(fast.sigma_vm_pu[ok]) + np.square(w.sigma_vm_pu[ok]))  # type: ignore[index]
+    return float(np.median(np.abs(fast.vm_pu[ok] - w.vm_pu[ok]) / s))
 
 
 def _p2n2_weight(fast: Estimate, w: Estimate) -> float:
     """The median over nodes of P2N2's inverse-variance weight against WLS."""
-    vf, vw = np.square(fast.sigma_vm_pu), np.square(w.sigma_vm_pu)  # type: ignore[arg-type]
+    ok = _wls_sigma_known(w)
+    if not ok.any():
+        return 1.0
+    vf, vw = np.square(fast.sigma_vm_pu[ok]), np.square(w.sigma_vm_pu[ok])  # type: ignore[index]
     return float(np.median(vw / (vf + vw)))
 
 
 def _combined(fast: Estimate, w: Estimate, passed: str) -> Estimate:
     """P2N2's and WLS's answers combined node by node by inverse variance."""
+    ok = _wls_sigma_known(w)
     vm, sv = inverse_variance(fast.vm_pu, fast.sigma_vm_pu, w.vm_pu,  # type: ignore[arg-type]
-                              w.sigma_vm_pu)  # type: ignore[arg-type]
+                              np.where(ok, w.sigma_vm_pu, 1.0))  # type: ignore[arg-type]
     wa, va_w = w.va_deg, fast.va_deg
     d_va = (va_w - wa + 180.0) % 360.0 - 180.0  # P2N2's angle relative to WLS's
     d, sa = inverse_variance(d_va, fast.sigma_va_deg, np.zeros_like(wa),  # type: ignore[arg-type]
-                             w.sigma_va_deg)  # type: ignore[arg-type]
+                             np.where(ok, w.sigma_va_deg, 1.0))  # type: ignore[arg-type]
     va = (wa + d + 180.0) % 360.0 - 180.0
+    if not ok.all():
+        vm, sv = np.where(ok, vm, fast.vm_pu), np.where(ok, sv, fast.sigma_vm_pu)
+        va, sa = np.where(ok, va, fast.va_deg), np.where(ok, sa, fast.sigma_va_deg)
     share = _p2n2_weight(fast, w)
     return Estimate(
         feeder=w.feeder, v_pu=None, method=COMBINED, sigma_vm_pu=sv, sigma_va_deg=sa,  # type: ignore[arg-type]
@@ -355,7 +377,9 @@ def _combined(fast: Estimate, w: Estimate, passed: str) -> Estimate:
         polar=(vm, va),
         reason=(f"observable: {passed}; P2N2 and WLS combined node by node by inverse "
                 f"variance (P2N2's weight: median {share:.3f}, its calibrated sigmas against "
-                "WLS's covariance)"))
+                "WLS's covariance)" + ("" if ok.all() else
+                                      f"; {int((~ok).sum())} node(s) without a WLS sigma "
+                                      "keep P2N2's answer")))
 
 
 def _warn_chi2(est: Estimate) -> None:

@@ -79,12 +79,12 @@ def _evaluate_wls(ds: Dataset, rows: np.ndarray, seed: int, max_snapshots: int |
     vm, va, ok = [], [], []
     unobservable = diverged = 0
     times: list[float] = []
-    est = None
     example_error = ""
     for k in range(len(rows)):
         ms = ds.plan.to_measurements(vals[k], sig[k])
-        if est is None:
-            est = estimator_for(ds.feeder, ms)
+        # the estimator of this snapshot's layout and state (taps, capacitors, switches),
+        # built once per state and looked up outside the timing
+        est = estimator_for(ds.feeder, ms)
         t0 = time.perf_counter()
         try:
             e = est.estimate(ms)

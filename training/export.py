@@ -68,13 +68,16 @@ def _effective(lin: nn.Module) -> tuple[torch.Tensor, torch.Tensor | None]:
 def baked(model: PhysicsAwareNet) -> nn.Module:
     """A copy of the model whose layers are plain constants (what gets exported).
 
-    Masked weights are stored as their masked values, and the input scaling
-    ``(x - mean) / std`` is folded into the layers that read the scaled inputs (the input
-    layer, the linear path and the bridge's first half), which saves two passes over
-    every batch.
+    Masked weights are stored as their masked values, and the input scale ``1 / std`` is
+    folded into the layers that read the scaled inputs (the input layer, the linear path
+    and the bridge's first half), which saves a pass over every batch. The centring
+    ``x - mean`` stays a subtraction: folded into the biases as ``-W mean / std`` it
+    would cancel large terms in float32 wherever an input's mean is many of its standard
+    deviations (a PMU current of a few mA known to 1 %, a tap that hardly moves), and
+    onnxruntime would then differ from torch by more than float32 rounding.
     """
     out = copy.deepcopy(model).eval()
-    mean, std = out.in_mean.double(), out.in_std.double()
+    std = out.in_std.double()
     readers = {id(m) for m in (out.inp, out.skip, out.bridge_in) if m is not None}
     for mod in list(out.modules()):
         for child_name, child in list(mod.named_children()):
@@ -82,12 +85,10 @@ def baked(model: PhysicsAwareNet) -> nn.Module:
                 continue
             w, b = _effective(child)
             if id(child) in readers:
-                w64 = w.double() / std
-                shift = -(w64 @ mean)
-                b = (shift if b is None else b.double() + shift).float()
-                w = w64.float()
+                w = (w.double() / std).float()
             setattr(mod, child_name, _BakedLinear(w, b))
     out.scale_inputs = False
+    out.center_inputs = True
     return out
 
 

@@ -412,6 +412,7 @@ class PhysicsAwareNet(nn.Module):
                                                              dtype=torch.long))
         self.act = ACTIVATIONS[config.activation]
         self.scale_inputs = True
+        self.center_inputs = False
         for name, arr in (("in_mean", norm.in_mean), ("in_std", norm.in_std),
                           ("out_mean", norm.out_mean), ("out_std", norm.out_std)):
             self.register_buffer(name, torch.as_tensor(np.asarray(arr, dtype=np.float32)))
@@ -454,8 +455,14 @@ class PhysicsAwareNet(nn.Module):
 
     def forward(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """Raw input vectors (batch, inputs) to (vm_pu, va_deg), each (batch, nodes)."""
-        # an exported model has the input scaling folded into its first layers
-        xn = (x - self.in_mean) / self.in_std if self.scale_inputs else x
+        # an exported model has the input scale folded into its first layers and only
+        # centres the inputs (see training.export.baked)
+        if self.scale_inputs:
+            xn = (x - self.in_mean) / self.in_std
+        elif self.center_inputs:
+            xn = x - self.in_mean
+        else:
+            xn = x
         y = self.forward_normalized(xn) * self.out_std + self.out_mean
         return y[:, : self.n_nodes], y[:, self.n_nodes:]
 

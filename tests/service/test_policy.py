@@ -256,3 +256,36 @@ def test_choice_chi2_failed_warns(ieee123: Feeder) -> None:
     assert out is fast
     assert [w["code"] for w in out.warnings] == ["wls_chi2_failed"]
     assert out.warnings[0]["objective"] == 120.0
+
+
+def test_choice_keeps_p2n2_where_wls_has_no_sigma(ieee123: Feeder) -> None:
+    """A WLS sigma of zero is a missing figure, not certainty: those nodes keep P2N2's."""
+    fast = _sig(ieee123, 1.0, 1e-3, "p2n2", model={"arch": "p2n2"})
+    w = _sig(ieee123, 1.002, 2e-3, "wls", wls=_diag())
+    missing = np.arange(ieee123.n_nodes) % 3 == 0
+    w.sigma_vm_pu[missing] = 0.0  # type: ignore[index]
+    w.sigma_va_deg[missing] = 0.0  # type: ignore[index]
+    out = policy._choose(fast, w)
+    assert out.method == "p2n2+wls"
+    assert np.allclose(out.vm_pu[missing], 1.0)
+    assert np.allclose(out.sigma_vm_pu[missing], 1e-3)  # type: ignore[index]
+    assert np.allclose(out.vm_pu[~missing], 1.0 + 0.002 / 5)  # weights 4:1
+    assert np.all(out.sigma_vm_pu > 0)  # type: ignore[operator]
+    assert "P2N2's weight: median 0.800" in out.reason
+    assert f"{int(missing.sum())} node(s) without a WLS sigma keep P2N2's answer" in out.reason
+
+
+def test_choice_wls_for_a_state_never_trained_on(ieee123: Feeder) -> None:
+    """A switch state (a network configuration) P2N2 never saw: WLS carries the answer,
+    even where P2N2's widened sigmas would still outweigh it."""
+    state = {"code": "input_out_of_range", "input": "sw-Sw7", "excess_sigmas": 1.0,
+             "state": True}
+    fast = _sig(ieee123, 1.0, 2e-4, "p2n2", warnings=[state])
+    out = policy._choose(fast, _sig(ieee123, 1.001, 2e-3, "wls", wls=_diag()))
+    assert out.method == "wls" and out.warnings == [state]
+    assert out.reason.startswith("state(s) never seen in P2N2's training (sw-Sw7)")
+    # not observable (the open switch islands part of the feeder): P2N2, saying so
+    fast = _sig(ieee123, 1.0, 2e-4, "p2n2", warnings=[dict(state)])
+    out = policy._choose(fast, NotObservableError(["300_open.a"]))
+    assert out.method == "p2n2" and out.warnings[0]["state"] is True
+    assert "never seen in training: sw-Sw7" in out.reason
