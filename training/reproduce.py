@@ -247,6 +247,8 @@ def reproduce(
                    extra={"reproduce": {"split": "random", "seed": seed}})
 
     if field:
+        # the lab's figures first, so that a field study that fails leaves them on disk
+        (out / "results.json").write_text(json.dumps(_clean(results), indent=1) + "\n")
         results.update(field_study(field_dss, field_model_dir, tmp, quick=quick, seed=seed,
                                    ship=ship, progress=progress, budget_s=field_budget_s,
                                    workers=workers))
@@ -282,7 +284,7 @@ def field_study(field_dss: str | Path, model_dir: str | Path, tmp: Path, quick: 
     from training.study import folder_study, ship_models
 
     doc = import_feeder(field_dss, list(FIELD_PMUS), name=FIELD_NAME)
-    cond = Conditions.field(seed=seed)
+    cond = Conditions.field()
     work = Path(model_dir)
     same = ((work / "feeder.json").is_file() and Feeder.load(work).same_network(Feeder(doc))
             and load_conditions(work) in (None, cond))
