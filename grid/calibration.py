@@ -33,7 +33,7 @@ switch state, and with it a network configuration, the model never saw always wa
 of the reported state, carry the answer.
 
 **Combining two estimates.** :func:`inverse_variance` combines two estimates of the same
-quantity node by node.
+quantity node by node, with the least-variance weights for errors of a given correlation.
 """
 
 from __future__ import annotations
@@ -114,18 +114,22 @@ def _z(coverage: float) -> float:
 
 
 def inverse_variance(a: np.ndarray, sa: np.ndarray, b: np.ndarray, sb: np.ndarray,
-                     ) -> tuple[np.ndarray, np.ndarray]:
+                     rho: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
     """Two estimates of the same quantities combined element by element.
 
-    The weights are the inverse variances. The combined standard deviation is the bound
-    for fully correlated errors, ``w_a σ_a + w_b σ_b`` (the two estimators read the same
-    measurements, so their errors are not independent): never below either's share.
+    The weights are those of least variance for errors of correlation ``rho``:
+    ``w_a = (σ_b² - ρ σ_a σ_b) / (σ_a² + σ_b² - 2 ρ σ_a σ_b)``, clipped to 0..1 (with
+    ``rho`` 0, the inverse variances). Where the two errors are correlated, the less
+    precise estimate adds nothing once ``σ_a / σ_b <= ρ``: it then gets no weight. The
+    combined standard deviation is the bound for fully correlated errors,
+    ``w_a σ_a + w_b σ_b`` (the two estimators read the same measurements, so their errors
+    are not independent): never below either's share.
 
     Returns:
         (combined estimate, its standard deviation).
     """
-    va, vb = np.square(sa), np.square(sb)
-    wa = vb / (va + vb)
+    va, vb, cab = np.square(sa), np.square(sb), rho * np.asarray(sa) * np.asarray(sb)
+    wa = np.clip((vb - cab) / (va + vb - 2.0 * cab), 0.0, 1.0)
     wb = 1.0 - wa
     return wa * a + wb * b, wa * sa + wb * sb
 

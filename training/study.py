@@ -85,6 +85,25 @@ def study_truth(folder: Path, steps: int | None, conditions: Conditions,
     return simulate(folder, snapshots=steps, conditions=conditions, progress=progress)
 
 
+def feeder_scenarios(folder: Path) -> tuple[tuple[str, ...], dict[str, str]]:
+    """The scenarios whose plan the folder's feeder admits, and why the others do not.
+
+    Scenario 3 removes fourteen named loads of IEEE 123; on another feeder it is skipped.
+    """
+    from grid.measurements import load_scenario, make_plan
+
+    feeder = Feeder.load(folder)
+    ok: list[str] = []
+    skipped: dict[str, str] = {}
+    for sc in SCENARIOS:
+        try:
+            make_plan(feeder, load_scenario(sc))
+            ok.append(sc)
+        except DsseError as exc:
+            skipped[sc] = str(exc)
+    return tuple(ok), skipped
+
+
 def folder_study(
     folder: str | Path,
     quick: bool = False,
@@ -130,7 +149,9 @@ def folder_study(
     cond = load_conditions(src) or Conditions.lab()
     steps = QUICK_STEPS if quick else None
     wls_n = wls_max if wls_max is not None else (200 if quick else 500)
-    chrono = chronological if chronological is not None else (("1",) if quick else SCENARIOS)
+    scenarios, skipped = feeder_scenarios(src)
+    chrono = chronological if chronological is not None else (("1",) if quick else scenarios)
+    chrono = tuple(sc for sc in chrono if sc in scenarios)
     tmp = Path(tempfile.mkdtemp(prefix="dsse-study-"))
     try:
         work = copy_folder(src, tmp / "year") if quick else src
@@ -144,7 +165,7 @@ def folder_study(
         timings = {"simulate_s": time.perf_counter() - t_start}
 
         jobs = [TrainJob(str(work), sc, study_config(arch, quick, budget_s, seed=seed),
-                         f"random {sc} {arch}") for sc in SCENARIOS for arch in ("pawnn", "p2n2")]
+                         f"random {sc} {arch}") for sc in scenarios for arch in ("pawnn", "p2n2")]
         jobs += [TrainJob(str(work), sc, study_config(arch, quick, budget_s, seed=seed,
                                                       split="chronological"),
                           f"chronological {sc} {arch}")
@@ -160,7 +181,7 @@ def folder_study(
         if fresh.steps > 3504:
             rows_fresh = np.sort(np.random.default_rng([seed, 5]).choice(
                 fresh.steps, size=3504, replace=False))
-        for sc in SCENARIOS:
+        for sc in scenarios:
             nets = {arch: done[f"random {sc} {arch}"] for arch in ("pawnn", "p2n2")}
             trained[sc] = nets
             ds = nets["p2n2"].dataset
@@ -182,6 +203,7 @@ def folder_study(
                                  - timings["train_s"])
         feeder = Feeder.load(work)
         results["conditions"] = cond.to_json()
+        results["skipped_scenarios"] = skipped
         results["truth"] = truth_summary(truth)
         results["fresh_truth"] = truth_summary(fresh)
         results["feeder"] = {"name": feeder.name, "nodes": feeder.n_nodes,
@@ -248,6 +270,8 @@ def ship_models(trained: dict[str, dict[str, TrainResult]], model_dir: str | Pat
     _, man = export(trained["1"]["p2n2"], model_dir, extra=info)
     out.append(man)
     for sc in ("2", "3"):
+        if sc not in trained:
+            continue
         name = trained[sc]["p2n2"].dataset.plan.scenario.name
         _, man = export(trained[sc]["p2n2"], model_dir, onnx_name=f"p2n2.{name}.onnx",
                         manifest_name=f"manifest.{name}.json", extra=info)
@@ -290,6 +314,8 @@ def render_folder_readme(res: dict[str, Any]) -> str:
              f"{meta.get('machine', '?')}). {f['nodes']} nodes, {f['buses']} buses, "
              f"{f['loads']} loads, PMUs at {', '.join(f['pmu_buses'])}.", ""]
     lines += condition_lines(res)
+    for sc, why in res.get("skipped_scenarios", {}).items():
+        lines += ["", f"Scenario {sc} is not run on this feeder: {why}"]
     lines += ["", "## Random 90/10 split", "", *_method_table(res["scenarios"])]
     lines += ["", "### Calibrated sigmas and auto", "", *_trust_lines(res["scenarios"])]
     lines += ["", "## Chronological split (train on January-November, test on December)", ""]

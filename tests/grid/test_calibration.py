@@ -86,6 +86,24 @@ def test_inverse_variance_prefers_the_precise_estimate() -> None:
     assert 1e-4 <= s[0] <= 1e-3
 
 
+def test_correlated_errors_give_the_worse_estimate_less_weight() -> None:
+    """Least variance for correlated errors: checked against the weights' empirical optimum."""
+    rng = np.random.default_rng(5)
+    sa, sb, rho = 1e-3, 2e-3, 0.4
+    z = rng.standard_normal((200_000, 2))
+    ea = sa * z[:, 0]
+    eb = sb * (rho * z[:, 0] + np.sqrt(1 - rho ** 2) * z[:, 1])
+    x, _ = inverse_variance(ea, np.full_like(ea, sa), eb, np.full_like(eb, sb), rho)
+    grid = np.linspace(0.0, 1.0, 101)
+    best = grid[np.argmin([np.mean((w * ea + (1 - w) * eb) ** 2) for w in grid])]
+    wa = (sb ** 2 - rho * sa * sb) / (sa ** 2 + sb ** 2 - 2 * rho * sa * sb)
+    assert abs(best - wa) <= 0.02
+    assert np.mean(x ** 2) <= np.mean(ea ** 2)
+    # beyond sa / sb <= rho the worse estimate only adds its noise: weight zero
+    y, s = inverse_variance(np.ones(1), np.array([1e-3]), np.zeros(1), np.array([4e-3]), 0.5)
+    assert y[0] == 1.0 and s[0] == pytest.approx(1e-3)
+
+
 def test_a_state_never_seen_in_training_is_out_of_range_at_once() -> None:
     """Discrete states are exact: one step beyond the range is out, a noisy input is not."""
     cal = fit_calibration(np.random.default_rng(0).normal(0, 1e-4, (100, 2)),

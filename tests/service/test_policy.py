@@ -54,7 +54,7 @@ def test_auto_on_an_observable_snapshot(served: TestClient,
     assert doc["observable"] is True
     assert doc["reason"].startswith("observable: WLS from P2N2's estimate converged")
     if doc["method_used"] == "p2n2+wls":
-        assert "combined node by node by inverse variance" in doc["reason"]
+        assert "combined node by node by least variance" in doc["reason"]
         assert doc["warnings"] == []
     else:
         assert "no calibrated sigmas" in doc["reason"]
@@ -217,13 +217,20 @@ def _sig(feeder: Feeder, vm: float, s_vm: float, method: str, **kw: Any) -> Esti
                     sigma_vm_pu=np.full(n, s_vm), sigma_va_deg=np.full(n, 0.01), **kw)
 
 
-def test_choice_combines_by_inverse_variance(ieee123: Feeder) -> None:
-    fast = _sig(ieee123, 1.0, 1e-4, "p2n2", model={"arch": "p2n2"})
-    out = policy._choose(fast, _sig(ieee123, 1.002, 1e-3, "wls", wls=_diag()))
+def test_choice_combines_by_least_variance_for_correlated_errors(ieee123: Feeder) -> None:
+    rho = policy.ERROR_CORRELATION
+    fast = _sig(ieee123, 1.0, 1e-3, "p2n2", model={"arch": "p2n2"})
+    out = policy._choose(fast, _sig(ieee123, 1.002, 1.2e-3, "wls", wls=_diag()))
     assert out.method == "p2n2+wls" and out.warnings == []
-    assert np.allclose(out.vm_pu, 1.0 + 0.002 / 101)
-    assert "P2N2's weight: median 0.990" in out.reason
+    wa = (1.44 - 1.2 * rho) / (1.0 + 1.44 - 2.4 * rho)
+    assert np.allclose(out.vm_pu, 1.0 + (1 - wa) * 0.002)
+    assert f"P2N2's weight: median {wa:.3f}" in out.reason
     assert out.wls is not None and out.model == {"arch": "p2n2"}
+    # a WLS sigma ten times P2N2's adds nothing when their errors are correlated
+    out = policy._choose(_sig(ieee123, 1.0, 1e-4, "p2n2"),
+                         _sig(ieee123, 1.002, 1e-3, "wls", wls=_diag()))
+    assert out.method == "p2n2+wls" and np.allclose(out.vm_pu, 1.0)
+    assert np.allclose(out.sigma_vm_pu, 1e-4)
 
 
 def test_choice_wls_when_the_estimates_disagree(ieee123: Feeder) -> None:
@@ -261,7 +268,7 @@ def test_choice_chi2_failed_warns(ieee123: Feeder) -> None:
 def test_choice_keeps_p2n2_where_wls_has_no_sigma(ieee123: Feeder) -> None:
     """A WLS sigma of zero is a missing figure, not certainty: those nodes keep P2N2's."""
     fast = _sig(ieee123, 1.0, 1e-3, "p2n2", model={"arch": "p2n2"})
-    w = _sig(ieee123, 1.002, 2e-3, "wls", wls=_diag())
+    w = _sig(ieee123, 1.002, 1.2e-3, "wls", wls=_diag())
     missing = np.arange(ieee123.n_nodes) % 3 == 0
     w.sigma_vm_pu[missing] = 0.0  # type: ignore[index]
     w.sigma_va_deg[missing] = 0.0  # type: ignore[index]
@@ -269,9 +276,11 @@ def test_choice_keeps_p2n2_where_wls_has_no_sigma(ieee123: Feeder) -> None:
     assert out.method == "p2n2+wls"
     assert np.allclose(out.vm_pu[missing], 1.0)
     assert np.allclose(out.sigma_vm_pu[missing], 1e-3)  # type: ignore[index]
-    assert np.allclose(out.vm_pu[~missing], 1.0 + 0.002 / 5)  # weights 4:1
+    rho = policy.ERROR_CORRELATION
+    wa = (1.44 - 1.2 * rho) / (1.0 + 1.44 - 2.4 * rho)
+    assert np.allclose(out.vm_pu[~missing], 1.0 + (1 - wa) * 0.002)
     assert np.all(out.sigma_vm_pu > 0)  # type: ignore[operator]
-    assert "P2N2's weight: median 0.800" in out.reason
+    assert f"P2N2's weight: median {wa:.3f}" in out.reason
     assert f"{int(missing.sum())} node(s) without a WLS sigma keep P2N2's answer" in out.reason
 
 
