@@ -328,12 +328,14 @@ draw; beyond 4 in 1 of 16,000 snapshots that are fine."""
 
 
 ERROR_CORRELATION = 0.5
-"""Correlation ``auto`` assumes between P2N2's and WLS's magnitude errors at a node. Both
-read the same PMU magnitudes, which set the feeder's voltage level, so their errors share
-that noise: measured on held-out field snapshots of IEEE 123 (scenario 1), the median
-correlation over nodes is RHO_MEASURED. With independent errors assumed (inverse variance) a
-WLS carrying 14 % of the weight made the answer up to 16 % worse than P2N2 alone; with the
-correlation, WLS gets weight only where its sigma is within 1 / ρ of P2N2's."""
+"""Correlation ``auto`` assumes between P2N2's and WLS's errors at a node. Both read the
+same PMU magnitudes, which set the feeder's voltage level, so their errors share that
+noise. Assuming them independent (plain inverse variance) was measured to cost accuracy:
+on the IEEE 123 field feeder (``--quick`` study, scenario 1) WLS's sigmas were about 2.4
+times P2N2's, it took 14 % of the weight, and on single snapshots the combination came out
+up to 2x worse than P2N2 alone; on IEEE 13 (field conditions) ``auto`` was 1.16 x P2N2's
+nu. With the correlation, WLS gets weight only where its sigma is below ``1 / ρ`` (twice)
+P2N2's."""
 
 
 def _wls_sigma_known(w: Estimate) -> np.ndarray:
