@@ -5,13 +5,16 @@ snapshot makes the feeder observable, WLS then runs from P2N2's estimate as its 
 The answer is the better of what is known, with the reason saying which and why:
 
 - WLS converged and passed the chi-square test, P2N2's inputs inside its training range:
-  both estimates combined node by node by inverse variance (P2N2's calibrated sigmas
-  against WLS's covariance), ``method_used`` ``p2n2+wls``. The combination is never
+  both estimates combined node by node with the least-variance weights for correlated
+  errors (P2N2's calibrated sigmas against WLS's covariance, correlation
+  :data:`ERROR_CORRELATION`), ``method_used`` ``p2n2+wls``. The combination is never
   worse than the better of the two where their sigmas are right, and its sigma is the
   bound for fully correlated errors.
 - some P2N2 input outside its training range (the network extrapolates): its sigmas are
   widened (:mod:`grid.calibration`); where WLS then weighs more (P2N2's median weight
-  below one half), or failed its chi-square test, WLS answers alone, carrying P2N2's
+  below one half), or failed its chi-square test, or the input is a discrete state the
+  network never saw (a switch position: another network configuration, which WLS models
+  through the state's admittance), WLS answers alone, carrying P2N2's
   ``input_out_of_range`` warnings (and ``wls_chi2_failed`` if so); else the combination
   does, with the warnings.
 - the two disagree beyond their sigmas (:data:`DISAGREE_Z`): WLS answers, with an
@@ -247,6 +250,10 @@ def _choose(fast: Outcome, w: Outcome) -> Outcome:
     out_of_range = [x for x in fast.warnings if x.get("code") == "input_out_of_range"]
     range_note = (f"; {len(out_of_range)} input(s) outside the model's training range, its "
                   "sigmas widened" if out_of_range else "")
+    states = [x["input"] for x in out_of_range if x.get("state")]
+    if states:
+        range_note += (f" (state(s) never seen in training: {', '.join(states)}; the network "
+                       "has not learned this configuration)")
     if isinstance(w, NotObservableError):
         fast.observable = False
         fast.reason = (f"not observable: {_nodes(w.nodes)} cannot be estimated by WLS; P2N2 "
@@ -274,7 +281,7 @@ def _choose(fast: Outcome, w: Outcome) -> Outcome:
     iters = f" in {diag.iterations} iterations" if diag is not None else ""
     have_sigmas = not (fast.sigma_vm_pu is None or fast.sigma_va_deg is None
                        or w.sigma_vm_pu is None or w.sigma_va_deg is None)
-    if out_of_range and (chi2_failed or not have_sigmas
+    if out_of_range and (chi2_failed or not have_sigmas or bool(states)
                          or _p2n2_weight(fast, w) < 0.5):
         # the network extrapolates: WLS, which needs no training range, carries the answer
         w.warnings = list(fast.warnings) + w.warnings
@@ -283,6 +290,10 @@ def _choose(fast: Outcome, w: Outcome) -> Outcome:
         w.reason = (f"{len(out_of_range)} input(s) outside P2N2's training range (first "
                     f"{first['input']}, {first['excess_sigmas']:.1f} training standard "
                     f"deviations out): WLS answered (converged{iters})" + _chi2_note(w))
+        if states:
+            w.reason = (f"state(s) never seen in P2N2's training ({', '.join(states)}): the "
+                        f"network has not learned this configuration; WLS answered at the "
+                        f"reported state (converged{iters})" + _chi2_note(w))
         return w
     if chi2_failed:
         fast.observable = True
@@ -316,36 +327,75 @@ be right. WLS's error is mostly common to every node, so the median is about one
 draw; beyond 4 in 1 of 16,000 snapshots that are fine."""
 
 
+ERROR_CORRELATION = 0.5
+"""Correlation ``auto`` assumes between P2N2's and WLS's errors at a node. Both read the
+same PMU magnitudes, which set the feeder's voltage level, so their errors share that
+noise. Assuming them independent (plain inverse variance) was measured to cost accuracy:
+on the IEEE 123 field feeder (``--quick`` study, scenario 1) WLS's sigmas were about 2.4
+times P2N2's, it took 14 % of the weight, and on single snapshots the combination came out
+up to 2x worse than P2N2 alone; on IEEE 13 (field conditions) ``auto`` was 1.16 x P2N2's
+nu. With the correlation, WLS gets weight only where its sigma is below ``1 / ρ`` (twice)
+P2N2's."""
+
+
+def _wls_sigma_known(w: Estimate) -> np.ndarray:
+    """Nodes whose WLS standard deviations are usable (finite and positive).
+
+    A WLS sigma of zero from noisy measurements is not a certainty but a missing figure;
+    inverse-variance weighting would hand such a node to WLS alone. Where it is missing
+    the node keeps P2N2's answer (and its sigma), and it takes no part in the weight and
+    disagreement medians.
+    """
+    sv, sa = np.asarray(w.sigma_vm_pu, dtype=float), np.asarray(w.sigma_va_deg, dtype=float)
+    return np.isfinite(sv) & (sv > 0) & np.isfinite(sa) & (sa > 0)
+
+
 def _disagreement(fast: Estimate, w: Estimate) -> float:
     """Median over nodes of the magnitude difference in combined standard deviations."""
-    s = np.sqrt(np.square(fast.sigma_vm_pu) + np.square(w.sigma_vm_pu))  # type: ignore[arg-type]
-    return float(np.median(np.abs(fast.vm_pu - w.vm_pu) / s))
+    ok = _wls_sigma_known(w)
+    if not ok.any():
+        return 0.0
+    s = np.sqrt(np.square(fast.sigma_vm_pu[ok]) + np.square(w.sigma_vm_pu[ok]))  # type: ignore[index]
+    return float(np.median(np.abs(fast.vm_pu[ok] - w.vm_pu[ok]) / s))
 
 
 def _p2n2_weight(fast: Estimate, w: Estimate) -> float:
     """The median over nodes of P2N2's inverse-variance weight against WLS."""
-    vf, vw = np.square(fast.sigma_vm_pu), np.square(w.sigma_vm_pu)  # type: ignore[arg-type]
-    return float(np.median(vw / (vf + vw)))
+    ok = _wls_sigma_known(w)
+    if not ok.any():
+        return 1.0
+    sf, sw = fast.sigma_vm_pu[ok], w.sigma_vm_pu[ok]  # type: ignore[index]
+    c = ERROR_CORRELATION * sf * sw
+    return float(np.median(np.clip((sw ** 2 - c) / (sf ** 2 + sw ** 2 - 2 * c), 0.0, 1.0)))
 
 
 def _combined(fast: Estimate, w: Estimate, passed: str) -> Estimate:
-    """P2N2's and WLS's answers combined node by node by inverse variance."""
+    """P2N2's and WLS's answers combined node by node (least variance, correlated errors)."""
+    ok = _wls_sigma_known(w)
     vm, sv = inverse_variance(fast.vm_pu, fast.sigma_vm_pu, w.vm_pu,  # type: ignore[arg-type]
-                              w.sigma_vm_pu)  # type: ignore[arg-type]
+                              np.where(ok, w.sigma_vm_pu, 1.0),  # type: ignore[arg-type]
+                              ERROR_CORRELATION)
     wa, va_w = w.va_deg, fast.va_deg
     d_va = (va_w - wa + 180.0) % 360.0 - 180.0  # P2N2's angle relative to WLS's
     d, sa = inverse_variance(d_va, fast.sigma_va_deg, np.zeros_like(wa),  # type: ignore[arg-type]
-                             w.sigma_va_deg)  # type: ignore[arg-type]
+                             np.where(ok, w.sigma_va_deg, 1.0),  # type: ignore[arg-type]
+                             ERROR_CORRELATION)
     va = (wa + d + 180.0) % 360.0 - 180.0
+    if not ok.all():
+        vm, sv = np.where(ok, vm, fast.vm_pu), np.where(ok, sv, fast.sigma_vm_pu)
+        va, sa = np.where(ok, va, fast.va_deg), np.where(ok, sa, fast.sigma_va_deg)
     share = _p2n2_weight(fast, w)
     return Estimate(
         feeder=w.feeder, v_pu=None, method=COMBINED, sigma_vm_pu=sv, sigma_va_deg=sa,  # type: ignore[arg-type]
         observable=True, wls=w.wls, model=fast.model, imputed=fast.imputed,
         ignored=fast.ignored, warnings=list(fast.warnings) + list(w.warnings),
         polar=(vm, va),
-        reason=(f"observable: {passed}; P2N2 and WLS combined node by node by inverse "
+        reason=(f"observable: {passed}; P2N2 and WLS combined node by node by least "
                 f"variance (P2N2's weight: median {share:.3f}, its calibrated sigmas against "
-                "WLS's covariance)"))
+                f"WLS's covariance, errors correlated {ERROR_CORRELATION:g})"
+                + ("" if ok.all() else
+                                      f"; {int((~ok).sum())} node(s) without a WLS sigma "
+                                      "keep P2N2's answer")))
 
 
 def _warn_chi2(est: Estimate) -> None:
