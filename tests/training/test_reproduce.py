@@ -15,7 +15,7 @@ def quick_run(tmp_path_factory):
 
     out = tmp_path_factory.mktemp("reports")
     reproduce(out_dir=out, feeder_dss=FEEDER_DSS, model_dir=ROOT / "models" / "ieee123",
-              quick=True, ship=False, progress=False)
+              quick=True, ship=False, progress=False, field=False)
     return out
 
 
@@ -59,3 +59,40 @@ def test_report_and_figures(quick_run):
         png = quick_run / name
         assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
         assert png.stat().st_size > 10_000
+
+
+@pytest.fixture(scope="module")
+def folder_run(tmp_path_factory):
+    """The whole study on a small imported field feeder (regulator, LTC, capacitor, switch)."""
+    pytest.importorskip("opendssdirect", reason="the feeder is imported with OpenDSS")
+    from tests.feeders import write_field_feeder
+    from training.conditions import Conditions, save_conditions
+    from training.opendss import import_feeder, write_feeder
+    from training.study import reproduce_folder
+
+    folder = tmp_path_factory.mktemp("models") / "field"
+    src = write_field_feeder(tmp_path_factory.mktemp("src"))
+    write_feeder(import_feeder(src, ["sourcebus", "m1"], name="field"), folder)
+    save_conditions(folder, Conditions.field())
+    out = tmp_path_factory.mktemp("report")
+    reproduce_folder(folder, out, quick=True, progress=False)
+    return folder, out
+
+
+def test_the_study_runs_on_any_folder(folder_run):
+    folder, out = folder_run
+    assert not (folder / "truth").exists()  # a quick run leaves the folder as it was
+    res = json.loads((out / "results.json").read_text())
+    assert res["conditions"]["source"] == "profile" and res["conditions"]["controls"] == "static"
+    assert set(res["scenarios"]) == {"1", "2"} and "3" in res["skipped_scenarios"]
+    assert set(res["chronological"]) == {"1"} and set(res["fresh_seed"]) == {"1", "2"}
+    for key in ("scenarios", "chronological", "fresh_seed"):
+        for sc, by in res[key].items():
+            assert {"mean", "ridge", "wls", "pawnn", "p2n2", "auto"} <= set(by), (key, sc)
+            assert by["p2n2"]["nu"] < by["mean"]["nu"] / 2, (key, sc)
+            assert 0.7 < by["p2n2"]["coverage_90"] <= 1.0, (key, sc)
+            assert by["wls"]["nu"] > 0 and by["wls"]["estimated"] >= 0.95 * by["wls"]["tried"]
+            assert by["auto"]["estimated"] == by["auto"]["tried"]
+    assert res["truth"]["taps_changes"] > 0  # the controls acted
+    text = (out / "README.md").read_text()
+    assert "A fresh-seed year" in text and "Against the goals" in text
