@@ -1595,7 +1595,6 @@ class SparseWlsEstimator(WlsEstimator):
     """
 
     _LNR_ROWS = 24  # rows whose normalized residual is computed
-    _COV_CHUNK = 256
 
     def _build(self, layout: Sequence[MeasurementLike]) -> None:
         f = self.feeder
@@ -1919,12 +1918,19 @@ class SparseWlsEstimator(WlsEstimator):
         if not self.options.covariance:
             return out
         lu = sol.factor
+        reduced = None
         if n <= _SPARSE_SIGMA_MAX_NODES:
-            out["svm"], out["sva"] = self._node_sigmas(lu, v)
+            reduced = self._reduced_covariance(sol.h)
+            out["svm"], out["sva"] = self._node_sigmas(reduced, v)
         ok_rows = np.flatnonzero((weight > 0) & (self.row_meas >= 0))
         if len(ok_rows):
             top = ok_rows[np.argsort(-np.abs(sol.r[ok_rows]))[:self._LNR_ROWS]]
-            omega = lu.residual_variance(top)
+            if reduced is not None:
+                hn, chol = reduced
+                y = sla.solve_triangular(chol, hn[top].T, lower=True, check_finite=False)
+                omega = 1.0 - np.einsum("ij,ij->j", y, y)
+            else:
+                omega = lu.residual_variance(top)
             good = omega > self.options.omega_min
             if good.any():
                 rn = np.where(good, np.abs(sol.r[top]) / np.sqrt(np.where(good, omega, 1.0)),
@@ -1934,22 +1940,36 @@ class SparseWlsEstimator(WlsEstimator):
                 out["lnr_meas"] = int(self.row_meas[top[i]])
         return out
 
-    def _node_sigmas(self, lu: _ScaledLU, v: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Every node's magnitude and angle standard deviation: solves for its columns."""
+    @cached_property
+    def _kirchhoff_null(self) -> np.ndarray:
+        """An orthonormal basis of the states that keep Kirchhoff's law (real form).
+
+        The same for every snapshot of the estimator (its layout and feeder state).
+        """
+        return sla.null_space(self.c_real.toarray())
+
+    def _reduced_covariance(self, h: sp.csr_matrix) -> tuple[np.ndarray, np.ndarray]:
+        """The Jacobian on the Kirchhoff-keeping states and its gain's Cholesky factor.
+
+        ``Cov(x) = N (N^T H^T H N)^-1 N^T`` for the basis ``N``. Taken from the augmented
+        system instead, the covariance is the difference of two terms of the order of
+        the Kirchhoff rows' weight (1e16 against 1), and came out with the wrong sign
+        for a quarter of the IEEE 123 reference feeder's nodes.
+        """
+        hn = np.asarray(h @ self._kirchhoff_null)
+        return hn, np.linalg.cholesky(hn.T @ hn)
+
+    def _node_sigmas(self, reduced: tuple[np.ndarray, np.ndarray], v: np.ndarray
+                     ) -> tuple[np.ndarray, np.ndarray]:
+        """Every node's magnitude and angle standard deviation from the reduced gain."""
         n = self.net.n
-        crr = np.empty(n)
-        cii = np.empty(n)
-        cri = np.empty(n)
-        step = self._COV_CHUNK
-        for a in range(0, n, step):
-            nodes = np.arange(a, min(a + step, n))
-            cols = np.empty(2 * len(nodes), dtype=int)
-            cols[0::2], cols[1::2] = 2 * nodes, 2 * nodes + 1
-            z = lu.covariance_columns(cols)
-            k = np.arange(len(nodes))
-            crr[nodes] = z[2 * nodes, 2 * k]
-            cii[nodes] = z[2 * nodes + 1, 2 * k + 1]
-            cri[nodes] = z[2 * nodes, 2 * k + 1]
+        _hn, chol = reduced
+        nv = self._kirchhoff_null[:2 * n]
+        y = sla.solve_triangular(chol, nv.T, lower=True, check_finite=False)
+        yr, yi = y[:, 0::2], y[:, 1::2]
+        crr = np.einsum("ij,ij->j", yr, yr)
+        cii = np.einsum("ij,ij->j", yi, yi)
+        cri = np.einsum("ij,ij->j", yr, yi)
         vabs = np.maximum(np.abs(v), 1e-12)
         c, s = v.real / vabs, v.imag / vabs
         svm = np.sqrt(np.maximum(c * c * crr + 2 * c * s * cri + s * s * cii, 0.0))

@@ -438,3 +438,14 @@ def test_structured_gain_is_the_default_and_exact_is_an_option(ieee123, truth123
     ex = wls.estimator_for(ieee123, ms, wls.WlsOptions(gain="exact"))
     sol = ex._solve(snap, ex._start(snap, None), w)
     assert not isinstance(sol.factor, wls._StructuredGain)
+
+
+def test_sparse_formulation_sigmas_are_the_reduced_ones(ieee123, truth123):
+    """Both formulations' node sigmas are the same WLS covariance (all positive)."""
+    plan = make_plan(ieee123, load_scenario("1"))
+    ms = snapshot(plan, truth123, 1, np.random.default_rng(21))
+    red = estimate_wls(ieee123, ms, gain="exact")
+    spa = estimate_wls(ieee123, ms, formulation="sparse")
+    assert (spa.sigma_vm_pu > 0).all() and (spa.sigma_va_deg > 0).all()
+    assert np.allclose(spa.sigma_vm_pu, red.sigma_vm_pu, rtol=2e-3)
+    assert np.allclose(spa.sigma_va_deg, red.sigma_va_deg, rtol=2e-3)
