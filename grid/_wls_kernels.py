@@ -357,14 +357,3 @@ def structured_solve(rhs: np.ndarray, b_idx: np.ndarray, a_idx: np.ndarray, inv:
     for j in range(na):
         out[a_idx[j]] = xa[j]
 
-
-@njit(cache=True)
-def max_abs_matvec(t: np.ndarray, v: np.ndarray) -> float:
-    """``max |t v|`` over the rows (complex)."""
-    best = 0.0
-    for i in range(t.shape[0]):
-        acc = 0j
-        for j in range(t.shape[1]):
-            acc += t[i, j] * v[j]
-        best = max(best, abs(acc))
-    return best

@@ -1370,7 +1370,7 @@ class WlsEstimator:
             dx = fac.solve(g_nl)
             if not np.isfinite(dx).all():
                 return None
-            step = _wls_kernels.max_abs_matvec(self.tv, dx.view(complex))
+            step = float(np.abs(self.tv @ dx.view(complex)).max())
             if step < opts.tolerance_pu:
                 x += dx
                 break
