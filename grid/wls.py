@@ -165,7 +165,7 @@ _CHORD_STEP_PU = 1e-4
 # the structured gain is kept once the update is below this (its rate is its own: what it
 # leaves out, not how far its point is from the answer)
 _STRUCTURED_KEEP_PU = 1e-3
-_ANDERSON_MEMORY = 3  # updates the kept-gain iteration of the structured gain mixes
+_ANDERSON_MEMORY = 8  # updates the kept-gain iteration of the structured gain mixes
 _START_SWEEPS = 2  # current-voltage sweeps of the start (a rough power flow)
 _UNOBSERVABLE_SIGMA_PU = 0.1  # a node whose sigma would exceed this cannot be estimated
 # A Jacobi-scaled gain eigenvalue below this share of the largest is an exact null
