@@ -18,10 +18,13 @@ RUN useradd --system --uid 10001 --user-group --no-create-home --shell /usr/sbin
 COPY --from=build /opt/venv /opt/venv
 WORKDIR /app
 COPY models ./models
+# NUMBA_CACHE_DIR: the WLS kernels compile once (some seconds) and are cached where the
+# non-root user can write; later processes (the estimation worker) load them
 ENV PATH=/opt/venv/bin:$PATH \
     DSSE_MODELS_DIR=/app/models \
     PYTHONUNBUFFERED=1 \
-    PYTHONDONTWRITEBYTECODE=1
+    PYTHONDONTWRITEBYTECODE=1 \
+    NUMBA_CACHE_DIR=/tmp/numba-cache
 USER dsse
 EXPOSE 8000
 HEALTHCHECK --interval=30s --timeout=3s --start-period=30s --retries=3 \
