@@ -167,6 +167,7 @@ _CHORD_STEP_PU = 1e-4
 _STRUCTURED_KEEP_PU = 1e-3
 _ANDERSON_MEMORY = 8  # updates the kept-gain iteration of the structured gain mixes
 _START_SWEEPS = 2  # current-voltage sweeps of the start (a rough power flow)
+_DIVERGED_PU = 10.0  # a node voltage update this large: Gauss-Newton diverged
 _UNOBSERVABLE_SIGMA_PU = 0.1  # a node whose sigma would exceed this cannot be estimated
 # A Jacobi-scaled gain eigenvalue below this share of the largest is an exact null
 # direction: those sit at round-off (~1e-16), while directions the measurements see only
@@ -505,12 +506,10 @@ class _Partition:
     ent_pos: np.ndarray  # each kept entry's position in blk_rows
     ent_on_b: np.ndarray  # kept entries whose element is a b block (a mask)
     ent_a_col: np.ndarray  # per kept entry: a-local complex column of its element, or -1
-    agg: sp.csr_matrix  # block rows x kept entries: sums a row's entries
     ent_dtv_a: np.ndarray  # the kept entries' element-voltage rows over the a columns
     nblk: int  # b blocks
     on_rows: np.ndarray  # block rows that have a b block
     blk_of: np.ndarray  # ... and its block
-    sel: np.ndarray  # (on_rows, nblk) 0/1: which block each of those rows is on
     n_nodes: int
     tv_sq: np.ndarray  # (3 nodes, nblk): a^2, b^2, ab of the node rows over the b blocks
     tv_b32: np.ndarray  # node-voltage rows (every Re row, then every Im) over b, float32
@@ -558,12 +557,10 @@ class _StructuredGain:
         if min_pivot < 0:
             raise np.linalg.LinAlgError("a load's power rows do not determine its current")
         self.inv = inv
-        self.i00, self.i01, self.i11 = inv[:, 0], inv[:, 1], inv[:, 2]
         d_b = d[:, part.b_idx]
         d_a = d[:, part.a_idx]
         self.d_b, self.d_a = d_b, d_a
         kb = self.apply_binv(d_b)
-        self.kb = kb
         lm = np.linalg.cholesky(np.eye(len(d_b)) + kb @ d_b.T)
         self.lm = lm
         self.kt = sla.blas.dtrsm(1.0, lm, kb, lower=1)
@@ -643,10 +640,6 @@ class _StructuredGain:
                                         self.inv, self.kt, self._hb_times(self.x) - self.ha,
                                         self.ls, out)
         return out
-
-
-def _row_dots(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    return np.einsum("ij,ij->i", a, b)
 
 
 # --- one measurement set ------------------------------------------------------------------
@@ -1098,13 +1091,10 @@ class WlsEstimator:
             prev_step, step = step, float(np.abs(self.tv @ dx.view(complex)).max())
             if step < opts.tolerance_pu:
                 break
-            if step > 10.0:
-                raise ConvergenceError(
-                    f"WLS diverged at iteration {it}: a node voltage moved {step:.3g} p.u.")
+            if step > _DIVERGED_PU:
+                raise _diverged(it, step)
         else:
-            raise ConvergenceError(
-                f"WLS did not converge in {opts.max_iterations} iterations (last update "
-                f"{step:.3g} p.u. > tolerance {opts.tolerance_pu:g} p.u.)")
+            raise _not_converged(opts, step)
         # the last update is below tolerance: the last iterate's Jacobian holds at the
         # solution, and its residual carried over linearly, to second order in the update
         h = np.vstack([h_lin, h_nl])
@@ -1206,9 +1196,6 @@ class WlsEstimator:
         self.ent_row = np.concatenate([r_pw, r_pw + 1, r_sp, r_sp])
         self.ent_el = np.concatenate([self.pw_el, self.pw_el, np.repeat(self.split_a, 2),
                                       np.repeat(self.split_b, 2)]).astype(int)
-        self.ent_to_el = sp.csr_matrix(
-            (np.ones(len(self.ent_el)), (self.ent_el, np.arange(len(self.ent_el)))),
-            shape=(net.ne, len(self.ent_el)))
         el_load = np.full(net.ne, -1)
         for k, els in enumerate(net.load_elements):
             el_load[els] = k
@@ -1259,12 +1246,8 @@ class WlsEstimator:
             a_cplx=a_cplx, blk_rows=blk_rows, row_blk=row_blk, ent_keep=ent_keep,
             ent_pos=ent_pos, ent_on_b=on_b,
             ent_a_col=np.where(on_b, -1, a_of_col[self.ns + ent_el]),
-            agg=sp.csr_matrix((np.ones(len(ent_keep)), (ent_pos, np.arange(len(ent_keep)))),
-                              shape=(len(blk_rows), len(ent_keep))),
             ent_dtv_a=self.dtv[ent_el][:, a_cplx], nblk=len(b_cplx),
             on_rows=np.flatnonzero(row_blk >= 0), blk_of=row_blk[row_blk >= 0],
-            sel=(row_blk[row_blk >= 0][:, None] == np.arange(len(b_cplx))[None, :]
-                 ).astype(float),
             n_nodes=net.n,
             tv_sq=np.vstack([self.tv[:, b_cplx].real ** 2, self.tv[:, b_cplx].imag ** 2,
                              -self.tv[:, b_cplx].real * self.tv[:, b_cplx].imag]),
@@ -1375,13 +1358,10 @@ class WlsEstimator:
                 x += dx
                 break
             x = self._anderson(x, dx, xs, fs)
-            if step > 10.0:
-                raise ConvergenceError(
-                    f"WLS diverged at iteration {it}: a node voltage moved {step:.3g} p.u.")
+            if step > _DIVERGED_PU:
+                raise _diverged(it, step)
         else:
-            raise ConvergenceError(
-                f"WLS did not converge in {opts.max_iterations} iterations (last update "
-                f"{step:.3g} p.u. > tolerance {opts.tolerance_pu:g} p.u.)")
+            raise _not_converged(opts, step)
         # the last update is small: the residual carried over linearly
         r = np.concatenate([r_lin, r_nl])
         npw = len(self.power_meas)
@@ -1827,13 +1807,10 @@ class SparseWlsEstimator(WlsEstimator):
             if (it > 2 and max(step, prev_step) < _STALL_TOLERANCES * opts.tolerance_pu
                     and step > 0.5 * prev_step):
                 break  # the updates no longer shrink: the augmented solve's round-off floor
-            if step > 10.0:
-                raise ConvergenceError(
-                    f"WLS diverged at iteration {it}: a node voltage moved {step:.3g} p.u.")
+            if step > _DIVERGED_PU:
+                raise _diverged(it, step)
         else:
-            raise ConvergenceError(
-                f"WLS did not converge in {opts.max_iterations} iterations (last update "
-                f"{step:.3g} p.u. > tolerance {opts.tolerance_pu:g} p.u.)")
+            raise _not_converged(opts, step)
         r = r - h @ dx
         dof = int((weight > 0).sum()) - self.n_state
         return _Solution(u=x, iterations=it, objective=float(r @ r), dof=dof,
@@ -2067,6 +2044,16 @@ def make_estimator(feeder: Feeder, layout: Sequence[MeasurementLike],
                                         or _has_stiff_branch(feeder)))
     cls = SparseWlsEstimator if sparse else WlsEstimator
     return cls(feeder, layout, opts, state)
+
+
+def _diverged(it: int, step: float) -> ConvergenceError:
+    return ConvergenceError(f"WLS diverged at iteration {it}: a node voltage moved "
+                            f"{step:.3g} p.u.")
+
+
+def _not_converged(opts: WlsOptions, step: float) -> ConvergenceError:
+    return ConvergenceError(f"WLS did not converge in {opts.max_iterations} iterations (last "
+                            f"update {step:.3g} p.u. > tolerance {opts.tolerance_pu:g} p.u.)")
 
 
 @lru_cache(maxsize=4096)
