@@ -26,13 +26,14 @@ REPEATS = 5
 _COV_MAX_NODES = 1000
 
 
-def _one(folder: Path) -> dict[str, Any]:
-    import opendssdirect as dss
-    from threadpoolctl import threadpool_limits
+def nominal_snapshot(folder: Path) -> tuple[Any, Any, list[Any]]:
+    """A feeder folder's power flow at its nominal loads and a noisy scenario-1 snapshot.
 
+    Returns:
+        ``(feeder, power_flow, measurements)``.
+    """
     from grid.feeder import Feeder
     from grid.measurements import load_scenario, make_plan
-    from grid.wls import estimator_for
     from training.opendss import PowerFlow
 
     f = Feeder.load(folder)
@@ -40,7 +41,16 @@ def _one(folder: Path) -> dict[str, Any]:
     pf.solve()
     plan = make_plan(f, load_scenario("1"))
     _v, vals, sig = pf.sample(plan, np.random.default_rng(7))
-    ms = plan.to_measurements(vals, sig)
+    return f, pf, plan.to_measurements(vals, sig)
+
+
+def _one(folder: Path) -> dict[str, Any]:
+    import opendssdirect as dss
+    from threadpoolctl import threadpool_limits
+
+    from grid.wls import estimator_for
+
+    f, pf, ms = nominal_snapshot(folder)
     pf_ms = []
     p0 = np.array([ld.kw for ld in f.loads])
     q0 = np.array([ld.kvar for ld in f.loads])

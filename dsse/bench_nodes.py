@@ -37,17 +37,11 @@ def wls_row(folder: Path) -> dict[str, Any]:
     """One feeder folder's WLS times (default options and without covariance)."""
     from threadpoolctl import threadpool_limits
 
-    from grid.feeder import Feeder
-    from grid.measurements import load_scenario, make_plan
+    from dsse.bench_feeders import nominal_snapshot
     from grid.wls import estimate_wls, estimator_for
-    from training.opendss import PowerFlow
 
-    f = Feeder.load(folder)
-    pf = PowerFlow(f)
-    pf.solve()
-    plan = make_plan(f, load_scenario("1"))
-    _v, vals, sig = pf.sample(plan, np.random.default_rng(7))
-    ms = parsed(plan.to_measurements(vals, sig))
+    f, _pf, listed = nominal_snapshot(folder)
+    ms = parsed(listed)
     repeats = REPEATS_LARGE if f.n_nodes > _LARGE_NODES else REPEATS
     row: dict[str, Any] = {"nodes": f.n_nodes}
     with threadpool_limits(1):

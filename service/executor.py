@@ -92,8 +92,8 @@ class EstimationPool:
         """Whole seconds until the queue has drained at the recent pace (at least 1)."""
         return max(1, math.ceil(self._pending * self._service_s / self.threads))
 
-    def submit(self, feeder: str, fn: Callable[..., T], *args: Any) -> Future[T]:
-        """Queue ``fn(*args)``.
+    def _admit(self, feeder: str) -> int:
+        """Count a job in, or refuse it when the queue is full; the jobs ahead of it.
 
         Raises:
             Overloaded: ``max_queue`` jobs already wait.
@@ -102,7 +102,17 @@ class EstimationPool:
             if self._pending >= self.threads + self.max_queue:
                 self.rejected += 1
                 raise Overloaded(feeder, self.waiting, self.retry_after_s())
+            ahead = self._pending
             self._pending += 1
+            return ahead
+
+    def submit(self, feeder: str, fn: Callable[..., T], *args: Any) -> Future[T]:
+        """Queue ``fn(*args)``.
+
+        Raises:
+            Overloaded: ``max_queue`` jobs already wait.
+        """
+        self._admit(feeder)
         try:
             fut = self._pool.submit(self._timed, fn, *args)
         except BaseException:
@@ -120,12 +130,7 @@ class EstimationPool:
         Raises:
             Overloaded: ``max_queue`` jobs already wait.
         """
-        with self._lock:
-            if self._pending >= self.threads + self.max_queue:
-                self.rejected += 1
-                raise Overloaded(feeder, self.waiting, self.retry_after_s())
-            ahead = self._pending
-            self._pending += 1
+        ahead = self._admit(feeder)
         t0 = time.perf_counter()
         try:
             fut = start()

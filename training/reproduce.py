@@ -45,6 +45,7 @@ from training.evaluate import (
 )
 from training.profiles import ProfileConfig
 from training.simulate import Truth, simulate
+from training.study import fitted_baselines
 from training.train import (
     QUICK,
     TrainJob,
@@ -205,7 +206,7 @@ def reproduce(
         res = evaluate_methods(ds1, replace(split, test=np.sort(rows1)), seed, trained[sc],
                                wls=False, rows=np.sort(rows1))
         # the baselines are fitted on the original year's training rows
-        base = _baselines_on(ds, split, ds1, np.sort(rows1), seed)
+        base = fitted_baselines(ds, split, ds1, np.sort(rows1), seed)
         res.update(base)
         results["unseen_profile_seed"][sc] = res
 
@@ -300,23 +301,6 @@ def field_study(field_dss: str | Path, model_dir: str | Path, tmp: Path, quick: 
     out: dict[str, Any] = {key: res[sec] for key, sec in FIELD_SECTIONS.items()}
     out["field_meta"] = {k: res[k] for k in ("conditions", "truth", "fresh_truth", "feeder",
                                              "steps", "wls_max", "timings", "seconds")}
-    return out
-
-
-def _baselines_on(ds: Dataset, split: Any, test_ds: Dataset, rows: np.ndarray, seed: int,
-                  ) -> dict[str, Any]:
-    from training.baselines import MeanBaseline, RidgeBaseline
-    from training.dataset import STREAM_TRAIN
-    from training.train import metrics, test_inputs
-
-    x = test_inputs(test_ds, rows, seed)
-    vm_t, va_t = test_ds.targets(rows)
-    tr_vm, tr_va = ds.targets(split.train)
-    vm, va = MeanBaseline.fit(tr_vm, tr_va).predict(x)
-    out = {"mean": metrics(vm, vm_t, va, va_t)}
-    xn_tr = ds.inputs(split.train, seed=seed, stream=STREAM_TRAIN, epoch=0, normalized=True)
-    vm, va = RidgeBaseline.fit(xn_tr, tr_vm, tr_va).predict(ds.normalize(x))
-    out["ridge"] = metrics(vm, vm_t, va, va_t)
     return out
 
 
