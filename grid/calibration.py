@@ -144,7 +144,7 @@ class Calibration:
         missing_scale_vm: factor of the magnitude sigmas by imputed load meters (index 0..K).
         missing_scale_va: the same for the angles.
         coverage: the calibrated coverage of ``±z σ``.
-        rows: validation snapshots used.
+        rows: residuals per node used (validation snapshots times noise draws).
         lo, hi, std: per input feature, the training range and standard deviation.
         voltage: per input feature, whether it is a voltage in p.u.
         state: per input feature, whether it is a discrete state (:data:`STATE_KINDS`).

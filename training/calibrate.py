@@ -27,6 +27,13 @@ from training.dataset import STREAM_TRAIN, STREAM_VAL, Dataset, Missing, Split
 MISSING_COUNTS = 10
 """Missing-meter counts the calibration fits a factor for (1..10, as the training draws)."""
 _CAL_EPOCH = 1  # validation draw 0 picked the best epoch; the calibration draws anew
+CAL_MIN_RESIDUALS = 4000
+"""The calibration draws the validation snapshots' noise this many times over at least
+(at most :data:`CAL_MAX_DRAWS` draws). A network's field error is almost all common to
+every node (the voltage level, read from the PMU magnitudes' noise), so a node's conformal
+quantile is no better than its count of snapshots; 225 validation snapshots of a quick year
+leave the 90 % quantile's coverage uncertain by ±0.02, and one draw missed it by 0.04."""
+CAL_MAX_DRAWS = 16
 
 
 def _run(onnx_path: Path, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -59,18 +66,27 @@ def calibrate(ds: Dataset, split: Split, seed: int, onnx_path: str | Path,
     """
     onnx_path = Path(onnx_path)
     rows = split.val
-    x0 = ds.inputs(rows, seed=seed, stream=STREAM_VAL, epoch=_CAL_EPOCH)
-    r_vm, r_va = _residuals(ds, onnx_path, rows, x0)
-    missing = []
-    if ds.n_loads_measured:
-        for k in range(1, min(MISSING_COUNTS, ds.n_loads_measured) + 1):
-            x = ds.inputs(rows, seed=seed, stream=STREAM_VAL, epoch=_CAL_EPOCH + k,
-                          missing=Missing(count=k))
-            missing.append((k, *_residuals(ds, onnx_path, rows, x)))
-    cal = fit_calibration(r_vm, r_va, missing)
+    draws = calibration_draws(rows.size)
+    counts = range(1, min(MISSING_COUNTS, ds.n_loads_measured) + 1)
+
+    def residuals(k: int) -> tuple[np.ndarray, np.ndarray]:
+        got = [_residuals(ds, onnx_path, rows,
+                          ds.inputs(rows, seed=seed, stream=STREAM_VAL,
+                                    epoch=_CAL_EPOCH + d * (MISSING_COUNTS + 1) + k,
+                                    missing=Missing(count=k) if k else None))
+               for d in range(draws)]
+        return np.concatenate([g[0] for g in got]), np.concatenate([g[1] for g in got])
+
+    r_vm, r_va = residuals(0)
+    cal = fit_calibration(r_vm, r_va, [(k, *residuals(k)) for k in counts])
     nf = ds.layout.n_features
     x_tr = ds.inputs(split.train, seed=seed, stream=STREAM_TRAIN, epoch=10_000)[:, :nf]
     return cal, x_tr.min(axis=0).astype(float), x_tr.max(axis=0).astype(float)
+
+
+def calibration_draws(n_rows: int) -> int:
+    """How many noise draws of ``n_rows`` validation snapshots the calibration takes."""
+    return max(1, min(CAL_MAX_DRAWS, -(-CAL_MIN_RESIDUALS // max(n_rows, 1))))
 
 
 def apply(doc: dict[str, Any], cal: Calibration, lo: np.ndarray, hi: np.ndarray) -> None:

@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 
 from tests.feeders import write_generated_feeder
+from training.calibrate import CAL_MAX_DRAWS, CAL_MIN_RESIDUALS, calibration_draws
 from training.dataset import Dataset, Missing
 from training.models import ModelConfig
 from training.train import TrainConfig, train
@@ -47,7 +48,9 @@ def test_export_writes_a_calibration_and_training_ranges(small) -> None:
     man = json.loads((folder / "manifest.json").read_text())
     cal = man["calibration"]
     n = res.dataset.feeder.n_nodes
-    assert cal["rows"] == res.split.val.size
+    # every validation snapshot, drawn as often as the calibration's residual count asks
+    assert cal["rows"] == calibration_draws(res.split.val.size) * res.split.val.size
+    assert cal["rows"] >= min(CAL_MIN_RESIDUALS, CAL_MAX_DRAWS * res.split.val.size)
     assert len(cal["sigma_vm_pu"]) == n and min(cal["sigma_vm_pu"]) > 0
     assert cal["missing_scale_vm"][0] == 1.0 and len(cal["missing_scale_vm"]) >= 2
     for item in man["inputs"]:
@@ -76,3 +79,9 @@ def test_served_sigmas_cover_the_test_snapshots(small) -> None:
     assert np.median(per_node) == pytest.approx(0.9, abs=0.06)
     # the calibration's own figure is not the test's: a sigma half as large misses
     assert coverage_share(vm - vm_t, sv / 2, Z_90)[0] < 0.75
+
+
+@pytest.mark.parametrize(("rows", "draws"), [(1, CAL_MAX_DRAWS), (225, CAL_MAX_DRAWS),
+                                             (2000, 2), (3154, 2), (4000, 1), (30000, 1)])
+def test_calibration_draws_fill_the_residual_count(rows, draws):
+    assert calibration_draws(rows) == draws
