@@ -92,6 +92,21 @@ def test_sparse_and_reduced_agree_on_a_feeder_both_take(field):
     assert spa.wls.degrees_of_freedom == red.wls.degrees_of_freedom
 
 
+def test_the_kirchhoff_basis_gives_the_covariance_of_an_orthonormal_one(field):
+    import scipy.linalg as sla
+
+    _v, ms = solved(field, {"crega": 5, "ltc": 1})
+    est = estimator_for(field, ms)
+    basis = est._kirchhoff_null
+    assert np.abs(est.c_real @ basis).max() < 1e-9
+    assert basis.shape[1] == est.c_real.shape[1] - np.linalg.matrix_rank(est.c_real.toarray())
+    a = est.estimate(ms)
+    est.__dict__["_kirchhoff_null"] = sla.null_space(est.c_real.toarray())
+    b = est.estimate(ms)
+    np.testing.assert_allclose(a.sigma_vm_pu, b.sigma_vm_pu, rtol=2e-3)
+    np.testing.assert_allclose(a.sigma_va_deg, b.sigma_va_deg, rtol=2e-3)
+
+
 def test_discrete_measurements_are_checked(field):
     body = {"measurements": [
         {"id": "t1", "type": "tap_position", "element": "RegControl.crega", "tap": 40},
