@@ -102,6 +102,8 @@ from __future__ import annotations
 
 import contextlib
 import math
+import os
+import sys
 import threading
 import time
 import warnings
@@ -386,6 +388,34 @@ class _Network:
 _NETWORKS: weakref.WeakKeyDictionary[Feeder, dict[FeederState, _Network]] = \
     weakref.WeakKeyDictionary()
 _LOCK = threading.RLock()  # the network cache is shared by the service's worker threads
+_STDOUT_LOCK = threading.Lock()
+
+
+@contextlib.contextmanager
+def _c_stdout_to_stderr() -> Any:
+    """C-level writes to stdout go to stderr meanwhile.
+
+    SuperLU's BLAS reports an exactly singular pivot (an unobservable snapshot) with
+    ``** On entry to DTRSV parameter number 6 had an illegal value`` on the process's
+    stdout, which corrupted the JSON that ``dsse evaluate`` and ``dsse estimate`` print
+    there; the error itself is raised as ``NotObservableError``.
+    """
+    fd, err = 1, 2  # the C library writes to the process's descriptor 1, whatever sys.stdout is
+    with _STDOUT_LOCK:
+        with contextlib.suppress(AttributeError, OSError, ValueError):
+            sys.stdout.flush()
+        try:
+            saved = os.dup(fd)
+        except OSError:  # no descriptor 1 (a daemon): nothing to keep clean
+            saved = -1
+        try:
+            if saved >= 0:
+                os.dup2(err, fd)
+            yield
+        finally:
+            if saved >= 0:
+                os.dup2(saved, fd)
+                os.close(saved)
 _NETWORKS_PER_FEEDER = 16
 
 
@@ -1854,7 +1884,8 @@ class SparseWlsEstimator(WlsEstimator):
         a = sp.csc_matrix((coo.data * d[coo.row] * d[coo.col], (coo.row, coo.col)),
                           shape=kkt.shape)
         try:
-            lu = spla.splu(a)
+            with _c_stdout_to_stderr():
+                lu = spla.splu(a)
         except RuntimeError:
             raise NotObservableError(self._null_nodes(kkt)) from None
         if check:

@@ -449,3 +449,15 @@ def test_sparse_formulation_sigmas_are_the_reduced_ones(ieee123, truth123):
     assert (spa.sigma_vm_pu > 0).all() and (spa.sigma_va_deg > 0).all()
     assert np.allclose(spa.sigma_vm_pu, red.sigma_vm_pu, rtol=2e-3)
     assert np.allclose(spa.sigma_va_deg, red.sigma_va_deg, rtol=2e-3)
+
+
+def test_superlu_complaints_go_to_stderr_not_into_a_cli_s_json(capfd):
+    """SuperLU's BLAS writes a singular pivot's complaint on C stdout (fd 1)."""
+    import os
+
+    with wls._c_stdout_to_stderr():
+        os.write(1, b" ** On entry to DTRSV  parameter number  6 had an illegal value\n")
+    os.write(1, b"{}\n")
+    out, err = capfd.readouterr()
+    assert "DTRSV" in err and "DTRSV" not in out
+    assert out == "{}\n"
