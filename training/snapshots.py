@@ -1,8 +1,9 @@
 """Snapshots: one simulated step turned into measurements by a scenario.
 
 The truth of a step comes from ``DIR/truth`` when ``dsse simulate`` has written it with
-the same feeder and seed, and is otherwise computed on demand with one power flow, so
-that ``dsse snapshot`` works on a fresh clone.
+the same feeder, seed and conditions, and is otherwise computed on demand under the
+folder's conditions (``DIR/conditions.json``: its source voltage, PV and controls; the
+laboratory setting without one), so that ``dsse snapshot`` works on a fresh clone.
 """
 
 from __future__ import annotations
@@ -15,6 +16,7 @@ import numpy as np
 from grid.errors import DsseError
 from grid.feeder import Feeder
 from grid.measurements import MeasurementPlan, load_scenario, make_plan, truth_json
+from training.conditions import load_conditions
 from training.profiles import STEPS_PER_YEAR, ProfileConfig
 from training.simulate import Truth, solve_steps
 
@@ -38,15 +40,21 @@ def noise_rng(seed: int, index: int) -> np.random.Generator:
 
 def step_truth(model_dir: str | Path, index: int, profile_seed: int = 0,
                sigma: float = 0.25) -> tuple[Feeder, Truth]:
-    """The truth of one step: from the stored simulation if it matches, else solved now."""
+    """The truth of one step: from the stored simulation if it matches, else solved now.
+
+    Both under the folder's conditions (see the module docstring).
+    """
     feeder = Feeder.load(model_dir)
     if not 0 <= index < STEPS_PER_YEAR:
         raise DsseError(f"--index must be in 0..{STEPS_PER_YEAR - 1}, got {index}")
+    cond = load_conditions(model_dir)
     try:
         truth = Truth.load(model_dir)
         meta = truth.metadata
+        same_conditions = cond is None or meta.get("conditions") in (None, cond.to_json())
         if (meta.get("feeder_sha256") == feeder.sha256 and meta.get("seed") == profile_seed
-                and abs(meta.get("sigma", -1) - sigma) < 1e-12 and index < truth.steps):
+                and abs(meta.get("sigma", -1) - sigma) < 1e-12 and index < truth.steps
+                and same_conditions):
             sl = slice(index, index + 1)
             one = Truth(
                 voltages_pu=np.asarray(truth.voltages_pu[sl]),
@@ -62,7 +70,8 @@ def step_truth(model_dir: str | Path, index: int, profile_seed: int = 0,
             return feeder, one
     except DsseError:
         pass
-    return feeder, solve_steps(feeder, [index], ProfileConfig(seed=profile_seed, sigma=sigma))
+    return feeder, solve_steps(feeder, [index], ProfileConfig(seed=profile_seed, sigma=sigma),
+                               conditions=cond)
 
 
 def make_snapshot(

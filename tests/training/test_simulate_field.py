@@ -372,3 +372,20 @@ def test_a_cvr_load_takes_opendss_powers(tmp_path):
     np.testing.assert_allclose(t.load_q_kvar[2], q, rtol=1e-7)
     k = [ld.name for ld in feeder.loads].index("l3")
     assert abs(p[k] - profiles.p_kw[2, k]) > 1e-3 * profiles.p_kw[2, k]  # not constant PQ
+
+
+def test_a_snapshot_of_a_field_folder_without_truth_is_solved_under_its_conditions(
+        field_dir, field_cond, tmp_path):
+    from training.snapshots import make_snapshot
+
+    folder = tmp_path / "m"
+    shutil.copytree(field_dir, folder, ignore=shutil.ignore_patterns("truth"))
+    (folder / CONDITIONS_FILE).write_text(json.dumps(field_cond.to_json()))
+    k = 2 * DAY - 1
+    body = make_snapshot(folder, "1", k, noiseless=True, with_truth=True)
+    want = solve_steps(Feeder.load(folder), [k], conditions=field_cond)
+    lab = solve_steps(Feeder.load(folder), [k])
+    got = np.asarray([v["vm_pu"] for v in body["truth"]["voltages"]])
+    np.testing.assert_allclose(got, np.abs(want.voltages_pu[0]), rtol=0, atol=1e-9)
+    assert np.abs(got - np.abs(lab.voltages_pu[0])).max() > 1e-3  # not the laboratory's
+    assert body["truth"]["states"]  # the conditions' taps, as the field year has them
