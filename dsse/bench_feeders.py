@@ -3,8 +3,7 @@
 For each feeder folder under ``DSSE_BENCH_FEEDERS`` (default ``data/feeders``, written by
 ``dsse feeder-table``; IEEE 123 reference, EPRI ckt5 and IEEE 8500 among them): the
 median time of one WLS estimate of a noisy scenario-1 snapshot (covariance included up
-to 1,000 nodes; the sparse formulation's standard deviations cost a solve per voltage
-column, so larger feeders are timed without and with them once) beside the median of
+to 1,000 nodes; larger feeders are timed without and with it once) beside the median of
 one OpenDSS power flow of the same feeder at the same point, and WLS milliseconds
 against the node count.
 """

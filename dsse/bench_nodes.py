@@ -9,7 +9,8 @@ power flow at the feeder's imported point, as the service parses it, estimated t
 :func:`grid.wls.estimate_wls` with BLAS on one thread, once untimed (the estimator is
 built and cached) and then ``REPEATS`` times (``REPEATS_LARGE`` above 1,500 nodes): the
 median with the default options (sigmas, chi-square and bad-data test; the sparse
-formulation gives no node sigmas above 1,000 nodes) and without covariance.
+formulation gives no node sigmas where its Kirchhoff basis would exceed 4 million
+numbers) and without covariance.
 ``nodes_loglog_slope`` is the least-squares slope of log ms against log nodes over the
 rows (1: linear, 3: cubic).
 """

@@ -152,9 +152,14 @@ _DENSE_MAX = 4000  # "auto": reduced states up to this size are factorized dense
 _DENSE_NODES = 1500
 _STIFF_PU = 1e4  # "auto": a series element above this admittance (p.u.) asks for "sparse"
 _KIRCHHOFF_SIGMA = 1e-8  # relative weight of a Kirchhoff row in the augmented system
-# the sparse formulation's node standard deviations cost a solve per voltage column; above
-# this many nodes they are left out (the normalized residuals and chi-square test stay)
-_SPARSE_SIGMA_MAX_NODES = 1000
+# the sparse formulation's node standard deviations come from a dense basis of Kirchhoff's
+# law, (nodes + elements) x (free coordinates) real entries: beyond this many (32 MB) they
+# are left out (the normalized residuals and chi-square test stay). The European LV
+# feeder's basis has 0.64 million, EPRI ckt5's 27 million, IEEE 8500's 103 million.
+_SPARSE_BASIS_MAX_ENTRIES = 4_000_000
+# without a sparse LU of the constrained nodes' admittance the basis is an SVD of the
+# constraints, cubic: only up to this many nodes
+_SPARSE_SVD_MAX_NODES = 1000
 # the sparse formulation's updates stall at its solve's round-off floor (IEEE 37: 1-3e-8
 # p.u. against the 1e-8 tolerance); updates that stop shrinking within this many
 # tolerances of zero end the iteration
@@ -1929,9 +1934,10 @@ class SparseWlsEstimator(WlsEstimator):
             return out
         lu = sol.factor
         reduced = None
-        if n <= _SPARSE_SIGMA_MAX_NODES:
-            reduced = self._reduced_covariance(sol.h)
-            out["svm"], out["sva"] = self._node_sigmas(reduced, v)
+        basis = self._kirchhoff_null
+        if basis is not None:
+            reduced = self._reduced_covariance(sol.h, basis)
+            out["svm"], out["sva"] = self._node_sigmas(reduced, basis, v)
         ok_rows = np.flatnonzero((weight > 0) & (self.row_meas >= 0))
         if len(ok_rows):
             top = ok_rows[np.argsort(-np.abs(sol.r[ok_rows]))[:self._LNR_ROWS]]
@@ -1951,8 +1957,10 @@ class SparseWlsEstimator(WlsEstimator):
         return out
 
     @cached_property
-    def _kirchhoff_null(self) -> np.ndarray:
+    def _kirchhoff_null(self) -> np.ndarray | None:
         """A basis of the states that keep Kirchhoff's law (real form, unit columns).
+
+        None where it would hold more than ``_SPARSE_BASIS_MAX_ENTRIES`` numbers.
 
         The same for every snapshot of the estimator (its layout and feeder state), but
         an estimator is built per tap state, and taps move every few snapshots in the
@@ -1966,6 +1974,8 @@ class SparseWlsEstimator(WlsEstimator):
         n, ne = net.n, net.ne
         cons = self.cons_nodes
         other = np.setdiff1d(np.arange(n), cons)
+        if 4 * (n + ne) * (len(other) + ne) > _SPARSE_BASIS_MAX_ENTRIES:
+            return None
         y_c = net.y[cons]
         try:
             with warnings.catch_warnings():
@@ -1976,6 +1986,8 @@ class SparseWlsEstimator(WlsEstimator):
         except (RuntimeError, spla.MatrixRankWarning):
             dep = None
         if dep is None or not np.isfinite(dep).all():
+            if n > _SPARSE_SVD_MAX_NODES:
+                return None
             return sla.null_space(self.c_real.toarray())
         nf = len(other) + ne
         basis = np.zeros((n + ne, nf), dtype=complex)
@@ -1989,7 +2001,9 @@ class SparseWlsEstimator(WlsEstimator):
         real[1::2, 1::2] = basis.real
         return real / np.linalg.norm(real, axis=0)
 
-    def _reduced_covariance(self, h: sp.csr_matrix) -> tuple[np.ndarray, np.ndarray]:
+    @staticmethod
+    def _reduced_covariance(h: sp.csr_matrix, basis: np.ndarray
+                            ) -> tuple[np.ndarray, np.ndarray]:
         """The Jacobian on the Kirchhoff-keeping states and its gain's Cholesky factor.
 
         ``Cov(x) = N (N^T H^T H N)^-1 N^T`` for the basis ``N``. Taken from the augmented
@@ -1997,15 +2011,15 @@ class SparseWlsEstimator(WlsEstimator):
         the Kirchhoff rows' weight (1e16 against 1), and came out with the wrong sign
         for a quarter of the IEEE 123 reference feeder's nodes.
         """
-        hn = np.asarray(h @ self._kirchhoff_null)
+        hn = np.asarray(h @ basis)
         return hn, np.linalg.cholesky(hn.T @ hn)
 
-    def _node_sigmas(self, reduced: tuple[np.ndarray, np.ndarray], v: np.ndarray
-                     ) -> tuple[np.ndarray, np.ndarray]:
+    def _node_sigmas(self, reduced: tuple[np.ndarray, np.ndarray], basis: np.ndarray,
+                     v: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Every node's magnitude and angle standard deviation from the reduced gain."""
         n = self.net.n
         _hn, chol = reduced
-        nv = self._kirchhoff_null[:2 * n]
+        nv = basis[:2 * n]
         y = sla.solve_triangular(chol, nv.T, lower=True, check_finite=False)
         yr, yi = y[:, 0::2], y[:, 1::2]
         crr = np.einsum("ij,ij->j", yr, yr)

@@ -131,3 +131,15 @@ def test_discrete_measurements_are_checked(field):
     assert st.taps[1] == -3 and st.capacitors == (0,) and st.switches == (False, False)
     assert ok[2].to_json() == {"id": "s1", "type": "switch_state", "element": "Line.swring",
                                "closed": False}
+
+
+def test_the_sparse_formulation_gives_sigmas_where_its_basis_fits(field, monkeypatch):
+    from grid import wls
+
+    _v, ms = solved(field, {})
+    est = estimator_for(field, ms)
+    assert est.estimate(ms).sigma_vm_pu is not None
+    monkeypatch.setattr(wls, "_SPARSE_BASIS_MAX_ENTRIES", 10)
+    est = wls.make_estimator(field, ms, state=est.state)
+    e = est.estimate(ms)
+    assert e.sigma_vm_pu is None and e.wls.chi2_passed  # the test stays, the sigmas go
