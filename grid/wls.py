@@ -118,6 +118,7 @@ import numpy as np
 import scipy.linalg as sla
 import scipy.sparse as sp
 import scipy.sparse.linalg as spla
+from scipy.sparse.csgraph import connected_components
 from scipy.stats import chi2
 
 from grid import _wls_kernels
@@ -151,7 +152,9 @@ _DENSE_MAX = 4000  # "auto": reduced states up to this size are factorized dense
 # inverse of the admittance matrix, cubic in the node count
 _DENSE_NODES = 1500
 _STIFF_PU = 1e4  # "auto": a series element above this admittance (p.u.) asks for "sparse"
-_KIRCHHOFF_SIGMA = 1e-8  # relative weight of a Kirchhoff row in the augmented system
+# sigma of a Kirchhoff row in the augmented system, relative to the row's ordinary (not
+# stiff) admittances: see SparseWlsEstimator._stiff_rotation
+_KIRCHHOFF_SIGMA = 1e-8
 # the sparse formulation's node standard deviations come from a dense basis of Kirchhoff's
 # law, (nodes + elements) x (free coordinates) real entries: beyond this many (32 MB) they
 # are left out (the normalized residuals and chi-square test stay). The European LV
@@ -1631,9 +1634,17 @@ class SparseWlsEstimator(WlsEstimator):
         keep[self.free_nodes] = False
         cons = np.flatnonzero(keep)
         self.cons_nodes = cons
-        # constraints, complex rows over u = [V, I], each scaled to unit size
-        c_cplx = sp.hstack([net.y[cons], -net.inc[cons]]).tocsr()
-        scale = 1.0 / np.maximum(abs(c_cplx).max(axis=1).toarray().ravel(), 1e-30)
+        # constraints, complex rows over u = [V, I], rotated apart from stiff elements'
+        # admittances (see _stiff_rotation), each scaled to unit ordinary admittance (the
+        # largest entry below _STIFF_PU; a row of stiff entries alone, to its largest)
+        c_cplx = (self._stiff_rotation(cons) @ sp.hstack([net.y[cons], -net.inc[cons]])
+                  ).tocsr()
+        c_cplx.eliminate_zeros()
+        mag = abs(c_cplx)
+        full = mag.max(axis=1).toarray().ravel()
+        mag.data[mag.data >= _STIFF_PU] = 0.0
+        ordinary = mag.max(axis=1).toarray().ravel()
+        scale = 1.0 / np.maximum(np.where(ordinary > 1e-9 * full, ordinary, full), 1e-30)
         c_cplx = sp.diags(scale) @ c_cplx
         self.c_real = _real_sparse(c_cplx)
         self.n_cons = self.c_real.shape[0]
@@ -1670,6 +1681,55 @@ class SparseWlsEstimator(WlsEstimator):
         self.row_meas = np.concatenate([
             np.repeat(self.lin_meas, 2), np.repeat(self.power_meas, 2), self.vm_meas,
             np.full(2 * len(split_a), -1)]).astype(int)
+
+    def _stiff_rotation(self, cons: np.ndarray) -> sp.csr_matrix:
+        """A unitary recombination of the Kirchhoff rows that isolates stiff admittances.
+
+        A closed switch of a milliohm puts 1e6 p.u. into the Kirchhoff rows of both its
+        ends, beside line admittances of some 10 p.u. Scaled to unit size, such a row
+        holds Kirchhoff's law to ``_KIRCHHOFF_SIGMA`` of the switch's admittance: 1e-2 p.u.
+        of current, which the estimate spent on fitting the noise (on the IEEE 123
+        reference feeder it invented injections of 4e-2 p.u. at switch ends, ten times a
+        load's current, and its objective fell to a third of its degrees of freedom). So
+        the rows of the nodes that stiff elements join (``_STIFF_PU``) are recombined by
+        the left singular vectors of those elements' admittance: the combinations it does
+        not enter (Kirchhoff's law across a switch, as for one node) are scaled by the
+        ordinary admittances and held to 1e-8 of those; the others hold the voltages across
+        the stiff elements to 1e-8 p.u.
+        """
+        f, net = self.feeder, self.net
+        row_of = np.full(net.n, -1)
+        row_of[cons] = np.arange(len(cons))
+        vb, ib = f.v_base_v, f.i_base_a
+        ii, jj, vv = [], [], []
+        for br in _stiff_branches(f):
+            nodes = np.asarray(br.nodes, dtype=int)
+            y = f.branch_yprim_s(br, self.state) * vb[nodes][None, :] / ib[nodes][:, None]
+            if np.abs(y).max() >= _STIFF_PU:  # not an open switch
+                ii.append(np.repeat(nodes, len(nodes)))
+                jj.append(np.tile(nodes, len(nodes)))
+                vv.append(y.ravel())
+        if not vv:
+            return sp.identity(len(cons), format="csr", dtype=complex)
+        ys = sp.csr_matrix((np.concatenate(vv), (np.concatenate(ii), np.concatenate(jj))),
+                           shape=(net.n, net.n))
+        _n, label = connected_components(abs(ys) > 0, directed=False)
+        ti, tj, tv = list(range(len(cons))), list(range(len(cons))), [1.0 + 0j] * len(cons)
+        touched = np.flatnonzero(np.asarray(abs(ys).sum(axis=1)).ravel() > 0)
+        for c in np.unique(label[touched]):
+            members = touched[label[touched] == c]
+            rows = members[row_of[members] >= 0]
+            if len(rows) < 2:
+                continue
+            u = np.linalg.svd(ys[rows][:, members].toarray())[0]
+            for r in rows:  # the block's identity entries, replaced by the rotation
+                tv[row_of[r]] = 0.0
+            for k in range(len(rows)):
+                for j, r in enumerate(rows):
+                    ti.append(int(row_of[rows[k]]))
+                    tj.append(int(row_of[r]))
+                    tv.append(complex(np.conj(u[j, k])))
+        return sp.csr_matrix((tv, (ti, tj)), shape=(len(cons), len(cons)))
 
     # --- rows -------------------------------------------------------------------------------
 
@@ -2097,15 +2157,31 @@ def _has_stiff_branch(feeder: Feeder) -> bool:
     A switch of a milliohm or a regulator of 0.001 % reactance: the reduced state's
     dense inverse loses its drop to round-off, the sparse augmented system does not.
     """
+    return bool(_stiff_branches(feeder))
+
+
+_STIFF_BRANCHES: weakref.WeakKeyDictionary[Feeder, tuple[Any, ...]] = (
+    weakref.WeakKeyDictionary())
+
+
+def _stiff_branches(feeder: Feeder) -> tuple[Any, ...]:
+    """The series elements whose admittance reaches ``_STIFF_PU`` p.u. (as imported)."""
+    with _LOCK:
+        got = _STIFF_BRANCHES.get(feeder)
+    if got is not None:
+        return got
     vb, ib = feeder.v_base_v, feeder.i_base_a
+    out = []
     for br in feeder.branches:
         k = len(br.nodes1)
         if k and len(br.nodes2) == k:
             n1 = list(br.nodes1)
             y_pu = np.abs(br.yprim_s[:k, :k]) * vb[n1][None, :] / ib[n1][:, None]
             if y_pu.max() >= _STIFF_PU:
-                return True
-    return False
+                out.append(br)
+    with _LOCK:
+        _STIFF_BRANCHES[feeder] = tuple(out)
+    return tuple(out)
 
 
 def make_estimator(feeder: Feeder, layout: Sequence[MeasurementLike],

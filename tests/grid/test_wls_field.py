@@ -38,9 +38,12 @@ def errors(est_v: np.ndarray, v: np.ndarray) -> tuple[float, float]:
             float(np.abs(np.degrees(np.angle(est_v * np.conj(v)))).max()))
 
 
+# Every state keeps the three-phase loads within their Vminpu..Vmaxpu band: beyond it
+# OpenDSS serves a constant-power load as a constant impedance, which the phase-split rows
+# (the load model's exponents) do not follow (the test after this one).
 @pytest.mark.parametrize("changes", [
     {},
-    {"ltc": -4, "crega": 9, "cregb": -3, "cregc": 12},
+    {"ltc": 1, "crega": 4, "cregb": -2, "cregc": 5},
     {"c1": 0, "swring": False, "cregb": 6},
     {"swopen": True, "ltc": 7},
 ])
@@ -51,6 +54,17 @@ def test_wls_is_exact_at_each_state(field, changes):
     assert dvm < 1e-6 and dva < 1e-4
     assert est.wls.chi2_passed
     assert feeder_state(field, ms) == field.state_with(changes)
+
+
+def test_beyond_its_voltage_band_a_load_breaks_the_phase_split_and_the_answer_shows_it(field):
+    # crega 9 puts phase a of the three-phase loads at 1.063 p.u., above their Vmaxpu
+    # (1.05). With Kirchhoff's law held to 1e-8 p.u. of current, the split rows' model
+    # error cannot hide in invented injections beside a stiff element: it shows
+    v, ms = solved(field, {"crega": 9})
+    est = estimate_wls(field, ms)
+    dvm, _ = errors(est.v_pu, v)
+    assert 1e-4 < dvm < 5e-3
+    assert est.wls.objective > 1.0  # not the noiseless fit of a consistent model
 
 
 def test_the_reported_state_is_what_makes_it_exact(field):
@@ -143,3 +157,23 @@ def test_the_sparse_formulation_gives_sigmas_where_its_basis_fits(field, monkeyp
     est = wls.make_estimator(field, ms, state=est.state)
     e = est.estimate(ms)
     assert e.sigma_vm_pu is None and e.wls.chi2_passed  # the test stays, the sigmas go
+
+
+def test_kirchhoff_holds_beside_stiff_switches_on_noisy_snapshots(field):
+    """No injection is invented at a switch's ends to fit the noise (1e-8 p.u., not 1e-2)."""
+    f = field
+    st = f.state_with({})
+    pf = PowerFlow(f)
+    pf.set_state(st)
+    pf.solve()
+    plan = make_plan(f, load_scenario("1"))
+    for seed in range(3):
+        _v, vals, sig = pf.sample(plan, np.random.default_rng(seed), state=st)
+        ms = plan.to_measurements(vals, sig)
+        est = estimator_for(f, ms)
+        snap = est._snapshot(ms)
+        sol = est._solve(snap, est._start(snap, None), np.ones(est.n_rows))
+        u = sol.u.view(complex)
+        net, cons = est.net, est.cons_nodes
+        kcl = net.y[cons] @ u[:net.n] - net.inc[cons] @ u[net.n:]
+        assert np.abs(kcl).max() < 1e-6
