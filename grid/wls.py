@@ -396,6 +396,7 @@ class _Network:
 _NETWORKS: weakref.WeakKeyDictionary[Feeder, dict[FeederState, _Network]] = \
     weakref.WeakKeyDictionary()
 _LOCK = threading.RLock()  # the network cache is shared by the service's worker threads
+_NETWORKS_PER_FEEDER = 16
 _STDOUT_LOCK = threading.Lock()
 
 
@@ -412,19 +413,20 @@ def _c_stdout_to_stderr() -> Any:
     with _STDOUT_LOCK:
         with contextlib.suppress(AttributeError, OSError, ValueError):
             sys.stdout.flush()
+        saved = -1
         try:
             saved = os.dup(fd)
-        except OSError:  # no descriptor 1 (a daemon): nothing to keep clean
+            os.dup2(err, fd)
+        except OSError:  # no descriptor 1 or 2 (a daemon): nothing to keep clean
+            if saved >= 0:
+                os.close(saved)
             saved = -1
         try:
-            if saved >= 0:
-                os.dup2(err, fd)
             yield
         finally:
             if saved >= 0:
                 os.dup2(saved, fd)
                 os.close(saved)
-_NETWORKS_PER_FEEDER = 16
 
 
 def _network(feeder: Feeder, state: FeederState | None = None) -> _Network:
