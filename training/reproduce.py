@@ -45,12 +45,10 @@ from training.evaluate import (
 )
 from training.profiles import ProfileConfig
 from training.simulate import Truth, simulate
-from training.study import fitted_baselines
+from training.study import fitted_baselines, study_config
 from training.train import (
-    QUICK,
     TrainJob,
     TrainResult,
-    default_config,
     error_vs_missing,
     train_parallel,
 )
@@ -79,15 +77,6 @@ def _truth_for(folder: Path, steps: int | None, config: ProfileConfig, progress:
         pass
     return simulate(folder, snapshots=steps, config=config, progress=progress,
                     conditions=Conditions.lab())
-
-
-def _config(arch: str, quick: bool, budget_s: float | None, **over: Any) -> Any:
-    cfg = default_config(arch, **over)
-    if quick:
-        cfg = replace(cfg, **QUICK)
-    elif budget_s is not None:
-        cfg = replace(cfg, max_seconds=budget_s)
-    return cfg
 
 
 FIELD_DSS = "feeders/ieee123-reference/IEEE123Master.dss"
@@ -161,13 +150,13 @@ def reproduce(
                    progress=progress)
     timings["simulate_others_s"] = time.perf_counter() - t_start
     chrono = ("1",) if quick else ("1", "2", "3")
-    jobs = [TrainJob(str(work), sc, _config(arch, quick, budget_s, seed=seed),
+    jobs = [TrainJob(str(work), sc, study_config(arch, quick, budget_s, seed=seed),
                      f"scenario {sc} {arch}") for sc in ("1", "2", "3")
             for arch in ("pawnn", "p2n2")]
-    jobs += [TrainJob(str(work), sc, _config("p2n2", quick, budget_s, seed=seed,
+    jobs += [TrainJob(str(work), sc, study_config("p2n2", quick, budget_s, seed=seed,
                                              split="chronological"), f"chronological {sc} p2n2")
              for sc in chrono]
-    jobs.append(TrainJob(str(var), "1", _config("p2n2", quick, budget_s, seed=seed),
+    jobs.append(TrainJob(str(var), "1", study_config("p2n2", quick, budget_s, seed=seed),
                          "variability 50% p2n2"))
     done = dict(zip([j.desc for j in jobs],
                     train_parallel(jobs, workers=workers, progress=progress,
