@@ -27,13 +27,18 @@ from training.dataset import STREAM_TRAIN, STREAM_VAL, Dataset, Missing, Split
 MISSING_COUNTS = 10
 """Missing-meter counts the calibration fits a factor for (1..10, as the training draws)."""
 _CAL_EPOCH = 1  # validation draw 0 picked the best epoch; the calibration draws anew
-CAL_MIN_RESIDUALS = 4000
+CAL_MIN_RESIDUALS = 50_000
 """The calibration draws the validation snapshots' noise this many times over at least
 (at most :data:`CAL_MAX_DRAWS` draws). A network's field error is almost all common to
 every node (the voltage level, read from the PMU magnitudes' noise), so a node's conformal
-quantile is no better than its count of snapshots; 225 validation snapshots of a quick year
-leave the 90 % quantile's coverage uncertain by ±0.02, and one draw missed it by 0.04."""
+quantile is no better than its count of snapshot draws. On the IEEE 123 field year (3,154
+validation snapshots) the residuals' RMS moves by ±3 % from one noise draw to the next;
+two draws (what 4,000 residuals asked for) came out 3 % low and left the test snapshots'
+coverage at 0.887, sixteen give 0.893-0.901 over four test draws."""
 CAL_MAX_DRAWS = 16
+CAL_MISSING_MIN_RESIDUALS = 4000
+"""The same for each missing-meter count: its factor is one pooled quantile of residuals
+relative to the sigmas, for which fewer draws suffice (and ten counts cost ten times)."""
 
 
 def _run(onnx_path: Path, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -66,10 +71,11 @@ def calibrate(ds: Dataset, split: Split, seed: int, onnx_path: str | Path,
     """
     onnx_path = Path(onnx_path)
     rows = split.val
-    draws = calibration_draws(rows.size)
     counts = range(1, min(MISSING_COUNTS, ds.n_loads_measured) + 1)
 
     def residuals(k: int) -> tuple[np.ndarray, np.ndarray]:
+        draws = calibration_draws(rows.size, CAL_MISSING_MIN_RESIDUALS if k else
+                                  CAL_MIN_RESIDUALS)
         got = [_residuals(ds, onnx_path, rows,
                           ds.inputs(rows, seed=seed, stream=STREAM_VAL,
                                     epoch=_CAL_EPOCH + d * (MISSING_COUNTS + 1) + k,
@@ -84,9 +90,9 @@ def calibrate(ds: Dataset, split: Split, seed: int, onnx_path: str | Path,
     return cal, x_tr.min(axis=0).astype(float), x_tr.max(axis=0).astype(float)
 
 
-def calibration_draws(n_rows: int) -> int:
+def calibration_draws(n_rows: int, min_residuals: int = CAL_MIN_RESIDUALS) -> int:
     """How many noise draws of ``n_rows`` validation snapshots the calibration takes."""
-    return max(1, min(CAL_MAX_DRAWS, -(-CAL_MIN_RESIDUALS // max(n_rows, 1))))
+    return max(1, min(CAL_MAX_DRAWS, -(-min_residuals // max(n_rows, 1))))
 
 
 def apply(doc: dict[str, Any], cal: Calibration, lo: np.ndarray, hi: np.ndarray) -> None:

@@ -82,6 +82,6 @@ def test_served_sigmas_cover_the_test_snapshots(small) -> None:
 
 
 @pytest.mark.parametrize(("rows", "draws"), [(1, CAL_MAX_DRAWS), (225, CAL_MAX_DRAWS),
-                                             (2000, 2), (3154, 2), (4000, 1), (30000, 1)])
+                                             (3154, 16), (4000, 13), (30000, 2), (60000, 1)])
 def test_calibration_draws_fill_the_residual_count(rows, draws):
     assert calibration_draws(rows) == draws
