@@ -9,7 +9,12 @@ import numpy as np
 import pytest
 
 from tests.feeders import write_generated_feeder
-from training.calibrate import CAL_MAX_DRAWS, CAL_MIN_RESIDUALS, calibration_draws
+from training.calibrate import (
+    CAL_MAX_DRAWS,
+    CAL_MIN_RESIDUALS,
+    CAL_MISSING_MIN_RESIDUALS,
+    calibration_draws,
+)
 from training.dataset import Dataset, Missing
 from training.models import ModelConfig
 from training.train import TrainConfig, train
@@ -85,3 +90,8 @@ def test_served_sigmas_cover_the_test_snapshots(small) -> None:
                                              (3154, 16), (4000, 13), (30000, 2), (60000, 1)])
 def test_calibration_draws_fill_the_residual_count(rows, draws):
     assert calibration_draws(rows) == draws
+
+
+@pytest.mark.parametrize(("rows", "draws"), [(225, 16), (3154, 2), (4000, 1)])
+def test_missing_meter_factors_take_fewer_draws(rows, draws):
+    assert calibration_draws(rows, CAL_MISSING_MIN_RESIDUALS) == draws
