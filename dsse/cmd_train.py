@@ -299,20 +299,28 @@ def calibrate(
     data: Annotated[Path | None, typer.Option(
         help="Folder whose truth/ the model was trained on (default: MODEL_DIR).")] = None,
     manifest: Annotated[str, typer.Option(help="The manifest's file name.")] = "manifest.json",
+    years: Annotated[int, typer.Option(
+        min=0, help="Calibration years: the data folder's conditions with profile seeds + 2, "
+                    "+ 3, ... (simulated into DATA/calibration/ when absent); 0: the "
+                    "validation snapshots.")] = 3,
 ) -> None:
     """Fit an exported model's per-node sigmas and record its inputs' training range.
 
     Only the manifest changes (the network is kept as it is): split-conformal sigmas
-    from the validation snapshots of the model's own split, factors for missing meters,
-    and every input's training minimum and maximum for the out-of-range guard.
+    from held-out snapshots (by default three calibration years, simulated years the
+    network never saw, so that the sigmas hold for a new year; ``--years 0``: the
+    validation snapshots of the model's own split), factors for missing meters, and every
+    input's training minimum and maximum for the out-of-range guard.
     """
     import numpy as np
 
     from training.calibrate import calibrate_folder
 
-    cal = calibrate_folder(model_dir, data, manifest)
+    cal = calibrate_folder(model_dir, data, manifest, years=years, progress=True)
     sv = np.asarray(cal["sigma_vm_pu"])
-    typer.echo(f"calibrated {model_dir / manifest} on {cal['rows']} validation snapshots: "
+    where = (f"calibration years (seeds {', '.join(str(s) for s in cal['year_seeds'])})"
+             if years else "validation snapshots")
+    typer.echo(f"calibrated {model_dir / manifest} on {cal['rows']} snapshot draws of {where}: "
                f"sigma_vm_pu median {np.median(sv):.3g}, max {sv.max():.3g} p.u.; "
                f"10 meters missing: x{cal['missing_scale_vm'][-1]:.2f}")
 

@@ -203,7 +203,8 @@ class Calibration:
         return {
             **self.info,
             "format": CALIBRATION_FORMAT,
-            "method": "split conformal (per node), validation snapshots",
+            "method": "split conformal (per node), "
+                      + str(self.info.get("source", "validation snapshots")),
             "coverage": self.coverage,
             "z": _z(self.coverage),
             "rows": self.rows,

@@ -1,11 +1,23 @@
 """Calibrate an exported P2N2: per-node sigmas and the inputs' training range.
 
-The exported ONNX graph is run (onnxruntime, as the service runs it) on the validation
-snapshots of the split the model was trained with, drawn with a fresh noise draw of the
-validation stream; the residuals give the per-node sigmas by split conformal prediction
-(:mod:`grid.calibration`). Snapshots with 1..10 load meters dropped give the factors for
-missing inputs. The training snapshots give every input feature's range. The result goes
-into the manifest: ``calibration`` and, per input, ``min`` and ``max``.
+The exported ONNX graph is run (onnxruntime, as the service runs it) on held-out
+snapshots with fresh noise draws of the validation stream; the residuals give the
+per-node sigmas by split conformal prediction (:mod:`grid.calibration`). Snapshots with
+1..10 load meters dropped give the factors for missing inputs. The training snapshots
+give every input feature's range. The result goes into the manifest: ``calibration``
+and, per input, ``min`` and ``max``.
+
+The held-out snapshots are either
+
+- the validation snapshots of the split the model was trained with (the default of
+  :func:`training.export.export` and ``dsse train``: nothing more to simulate), or
+- *calibration years* (:func:`calibration_years`): the folder's conditions simulated
+  with other profile seeds, years the network never saw. A network errs more on a new
+  year than on held-out days of its own (on IEEE 123 under field conditions the residual
+  RMS of four other years was 1-5 % above the validation snapshots'), and split
+  conformal covers only snapshots exchangeable with its calibration set, so sigmas meant
+  for next year are fitted on other years. The studies and ``dsse calibrate DIR`` use
+  :data:`CAL_YEAR_OFFSETS`.
 
 ``dsse calibrate DIR`` does it for a model folder already exported (the network is not
 touched; only the manifest changes), :func:`training.export.export` for every new model.
@@ -14,6 +26,8 @@ touched; only the manifest changes), :func:`training.export.export` for every ne
 from __future__ import annotations
 
 import json
+from collections.abc import Sequence
+from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
@@ -23,6 +37,7 @@ from grid.calibration import Calibration, fit_calibration
 from grid.errors import DsseError
 from grid.features import FEATURES
 from training.dataset import STREAM_TRAIN, STREAM_VAL, Dataset, Missing, Split
+from training.simulate import Truth
 
 MISSING_COUNTS = 10
 """Missing-meter counts the calibration fits a factor for (1..10, as the training draws)."""
@@ -39,6 +54,13 @@ CAL_MAX_DRAWS = 16
 CAL_MISSING_MIN_RESIDUALS = 4000
 """The same for each missing-meter count: its factor is one pooled quantile of residuals
 relative to the sigmas, for which fewer draws suffice (and ten counts cost ten times)."""
+CAL_YEAR_OFFSETS = (2, 3, 4)
+"""Profile seeds of the calibration years, as offsets from the folder's conditions' seed
+(the studies' fresh test year is seed + 1). Years differ: on IEEE 123 under field
+conditions one network's residual RMS was 8.56e-4, 8.57e-4 and 8.72e-4 p.u. on these
+three and 8.9e-4 on the test year, so the sigmas pool several."""
+CAL_YEAR_DIR = "calibration"
+"""Where a folder keeps its calibration years: ``DIR/calibration/seed-<seed>/truth``."""
 
 
 def _run(onnx_path: Path, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -57,7 +79,7 @@ def _residuals(ds: Dataset, onnx_path: Path, rows: np.ndarray, x: np.ndarray,
 
 
 def calibrate(ds: Dataset, split: Split, seed: int, onnx_path: str | Path,
-              ) -> tuple[Calibration, np.ndarray, np.ndarray]:
+              years: Sequence[Truth] = ()) -> tuple[Calibration, np.ndarray, np.ndarray]:
     """The calibration of an exported model and its inputs' training range.
 
     Args:
@@ -65,29 +87,78 @@ def calibrate(ds: Dataset, split: Split, seed: int, onnx_path: str | Path,
         split: the split the model was trained with.
         seed: the training seed (noise streams).
         onnx_path: the exported graph.
+        years: calibration years (:func:`calibration_years`): the residuals come from as
+            many snapshots of each as the split has validation snapshots. None given:
+            from the validation snapshots.
 
     Returns:
         (calibration, per-feature training minimum, maximum).
     """
     onnx_path = Path(onnx_path)
-    rows = split.val
+    sets = ([(ds, split.val)] if not years else
+            [(ds.with_truth(t), year_rows(t, split.val.size, seed, k))
+             for k, t in enumerate(years)])
+    n_rows = sum(int(rows.size) for _, rows in sets)
     counts = range(1, min(MISSING_COUNTS, ds.n_loads_measured) + 1)
 
     def residuals(k: int) -> tuple[np.ndarray, np.ndarray]:
-        draws = calibration_draws(rows.size, CAL_MISSING_MIN_RESIDUALS if k else
+        draws = calibration_draws(n_rows, CAL_MISSING_MIN_RESIDUALS if k else
                                   CAL_MIN_RESIDUALS)
-        got = [_residuals(ds, onnx_path, rows,
-                          ds.inputs(rows, seed=seed, stream=STREAM_VAL,
-                                    epoch=_CAL_EPOCH + d * (MISSING_COUNTS + 1) + k,
-                                    missing=Missing(count=k) if k else None))
-               for d in range(draws)]
+        got = [_residuals(d, onnx_path, rows,
+                          d.inputs(rows, seed=seed, stream=STREAM_VAL,
+                                   epoch=_CAL_EPOCH + j * (MISSING_COUNTS + 1) + k,
+                                   missing=Missing(count=k) if k else None))
+               for j in range(draws) for d, rows in sets]
         return np.concatenate([g[0] for g in got]), np.concatenate([g[1] for g in got])
 
     r_vm, r_va = residuals(0)
     cal = fit_calibration(r_vm, r_va, [(k, *residuals(k)) for k in counts])
+    if years:
+        cal = replace(cal, info={"source": "calibration years",
+                                 "year_seeds": [t.metadata.get("seed") for t in years],
+                                 "snapshots_per_year": int(sets[0][1].size)})
+    else:
+        cal = replace(cal, info={"source": "validation snapshots"})
     nf = ds.layout.n_features
     x_tr = ds.inputs(split.train, seed=seed, stream=STREAM_TRAIN, epoch=10_000)[:, :nf]
     return cal, x_tr.min(axis=0).astype(float), x_tr.max(axis=0).astype(float)
+
+
+def year_rows(truth: Truth, n: int, seed: int, k: int) -> np.ndarray:
+    """``n`` steps of a calibration year at random (all of them when it has fewer), sorted."""
+    if truth.steps <= n:
+        return np.arange(truth.steps)
+    rng = np.random.default_rng([int(seed), 6, int(k)])
+    return np.sort(rng.choice(truth.steps, size=n, replace=False))
+
+
+def calibration_years(folder: str | Path, steps: int | None = None,
+                      offsets: Sequence[int] = CAL_YEAR_OFFSETS,
+                      progress: bool = False) -> list[Truth]:
+    """The calibration years of a folder: its conditions with other profile seeds.
+
+    Each is simulated into ``folder/calibration/seed-<seed>/`` (:data:`CAL_YEAR_DIR`) and
+    reused from there while its feeder, conditions and step count stay the same.
+
+    Args:
+        folder: a model folder (``feeder.json``; ``conditions.json``, else the laboratory
+            setting).
+        steps: steps from the start of each year (a whole year when None).
+        offsets: profile-seed offsets from the conditions' seed.
+        progress: progress bars.
+    """
+    from training.conditions import Conditions, load_conditions, save_conditions
+    from training.study import copy_folder, study_truth
+
+    folder = Path(folder)
+    cond = load_conditions(folder) or Conditions.lab()
+    out = []
+    for off in offsets:
+        c = replace(cond, seed=cond.seed + int(off))
+        d = copy_folder(folder, folder / CAL_YEAR_DIR / f"seed-{c.seed}")
+        save_conditions(d, c)
+        out.append(study_truth(d, steps, c, progress))
+    return out
 
 
 def calibration_draws(n_rows: int, min_residuals: int = CAL_MIN_RESIDUALS) -> int:
@@ -141,7 +212,8 @@ def dataset_of_manifest(doc: dict[str, Any], data_dir: str | Path) -> tuple[Data
 
 
 def calibrate_folder(model_dir: str | Path, data_dir: str | Path | None = None,
-                     manifest_name: str = "manifest.json") -> dict[str, Any]:
+                     manifest_name: str = "manifest.json", years: int = 0,
+                     progress: bool = False) -> dict[str, Any]:
     """Calibrate an exported model in place (its manifest gains the calibration).
 
     Args:
@@ -149,6 +221,10 @@ def calibrate_folder(model_dir: str | Path, data_dir: str | Path | None = None,
         data_dir: the folder whose ``truth/`` the model was trained on (``model_dir``
             when None).
         manifest_name: the manifest's file name.
+        years: calibrate on this many calibration years of ``data_dir`` (the first of
+            :data:`CAL_YEAR_OFFSETS` and on; simulated there when absent); 0: on the
+            validation snapshots.
+        progress: progress bars of the years' simulation.
 
     Returns:
         The calibration document written.
@@ -156,8 +232,11 @@ def calibrate_folder(model_dir: str | Path, data_dir: str | Path | None = None,
     model_dir = Path(model_dir)
     path = model_dir / manifest_name
     doc = json.loads(path.read_text())
-    ds, split, seed = dataset_of_manifest(doc, data_dir or model_dir)
-    cal, lo, hi = calibrate(ds, split, seed, model_dir / doc["onnx"]["file"])
+    data = Path(data_dir or model_dir)
+    ds, split, seed = dataset_of_manifest(doc, data)
+    truths = (calibration_years(data, ds.steps, [CAL_YEAR_OFFSETS[0] + k for k in range(years)],
+                                progress) if years > 0 else [])
+    cal, lo, hi = calibrate(ds, split, seed, model_dir / doc["onnx"]["file"], truths)
     apply(doc, cal, lo, hi)
     path.write_text(json.dumps(doc, indent=1) + "\n")
     return doc["calibration"]

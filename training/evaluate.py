@@ -201,13 +201,14 @@ def _onnx_ms(res: TrainResult, x: np.ndarray) -> float:
 def evaluate_methods(ds: Dataset, split: Split, seed: int, nets: dict[str, TrainResult],
                      wls: bool = True, wls_max: int | None = None,
                      rows: np.ndarray | None = None, served: bool = True,
-                     ) -> dict[str, dict[str, Any]]:
+                     cal_years: Sequence[Truth] = ()) -> dict[str, dict[str, Any]]:
     """Every method on the same test rows (``split.test`` unless ``rows`` is given).
 
     The baselines are fitted on the split's training rows of ``ds`` (whose normalization
     the networks' training fitted); the networks are evaluated as trained. With
-    ``served``, P2N2 is also exported and calibrated, and scored as the service runs it
-    (its coverage; ``auto`` where ``wls``).
+    ``served``, P2N2 is also exported and calibrated (on ``cal_years`` when given, see
+    :func:`training.calibrate.calibrate`), and scored as the service runs it (its
+    coverage; ``auto`` where ``wls``).
     """
     test = split.test if rows is None else rows
     x = test_inputs(ds, test, seed)
@@ -238,7 +239,7 @@ def evaluate_methods(ds: Dataset, split: Split, seed: int, nets: dict[str, Train
         from training.export import export
 
         with tempfile.TemporaryDirectory() as tmp:
-            _, man = export(nets["p2n2"], tmp)
+            _, man = export(nets["p2n2"], tmp, calibration_years=cal_years)
             model = P2N2Model(tmp, ds.feeder, manifest_path=man)
             got = evaluate_served(ds, test, seed, model, wls_max, auto=wls)
         out["p2n2"].update(got.get("p2n2", {}))

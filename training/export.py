@@ -24,6 +24,7 @@ from __future__ import annotations
 import copy
 import datetime as dt
 import json
+from collections.abc import Sequence
 from importlib.metadata import PackageNotFoundError, version
 from pathlib import Path
 from typing import Any
@@ -37,6 +38,7 @@ from grid.errors import ModelError
 from grid.util import file_sha256
 from training.dataset import truth_sha256
 from training.models import MaskedLinear, PhysicsAwareNet
+from training.simulate import Truth
 from training.train import TrainResult
 
 FORMAT = "dsse-p2n2/1"
@@ -210,7 +212,7 @@ def manifest(res: TrainResult, onnx_path: Path, extra: dict[str, Any] | None = N
 def export(res: TrainResult, out_dir: str | Path, onnx_name: str | None = None,
            manifest_name: str | None = None, check_rows: int = 256,
            extra: dict[str, Any] | None = None, calibrate: bool = True,
-           ) -> tuple[Path, Path]:
+           calibration_years: Sequence[Truth] = ()) -> tuple[Path, Path]:
     """Export a trained model: ONNX file and manifest beside it.
 
     Args:
@@ -222,6 +224,9 @@ def export(res: TrainResult, out_dir: str | Path, onnx_name: str | None = None,
         check_rows: test snapshots on which onnxruntime must match torch.
         extra: keys added to the manifest.
         calibrate: fit the per-node sigmas and record the inputs' training range.
+        calibration_years: fit the sigmas on these years
+            (:func:`training.calibrate.calibration_years`), not on the validation
+            snapshots.
 
     Raises:
         ModelError: the graph is invalid or onnxruntime disagrees with torch.
@@ -242,7 +247,8 @@ def export(res: TrainResult, out_dir: str | Path, onnx_name: str | None = None,
         from training.calibrate import apply
         from training.calibrate import calibrate as fit
 
-        apply(doc, *fit(res.dataset, res.split, res.config.seed, onnx_path))
+        apply(doc, *fit(res.dataset, res.split, res.config.seed, onnx_path,
+                        calibration_years))
     name = manifest_name or ("manifest.json" if arch == "p2n2" else f"{arch}.manifest.json")
     man_path = out / name
     man_path.write_text(json.dumps(doc, indent=1) + "\n")

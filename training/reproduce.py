@@ -34,6 +34,7 @@ from typing import Any
 import numpy as np
 
 from grid.feeder import Feeder
+from training.calibrate import calibration_years
 from training.conditions import Conditions
 from training.dataset import Dataset
 from training.evaluate import (
@@ -148,6 +149,7 @@ def reproduce(
     t50 = simulate(var, snapshots=steps, config=ProfileConfig(seed=0, sigma=0.5),
                    conditions=Conditions.lab(),
                    progress=progress)
+    cal_years = calibration_years(work, steps, progress=progress)
     timings["simulate_others_s"] = time.perf_counter() - t_start
     chrono = ("1",) if quick else ("1", "2", "3")
     jobs = [TrainJob(str(work), sc, study_config(arch, quick, budget_s, seed=seed),
@@ -171,7 +173,8 @@ def reproduce(
         nets = {arch: done[f"scenario {sc} {arch}"] for arch in ("pawnn", "p2n2")}
         ds = nets["p2n2"].dataset
         split = ds.split("random", seed)
-        results["scenarios"][sc] = evaluate_methods(ds, split, seed, nets, wls_max=wls_max)
+        results["scenarios"][sc] = evaluate_methods(ds, split, seed, nets, wls_max=wls_max,
+                                                    cal_years=cal_years)
         trained[sc], datasets[sc] = nets, ds
         # the snapshot with the lowest voltage of the test rows shows the most
         vm_t, _ = ds.targets(split.test)
@@ -183,7 +186,8 @@ def reproduce(
         res = done[f"chronological {sc} p2n2"]
         ds = res.dataset
         results["chronological"][sc] = evaluate_methods(ds, res.split, seed, {"p2n2": res},
-                                                        wls_max=200 if quick else 1000)
+                                                        wls_max=200 if quick else 1000,
+                                                        cal_years=cal_years)
 
     # operating points of a profile seed no model saw
     rows1 = np.random.default_rng([seed, 5]).choice(t1.steps, size=min(3504, t1.steps),
@@ -193,7 +197,7 @@ def reproduce(
         split = ds.split("random", seed)
         ds1 = ds.with_truth(t1)
         res = evaluate_methods(ds1, replace(split, test=np.sort(rows1)), seed, trained[sc],
-                               wls=False, rows=np.sort(rows1))
+                               wls=False, rows=np.sort(rows1), cal_years=cal_years)
         # the baselines are fitted on the original year's training rows
         base = fitted_baselines(ds, split, ds1, np.sort(rows1), seed)
         res.update(base)
@@ -228,13 +232,15 @@ def reproduce(
     figures.append(_plot_missing(results["missing_meters"]["1"], out / "fig_missing_meters.png"))
 
     if ship and not quick:
-        export(s1, model_dir, extra={"reproduce": {"split": "random", "seed": seed}})
+        export(s1, model_dir, extra={"reproduce": {"split": "random", "seed": seed}},
+               calibration_years=cal_years)
         # the other plans' models beside it: the service picks one per snapshot
         for sc in ("2", "3"):
             name = trained[sc]["p2n2"].dataset.plan.scenario.name
             export(trained[sc]["p2n2"], model_dir, onnx_name=f"p2n2.{name}.onnx",
                    manifest_name=f"manifest.{name}.json",
-                   extra={"reproduce": {"split": "random", "seed": seed}})
+                   extra={"reproduce": {"split": "random", "seed": seed}},
+                   calibration_years=cal_years)
 
     if field:
         # the lab's figures first, so that a field study that fails leaves them on disk
@@ -254,6 +260,7 @@ def reproduce(
         "machine": f"{platform.machine()}, {platform.python_version()}",
         "paper": {"nu": PAPER_NU, "seconds_per_snapshot": PAPER_S},
         "timings": {k: round(v, 1) for k, v in timings.items()},
+        "calibration_years": [int(t.metadata.get("seed", -1)) for t in cal_years],
     }
     (out / "results.json").write_text(json.dumps(_clean(results), indent=1) + "\n")
     (out / "README.md").write_text(render_readme(results))
@@ -283,13 +290,14 @@ def field_study(field_dss: str | Path, model_dir: str | Path, tmp: Path, quick: 
     if not same:
         write_feeder(doc, work)
     save_conditions(work, cond)
-    res, trained = folder_study(work, quick=quick, seed=seed, progress=progress,
-                                budget_s=budget_s, workers=workers)
+    res, trained, cal_years = folder_study(work, quick=quick, seed=seed, progress=progress,
+                                           budget_s=budget_s, workers=workers)
     if ship and not quick:
-        ship_models(trained, work, seed)
+        ship_models(trained, work, seed, cal_years=cal_years)
     out: dict[str, Any] = {key: res[sec] for key, sec in FIELD_SECTIONS.items()}
     out["field_meta"] = {k: res[k] for k in ("conditions", "truth", "fresh_truth", "feeder",
-                                             "steps", "wls_max", "timings", "seconds")}
+                                             "steps", "wls_max", "timings", "seconds",
+                                             "calibration_years")}
     return out
 
 
@@ -460,7 +468,8 @@ def field_readme(results: dict[str, Any]) -> list[str]:
 def _trust_lines(block: dict[str, Any]) -> list[str]:
     """P2N2's coverage and auto against the better of P2N2 and WLS, per scenario."""
     out = ["`coverage_90`: the share of node-phases whose true magnitude lies within ±1.645 "
-           "of P2N2's calibrated sigmas (split conformal on the validation snapshots). "
+           "of P2N2's calibrated sigmas (split conformal on three calibration years, "
+           "profile seeds 2-4, that no network trained on: sigmas for a year not yet seen). "
            "`auto` is the service's answer on the snapshots WLS is scored on, beside P2N2 "
            "on the same snapshots.", "",
            "| scenario | coverage_90 | per node (min–max) | auto ν | P2N2 ν (same) | WLS ν "

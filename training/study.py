@@ -25,6 +25,7 @@ import platform
 import shutil
 import tempfile
 import time
+from collections.abc import Sequence
 from dataclasses import replace
 from pathlib import Path
 from typing import Any
@@ -33,6 +34,7 @@ import numpy as np
 
 from grid.errors import DsseError
 from grid.feeder import Feeder
+from training.calibrate import calibration_years
 from training.conditions import Conditions, load_conditions, save_conditions
 from training.dataset import Dataset
 from training.simulate import Truth, simulate
@@ -135,7 +137,10 @@ def folder_study(
     Returns:
         The results (``scenarios``, ``chronological``, ``fresh_seed`` with the per-method
         objects of :func:`training.evaluate.evaluate_methods`, ``conditions``, ``steps``,
-        ``timings``) and the trained random-split networks by scenario and arch.
+        ``timings``, ``calibration_years``), the trained random-split networks by
+        scenario and arch, and the calibration years their sigmas were fitted on
+        (:func:`training.calibrate.calibration_years`: the conditions with seeds + 2,
+        + 3 and + 4).
 
     Raises:
         DsseError: the folder has no feeder, or the feeder cannot be simulated.
@@ -162,6 +167,7 @@ def folder_study(
         fresh_dir = copy_folder(work, tmp / "fresh")
         save_conditions(fresh_dir, fresh_cond)
         fresh = simulate(fresh_dir, snapshots=steps, conditions=fresh_cond, progress=progress)
+        cal_years = calibration_years(work, steps, progress=progress)
         timings = {"simulate_s": time.perf_counter() - t_start}
 
         jobs = [TrainJob(str(work), sc, study_config(arch, quick, budget_s, seed=seed),
@@ -186,19 +192,20 @@ def folder_study(
             trained[sc] = nets
             ds = nets["p2n2"].dataset
             split = ds.split("random", seed)
-            results["scenarios"][sc] = evaluate_methods(ds, split, seed, nets, wls_max=wls_n)
+            results["scenarios"][sc] = evaluate_methods(ds, split, seed, nets, wls_max=wls_n,
+                                                        cal_years=cal_years)
             # a year no model saw: every method on its snapshots, the baselines fitted on
             # the first year's training rows (as the networks were)
             ds_f = ds.with_truth(fresh)
             res = evaluate_methods(ds_f, replace(split, test=rows_fresh), seed, nets,
-                                   wls_max=wls_n, rows=rows_fresh)
+                                   wls_max=wls_n, rows=rows_fresh, cal_years=cal_years)
             res.update(fitted_baselines(ds, split, ds_f, rows_fresh, seed))
             results["fresh_seed"][sc] = res
         for sc in chrono:
             nets = {arch: done[f"chronological {sc} {arch}"] for arch in ("pawnn", "p2n2")}
             r = nets["p2n2"]
             results["chronological"][sc] = evaluate_methods(r.dataset, r.split, seed, nets,
-                                                            wls_max=wls_n)
+                                                            wls_max=wls_n, cal_years=cal_years)
         timings["evaluate_s"] = (time.perf_counter() - t_start - timings["simulate_s"]
                                  - timings["train_s"])
         feeder = Feeder.load(work)
@@ -206,6 +213,7 @@ def folder_study(
         results["skipped_scenarios"] = skipped
         results["truth"] = truth_summary(truth)
         results["fresh_truth"] = truth_summary(fresh)
+        results["calibration_years"] = [int(t.metadata.get("seed", -1)) for t in cal_years]
         results["feeder"] = {"name": feeder.name, "nodes": feeder.n_nodes,
                              "buses": len(feeder.bus_names), "loads": len(feeder.loads),
                              "pmu_buses": [p.bus for p in feeder.pmus],
@@ -214,7 +222,7 @@ def folder_study(
         results["wls_max"] = wls_n
         results["timings"] = {k: round(v, 1) for k, v in timings.items()}
         results["seconds"] = round(time.perf_counter() - t_start, 1)
-        return results, trained
+        return results, trained, cal_years
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
 
@@ -261,20 +269,25 @@ def fitted_baselines(ds: Dataset, split: Any, test_ds: Dataset, rows: np.ndarray
 
 
 def ship_models(trained: dict[str, dict[str, TrainResult]], model_dir: str | Path,
-                seed: int, extra: dict[str, Any] | None = None) -> list[Path]:
-    """Scenario 1's P2N2 as the folder's default model, scenarios 2 and 3 as plan models."""
+                seed: int, extra: dict[str, Any] | None = None,
+                cal_years: Sequence[Truth] = ()) -> list[Path]:
+    """Scenario 1's P2N2 as the folder's default model, scenarios 2 and 3 as plan models.
+
+    Their sigmas are fitted on ``cal_years`` when given (else the validation snapshots).
+    """
     from training.export import export
 
     info = {"reproduce": {"split": "random", "seed": seed}, **(extra or {})}
     out = []
-    _, man = export(trained["1"]["p2n2"], model_dir, extra=info)
+    _, man = export(trained["1"]["p2n2"], model_dir, extra=info, calibration_years=cal_years)
     out.append(man)
     for sc in ("2", "3"):
         if sc not in trained:
             continue
         name = trained[sc]["p2n2"].dataset.plan.scenario.name
         _, man = export(trained[sc]["p2n2"], model_dir, onnx_name=f"p2n2.{name}.onnx",
-                        manifest_name=f"manifest.{name}.json", extra=info)
+                        manifest_name=f"manifest.{name}.json", extra=info,
+                        calibration_years=cal_years)
         out.append(man)
     return out
 
@@ -289,10 +302,10 @@ def reproduce_folder(folder: str | Path, out_dir: str | Path, quick: bool = Fals
     """
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
-    res, trained = folder_study(folder, quick=quick, seed=seed, progress=progress,
-                                budget_s=budget_s, workers=workers)
+    res, trained, cal_years = folder_study(folder, quick=quick, seed=seed, progress=progress,
+                                           budget_s=budget_s, workers=workers)
     if ship and not quick:
-        ship_models(trained, folder, seed)
+        ship_models(trained, folder, seed, cal_years=cal_years)
     res["meta"] = {"quick": quick, "seed": seed, "folder": str(folder),
                    "machine": f"{platform.machine()}, {platform.python_version()}"}
     from training.reproduce import _clean

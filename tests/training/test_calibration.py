@@ -95,3 +95,37 @@ def test_calibration_draws_fill_the_residual_count(rows, draws):
 @pytest.mark.parametrize(("rows", "draws"), [(225, 16), (3154, 2), (4000, 1)])
 def test_missing_meter_factors_take_fewer_draws(rows, draws):
     assert calibration_draws(rows, CAL_MISSING_MIN_RESIDUALS) == draws
+
+
+
+def test_calibration_years_are_other_seeds_kept_and_fit_the_sigmas(small) -> None:
+    from grid.calibration import Z_90, coverage_share
+    from training.calibrate import CAL_YEAR_DIR, _residuals, calibrate, calibration_years
+    from training.train import test_inputs
+
+    folder, res = small
+    years = calibration_years(folder, STEPS, offsets=(2,))
+    meta = folder / CAL_YEAR_DIR / "seed-2" / "truth" / "metadata.json"
+    assert years[0].metadata["seed"] == 2 and years[0].steps == STEPS
+    # another year: other loads at the same steps
+    assert not np.allclose(years[0].load_p_kw[:96], res.dataset.truth.load_p_kw[:96])
+    stamp = meta.stat().st_mtime_ns
+    again = calibration_years(folder, STEPS, offsets=(2,))
+    assert meta.stat().st_mtime_ns == stamp  # kept, not simulated again
+    np.testing.assert_array_equal(again[0].load_p_kw, years[0].load_p_kw)
+
+    onnx = folder / "p2n2.onnx"
+    cal, _, _ = calibrate(res.dataset, res.split, res.config.seed, onnx, years)
+    assert cal.info["source"] == "calibration years" and cal.info["year_seeds"] == [2]
+    # as many snapshots of the year as the split has validation snapshots, drawn as often
+    assert cal.rows == calibration_draws(res.split.val.size) * res.split.val.size
+    assert cal.to_json()["method"].endswith("calibration years")
+    val_sigma = np.asarray(json.loads((folder / "manifest.json").read_text())
+                           ["calibration"]["sigma_vm_pu"])
+    assert not np.allclose(cal.sigma_vm_pu, val_sigma)
+    # the year's sigmas cover the test snapshots of the training year too
+    rows = res.split.test
+    r_vm, _ = _residuals(res.dataset, onnx, rows, test_inputs(res.dataset, rows,
+                                                               res.config.seed))
+    pooled, _ = coverage_share(r_vm, cal.sigma_vm_pu, Z_90)
+    assert 0.85 <= pooled <= 0.97, pooled
