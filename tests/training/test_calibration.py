@@ -129,3 +129,27 @@ def test_calibration_years_are_other_seeds_kept_and_fit_the_sigmas(small) -> Non
                                                                res.config.seed))
     pooled, _ = coverage_share(r_vm, cal.sigma_vm_pu, Z_90)
     assert 0.85 <= pooled <= 0.97, pooled
+
+
+def test_dsse_calibrate_fits_the_years_it_is_told(small, tmp_path) -> None:
+    import shutil
+
+    from typer.testing import CliRunner
+
+    from dsse.cli import app
+
+    folder, res = small
+    work = shutil.copytree(folder, tmp_path / "gen")
+    runner = CliRunner()
+    got = runner.invoke(app, ["calibrate", str(work), "--years", "1"])
+    assert got.exit_code == 0, got.output
+    assert "calibration years (seeds 2)" in got.output
+    cal = json.loads((work / "manifest.json").read_text())["calibration"]
+    assert cal["source"] == "calibration years" and cal["year_seeds"] == [2]
+    got = runner.invoke(app, ["calibrate", str(work), "--years", "0"])
+    assert got.exit_code == 0, got.output
+    cal0 = json.loads((work / "manifest.json").read_text())["calibration"]
+    assert cal0["source"] == "validation snapshots" and "year_seeds" not in cal0
+    # the validation snapshots give back the calibration the export wrote
+    shipped = json.loads((folder / "manifest.json").read_text())["calibration"]
+    assert cal0["sigma_vm_pu"] == shipped["sigma_vm_pu"]
