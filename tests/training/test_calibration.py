@@ -138,7 +138,7 @@ def test_dsse_calibrate_fits_the_years_it_is_told(small, tmp_path) -> None:
 
     from dsse.cli import app
 
-    folder, res = small
+    folder, _ = small
     work = shutil.copytree(folder, tmp_path / "gen")
     runner = CliRunner()
     got = runner.invoke(app, ["calibrate", str(work), "--years", "1"])
