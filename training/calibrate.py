@@ -135,14 +135,15 @@ def year_rows(truth: Truth, n: int, seed: int, k: int) -> np.ndarray:
 def calibration_years(folder: str | Path, steps: int | None = None,
                       offsets: Sequence[int] = CAL_YEAR_OFFSETS,
                       progress: bool = False) -> list[Truth]:
-    """The calibration years of a folder: its conditions with other profile seeds.
+    """The calibration years of a folder: its year's conditions with other profile seeds.
 
-    Each is simulated into ``folder/calibration/seed-<seed>/`` (:data:`CAL_YEAR_DIR`) and
-    reused from there while its feeder, conditions and step count stay the same.
+    The conditions are those its stored truth was simulated under (``conditions.json``,
+    else the laboratory setting, where it has none). Each year is simulated into
+    ``folder/calibration/seed-<seed>/`` (:data:`CAL_YEAR_DIR`) and reused from there
+    while its feeder, conditions and step count stay the same.
 
     Args:
-        folder: a model folder (``feeder.json``; ``conditions.json``, else the laboratory
-            setting).
+        folder: a model folder (``feeder.json``).
         steps: steps from the start of each year (a whole year when None).
         offsets: profile-seed offsets from the conditions' seed.
         progress: progress bars.
@@ -151,7 +152,12 @@ def calibration_years(folder: str | Path, steps: int | None = None,
     from training.study import copy_folder, study_truth
 
     folder = Path(folder)
-    cond = load_conditions(folder) or Conditions.lab()
+    try:
+        stored = Truth.load(folder).metadata.get("conditions")
+    except DsseError:
+        stored = None
+    cond = (Conditions.from_json(stored, where=f"{folder}/truth") if stored else
+            load_conditions(folder) or Conditions.lab())
     out = []
     for off in offsets:
         c = replace(cond, seed=cond.seed + int(off))

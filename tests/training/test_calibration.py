@@ -153,3 +153,16 @@ def test_dsse_calibrate_fits_the_years_it_is_told(small, tmp_path) -> None:
     # the validation snapshots give back the calibration the export wrote
     shipped = json.loads((folder / "manifest.json").read_text())["calibration"]
     assert cal0["sigma_vm_pu"] == shipped["sigma_vm_pu"]
+
+
+def test_calibration_years_follow_the_seed_the_year_was_simulated_with(small, tmp_path) -> None:
+    from training.calibrate import calibration_years
+    from training.conditions import Conditions
+    from training.simulate import simulate
+    from training.study import copy_folder
+
+    folder, _ = small
+    work = copy_folder(folder, tmp_path / "seed7")
+    simulate(work, snapshots=96, workers=1, progress=False, conditions=Conditions.lab(seed=7))
+    (year,) = calibration_years(work, 96, offsets=(2,))
+    assert year.metadata["seed"] == 9 and year.steps == 96
