@@ -357,3 +357,69 @@ def structured_solve(rhs: np.ndarray, b_idx: np.ndarray, a_idx: np.ndarray, inv:
     for j in range(na):
         out[a_idx[j]] = xa[j]
 
+
+
+@njit(cache=True)
+def _lower_solve(lm: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """``L^-1 B`` for lower-triangular ``L`` (k x k) and ``B`` (k x m)."""
+    k, m = b.shape
+    out = b.copy()
+    for i in range(k):
+        for c in range(i):
+            f = lm[i, c]
+            for j in range(m):
+                out[i, j] -= f * out[c, j]
+        f = 1.0 / lm[i, i]
+        for j in range(m):
+            out[i, j] *= f
+    return out
+
+
+@njit(cache=True)
+def structured_factor(d: np.ndarray, b_idx: np.ndarray, a_idx: np.ndarray, h0: np.ndarray,
+                      h1: np.ndarray, blk: np.ndarray, n: int, ha: np.ndarray,
+                      on_rows: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray,
+                                                    np.ndarray, np.ndarray, np.ndarray,
+                                                    np.ndarray, np.ndarray, float]:
+    """The pieces of ``_StructuredGain`` (see its docstring), in one call.
+
+    Returns ``(inv, d_b, d_a, lm, kt, g_ab, x, ls, min_pivot)``; ``min_pivot`` is -1 where
+    a load block is not positive definite (the other pieces are then empty).
+
+    Raises:
+        numpy.linalg.LinAlgError: ``M`` or the Schur complement is not positive definite.
+    """
+    k = d.shape[0]
+    nb = b_idx.shape[0]
+    na = a_idx.shape[0]
+    inv = np.empty((n, 3))
+    min_pivot = block_inverse(h0, h1, blk, n, inv)
+    empty = np.empty((0, 0))
+    if min_pivot < 0.0:
+        return inv, empty, empty, empty, empty, empty, empty, empty, -1.0
+    d_b = np.empty((k, nb))
+    d_a = np.empty((k, na))
+    for i in range(k):
+        for j in range(nb):
+            d_b[i, j] = d[i, b_idx[j]]
+        for j in range(na):
+            d_a[i, j] = d[i, a_idx[j]]
+    kb = np.empty((k, nb))
+    apply_binv(d_b, inv, kb)
+    m = kb @ d_b.T
+    for i in range(k):
+        m[i, i] += 1.0
+    lm = np.linalg.cholesky(m)
+    kt = _lower_solve(lm, kb)
+    g_ab = d_a.T @ d_b
+    add_block_coupling(ha, on_rows, blk, h0, h1, n, g_ab)
+    g_aa = d_a.T @ d_a + ha.T @ ha
+    gb = np.empty((na, nb))
+    apply_binv(g_ab, inv, gb)
+    x = np.ascontiguousarray(gb.T) - kt.T @ (kt @ g_ab.T)  # G_bb^-1 G_ba
+    s = g_aa - g_ab @ x
+    ls = np.linalg.cholesky((s + s.T) / 2.0)
+    for j in range(na):
+        piv = ls[j, j] * ls[j, j] / max(g_aa[j, j], 1e-300)
+        min_pivot = min(min_pivot, piv)
+    return inv, d_b, d_a, lm, kt, g_ab, x, ls, min_pivot

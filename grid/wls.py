@@ -590,31 +590,17 @@ class _StructuredGain:
         self.part = part
         self.d = d
         self.ha = ha
-        n = part.nblk
         h0, h1 = hb0[part.on_rows], hb1[part.on_rows]
         self.h0, self.h1 = h0, h1
-        inv = np.empty((n, 3))
-        min_pivot = _wls_kernels.block_inverse(h0, h1, part.blk_of, n, inv)
+        # one compiled call: some twenty small products and two Choleskys, whose NumPy
+        # call overhead was most of their time
+        (self.inv, self.d_b, self.d_a, self.lm, self.kt, self.g_ab, self.x, self.ls,
+         min_pivot) = _wls_kernels.structured_factor(
+            np.ascontiguousarray(d), part.b_idx, part.a_idx, h0, h1, part.blk_of, part.nblk,
+            np.ascontiguousarray(ha), part.on_rows)
         if min_pivot < 0:
             raise np.linalg.LinAlgError("a load's power rows do not determine its current")
-        self.inv = inv
-        d_b = d[:, part.b_idx]
-        d_a = d[:, part.a_idx]
-        self.d_b, self.d_a = d_b, d_a
-        kb = self.apply_binv(d_b)
-        lm = np.linalg.cholesky(np.eye(len(d_b)) + kb @ d_b.T)
-        self.lm = lm
-        self.kt = sla.blas.dtrsm(1.0, lm, kb, lower=1)
-        g_ab = d_a.T @ d_b
-        _wls_kernels.add_block_coupling(ha, part.on_rows, part.blk_of, h0, h1, n, g_ab)
-        g_aa = d_a.T @ d_a + ha.T @ ha
-        self.g_ab = g_ab
-        self.x = self.apply_binv(g_ab).T - self.kt.T @ (self.kt @ g_ab.T)  # G_bb^-1 G_ba
-        s = g_aa - g_ab @ self.x
-        self.ls = np.linalg.cholesky((s + s.T) / 2)
-        g_aa_diag = np.diagonal(g_aa)
-        piv = np.diagonal(self.ls) ** 2 / np.maximum(g_aa_diag, 1e-300)
-        self.min_pivot = min(min_pivot, float(piv.min())) if len(piv) else min_pivot
+        self.min_pivot = float(min_pivot)
 
     def apply_binv(self, a: np.ndarray) -> np.ndarray:
         """``A B^-1`` for rows ``a`` over the b coordinates (Re parts, then Im parts)."""
