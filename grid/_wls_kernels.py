@@ -423,3 +423,21 @@ def structured_factor(d: np.ndarray, b_idx: np.ndarray, a_idx: np.ndarray, h0: n
         piv = ls[j, j] * ls[j, j] / max(g_aa[j, j], 1e-300)
         min_pivot = min(min_pivot, piv)
     return inv, d_b, d_a, lm, kt, g_ab, x, ls, min_pivot
+
+
+@njit(cache=True)
+def dense_row_variance(lm: np.ndarray, ls: np.ndarray, d_b: np.ndarray, d_a: np.ndarray,
+                       x: np.ndarray) -> np.ndarray:
+    """``diag(D G^-1 D^T)`` of the dense rows (see ``_StructuredGain.dense_row_variance``)."""
+    k = lm.shape[0]
+    # diag(M^-1) = the squared column norms of L_M^-1
+    linv = _lower_solve(lm, np.eye(k))
+    out = np.ones(k)
+    for i in range(k):
+        for j in range(k):
+            out[j] -= linv[i, j] * linv[i, j]
+    q = _lower_solve(ls, np.ascontiguousarray((d_b @ x - d_a).T))
+    for i in range(q.shape[0]):
+        for j in range(k):
+            out[j] += q[i, j] * q[i, j]
+    return out

@@ -654,10 +654,7 @@ class _StructuredGain:
 
         Its Woodbury part is ``diag(I - M^-1)`` (``D_b B^-1 D_b^T = M - I``).
         """
-        linv = sla.lapack.dtrtri(self.lm, lower=1)[0]
-        q = sla.solve_triangular(self.ls, (self.d_b @ self.x - self.d_a).T, lower=True,
-                                 check_finite=False)
-        return 1.0 - np.einsum("ij,ij->j", linv, linv) + np.einsum("ij,ij->j", q, q)
+        return _wls_kernels.dense_row_variance(self.lm, self.ls, self.d_b, self.d_a, self.x)
 
     def block_row_variance(self) -> np.ndarray:
         """``diag(H G^-1 H^T)`` of the block rows (H: this gain's rows)."""
