@@ -244,10 +244,12 @@ def node_covariance(r: np.ndarray, k: int, tv_a: np.ndarray, ls: np.ndarray,
     """
     nn = crr.shape[0]
     na = ls.shape[0]
-    vr = np.empty(na)
-    vi = np.empty(na)
-    yr = np.empty(na)
-    yi = np.empty(na)
+    # the Schur part of every node row at once: L^-1 (R_a - T_a)^T, a row op at a time
+    v = np.empty((na, 2 * nn))
+    for p in range(2 * nn):
+        for j in range(na):
+            v[j, p] = r[p, k + j] - tv_a[p, j]
+    y = _lower_solve(ls, v)
     for i in range(nn):
         a2_0, a2_1, a2_2 = sq_inv[i, 0], sq_inv[i, 1], sq_inv[i, 2]
         b2_0, b2_1, b2_2 = sq_inv[nn + i, 0], sq_inv[nn + i, 1], sq_inv[nn + i, 2]
@@ -262,14 +264,11 @@ def node_covariance(r: np.ndarray, k: int, tv_a: np.ndarray, ls: np.ndarray,
             c_ii -= pi * pi
             c_ri -= pr * pi
         for j in range(na):
-            vr[j] = r[i, k + j] - tv_a[i, j]
-            vi[j] = r[nn + i, k + j] - tv_a[nn + i, j]
-        _forward(ls, vr, yr)
-        _forward(ls, vi, yi)
-        for j in range(na):
-            c_rr += yr[j] * yr[j]
-            c_ii += yi[j] * yi[j]
-            c_ri += yr[j] * yi[j]
+            yr = y[j, i]
+            yi = y[j, nn + i]
+            c_rr += yr * yr
+            c_ii += yi * yi
+            c_ri += yr * yi
         crr[i] = c_rr
         cii[i] = c_ii
         cri[i] = c_ri
@@ -295,16 +294,10 @@ def block_row_variance(h0: np.ndarray, h1: np.ndarray, blk: np.ndarray, on_rows:
             v = kt[c, b] * x0 + kt[c, n + b] * x1
             t -= v * v
         out[on_rows[i]] = t
-    v = np.empty(na)
-    y = np.empty(na)
-    for p in range(out.shape[0]):
-        for j in range(na):
-            v[j] = hbx_minus_ha[p, j]
-        _forward(ls, v, y)
-        acc = 0.0
-        for j in range(na):
-            acc += y[j] * y[j]
-        out[p] += acc
+    y = _lower_solve(ls, np.ascontiguousarray(hbx_minus_ha.T))  # every row at once
+    for j in range(na):
+        for p in range(out.shape[0]):
+            out[p] += y[j, p] * y[j, p]
 
 
 
