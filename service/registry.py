@@ -52,6 +52,14 @@ SIGMA_MATCH = 1.25
 sigma of the snapshot's power measurements over the plan's) lies within 1/1.25..1.25."""
 _NO_CALIBRATION = 1e9  # expected error of a model without calibration: chosen last
 
+
+def _median(a: np.ndarray) -> float:
+    """The median of a small array (``np.median`` costs some 20 µs more on a few dozen)."""
+    srt = np.sort(a)
+    n = srt.size
+    return float(0.5 * (srt[(n - 1) // 2] + srt[n // 2]))
+
+
 log = logging.getLogger("dsse.service")
 
 
@@ -219,6 +227,7 @@ class PlanModels:
         self._expected = [float(np.square(m.calibration.sigma_vm_pu).sum())
                           if m.calibration is not None else _NO_CALIBRATION
                           for m in self.models]
+        self._last_pick: tuple[Sequence[Measurement], tuple[int, str]] | None = None
 
     # what the service reads of its model: the default's
     @property
@@ -289,18 +298,24 @@ class PlanModels:
         return fits, np.asarray(vals, dtype=float), np.asarray(sigs, dtype=float)
 
     def pick(self, ms: Sequence[Measurement]) -> tuple[int, str]:
-        """The model for a snapshot, and why (see the module docstring)."""
+        """The model for a snapshot, and why (see the module docstring).
+
+        The last snapshot's choice is kept: a request asks for it twice (its check, then
+        its estimate), and the pick was an eighth of a P2N2 request's time in the server.
+        """
+        last = self._last_pick
+        if last is not None and last[0] is ms:
+            return last[1]
         fits, vals, sigs = self._fits_of(ms)
         best: tuple[bool, float] | None = None
-        choice, why = 0, ""
+        choice, how = 0, (True, 1.0, 0.0)
         for k, (model, fit) in enumerate(zip(self.models, fits, strict=True)):
             ratio = 1.0
             if fit.power_value.size:
                 v = np.abs(vals[fit.power_value])
                 ok = v > 1e-3
                 if ok.any():
-                    rel = sigs[fit.power_sigma][ok] / v[ok] / fit.plan_rel_sigma[ok]
-                    ratio = float(np.median(rel))
+                    ratio = _median(sigs[fit.power_sigma][ok] / v[ok] / fit.plan_rel_sigma[ok])
             matched = 1 / SIGMA_MATCH <= ratio <= SIGMA_MATCH
             expected = self._expected[k]
             if fit.imputed and model.calibration is not None:
@@ -308,12 +323,16 @@ class PlanModels:
                     np.asarray([fit.imputed]))[0][0]) ** 2
             key = (not matched, expected)
             if best is None or key < best:
-                best, choice = key, k
-                why = (f"model for {self.names[k]}: its plan's sigmas "
-                       f"{'match' if matched else 'are the nearest to'} the snapshot's "
-                       f"(ratio {ratio:.2f}); expected error {expected:.3g} p.u.^2 with "
-                       f"{fit.imputed} input(s) imputed, {fit.ignored} ignored")
-        return choice, why
+                best, choice, how = key, k, (matched, ratio, expected)
+        matched, ratio, expected = how
+        fit = fits[choice]
+        why = (f"model for {self.names[choice]}: its plan's sigmas "
+               f"{'match' if matched else 'are the nearest to'} the snapshot's "
+               f"(ratio {ratio:.2f}); expected error {expected:.3g} p.u.^2 with "
+               f"{fit.imputed} input(s) imputed, {fit.ignored} ignored")
+        out = (choice, why)
+        self._last_pick = (ms, out)
+        return out
 
     # --- estimating ------------------------------------------------------------------------
 

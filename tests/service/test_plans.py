@@ -58,6 +58,31 @@ def test_the_snapshots_sigmas_pick_the_plan(two_plans: Path,
     assert entry.model.names[k] == "scenario-1"
 
 
+def test_a_pick_is_kept_for_its_snapshot_only(two_plans: Path,
+                                              snapshot: Callable[..., dict[str, Any]]) -> None:
+    from service.registry import load_entry
+
+    entry = load_entry(two_plans / "ieee123", 10_000)
+    plans = entry.model
+    parse = entry.parser.parse  # type: ignore[union-attr]
+    one, two = parse(snapshot("1", 4242)), parse(snapshot("2", 4242))
+    first = plans.pick(one)  # type: ignore[union-attr]
+    assert plans.pick(one) is first  # type: ignore[union-attr]
+    # another snapshot (even of the same layout) is picked anew
+    assert plans.names[plans.pick(two)[0]] == "scenario-2"  # type: ignore[union-attr]
+    assert plans.pick(one) == first  # type: ignore[union-attr]
+
+
+@pytest.mark.parametrize("values", [[3.0], [2.0, 1.0], [5.0, 1.0, 3.0], [4.0, 1.0, 3.0, 2.0],
+                                    list(range(61, 0, -1))])
+def test_the_pick_median_is_numpys(values: list[float]) -> None:
+    import numpy as np
+
+    from service.registry import _median
+
+    assert _median(np.asarray(values, dtype=float)) == float(np.median(values))
+
+
 def test_the_answer_names_the_model(make_client: Callable[..., TestClient], two_plans: Path,
                                     snapshot: Callable[..., dict[str, Any]]) -> None:
     c = make_client(models_dir=two_plans)
