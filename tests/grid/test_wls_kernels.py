@@ -1,0 +1,107 @@
+"""The structured gain's compiled kernels against the NumPy formulas they replace."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import scipy.linalg as sla
+
+from grid import _wls_kernels as kern
+
+
+def _case(k: int, n: int, na: int, seed: int = 0):
+    """Dense rows ``d`` over 2n b and na a coordinates, two power rows a block, block rows."""
+    rng = np.random.default_rng(seed)
+    nb = 2 * n
+    d = rng.standard_normal((k, nb + na))
+    b_idx = rng.permutation(nb + na)[:nb].astype(np.int64)
+    a_idx = np.setdiff1d(np.arange(nb + na), b_idx).astype(np.int64)
+    blk = np.repeat(np.arange(n), 2).astype(np.int64)
+    h0, h1 = rng.standard_normal(2 * n), rng.standard_normal(2 * n)
+    on_rows = np.arange(2 * n, dtype=np.int64)
+    ha = rng.standard_normal((2 * n, na))
+    return d, b_idx, a_idx, h0, h1, blk, n, ha, on_rows
+
+
+def _reference(d, b_idx, a_idx, h0, h1, blk, n, ha, on_rows):
+    """The pieces as NumPy and SciPy compute them (the formulas of ``_StructuredGain``)."""
+    inv = np.empty((n, 3))
+    kern.block_inverse(h0, h1, blk, n, inv)
+    d_b, d_a = d[:, b_idx], d[:, a_idx]
+    kb = np.empty_like(d_b)
+    kern.apply_binv(d_b, inv, kb)
+    lm = np.linalg.cholesky(np.eye(len(d_b)) + kb @ d_b.T)
+    kt = sla.solve_triangular(lm, kb, lower=True)
+    g_ab = d_a.T @ d_b
+    kern.add_block_coupling(ha, on_rows, blk, h0, h1, n, g_ab)
+    g_aa = d_a.T @ d_a + ha.T @ ha
+    gb = np.empty_like(g_ab)
+    kern.apply_binv(g_ab, inv, gb)
+    x = gb.T - kt.T @ (kt @ g_ab.T)
+    s = g_aa - g_ab @ x
+    ls = np.linalg.cholesky((s + s.T) / 2)
+    linv = sla.lapack.dtrtri(lm, lower=1)[0]
+    q = sla.solve_triangular(ls, (d_b @ x - d_a).T, lower=True)
+    dense_var = 1.0 - np.einsum("ij,ij->j", linv, linv) + np.einsum("ij,ij->j", q, q)
+    return inv, d_b, d_a, lm, kt, g_ab, x, ls, dense_var
+
+
+@pytest.mark.parametrize(("k", "n", "na"), [(1, 3, 0), (4, 5, 0), (4, 5, 2), (12, 40, 6)])
+def test_structured_factor_is_the_numpy_formulas(k: int, n: int, na: int) -> None:
+    case = _case(k, n, na)
+    got = kern.structured_factor(*case)
+    want = _reference(*case)
+    assert got[-1] > 0  # a positive scaled pivot
+    for g, w in zip(got[:8], want[:8], strict=True):
+        assert g.shape == w.shape
+        # the same formulas summed in another order: rounding, amplified by the
+        # random blocks' conditioning
+        np.testing.assert_allclose(g, w, rtol=1e-8, atol=1e-10)
+    _, d_b, d_a, lm, _, _, x, ls, _ = got
+    np.testing.assert_allclose(kern.dense_row_variance(lm, ls, d_b, d_a, x), want[8],
+                               rtol=1e-8, atol=1e-10)
+
+
+def test_a_block_that_is_not_positive_definite_is_reported() -> None:
+    d, b_idx, a_idx, h0, h1, blk, n, ha, on_rows = _case(3, 4, 2)
+    h1[:2] = h0[:2]  # the first load's two rows alike: its 2 x 2 block is singular
+    assert kern.structured_factor(d, b_idx, a_idx, h0, h1, blk, n, ha, on_rows)[-1] == -1.0
+
+
+def test_node_covariance_is_the_numpy_formulas() -> None:
+    rng = np.random.default_rng(1)
+    nn, k, na = 7, 4, 3
+    r = rng.standard_normal((2 * nn, k + na))
+    tv_a = rng.standard_normal((2 * nn, na))
+    m = rng.standard_normal((na, na))
+    ls = np.linalg.cholesky(m @ m.T + na * np.eye(na))
+    sq_inv = rng.standard_normal((3 * nn, 3))
+    crr, cii, cri = np.empty(nn), np.empty(nn), np.empty(nn)
+    kern.node_covariance(r, k, tv_a, ls, sq_inv, crr, cii, cri)
+    y = sla.solve_triangular(ls, (r[:, k:] - tv_a).T, lower=True)
+    a2, b2, ab = sq_inv[:nn], sq_inv[nn:2 * nn], sq_inv[2 * nn:]
+    wr, wi = r[:nn, :k], r[nn:, :k]
+    yr, yi = y[:, :nn], y[:, nn:]
+    np.testing.assert_allclose(crr, a2[:, 0] + 2 * ab[:, 2] + b2[:, 1]
+                               - (wr ** 2).sum(1) + (yr ** 2).sum(0), rtol=1e-12)
+    np.testing.assert_allclose(cii, b2[:, 0] - 2 * ab[:, 2] + a2[:, 1]
+                               - (wi ** 2).sum(1) + (yi ** 2).sum(0), rtol=1e-12)
+    np.testing.assert_allclose(cri, -ab[:, 0] + a2[:, 2] - b2[:, 2] + ab[:, 1]
+                               - (wr * wi).sum(1) + (yr * yi).sum(0), rtol=1e-12)
+
+
+def test_block_row_variance_is_the_numpy_formulas() -> None:
+    d, b_idx, a_idx, h0, h1, blk, n, ha, on_rows = _case(4, 5, 2)
+    inv, _, _, _, kt, _, _, ls, _ = kern.structured_factor(d, b_idx, a_idx, h0, h1, blk, n,
+                                                            ha, on_rows)
+    rows = len(on_rows) + 3  # three block rows without a power entry
+    hbx = np.random.default_rng(2).standard_normal((rows, len(a_idx)))
+    out = np.zeros(rows)
+    kern.block_row_variance(h0, h1, blk, on_rows, inv, kt, hbx, ls, out)
+    b = blk
+    own = h0 ** 2 * inv[b, 0] + 2 * h0 * h1 * inv[b, 1] + h1 ** 2 * inv[b, 2]
+    wood = ((kt[:, b] * h0 + kt[:, n + b] * h1) ** 2).sum(0)
+    want = np.zeros(rows)
+    want[on_rows] = own - wood
+    want += (sla.solve_triangular(ls, hbx.T, lower=True) ** 2).sum(0)
+    np.testing.assert_allclose(out, want, rtol=1e-10, atol=1e-12)
