@@ -43,7 +43,7 @@ MISSING_COUNTS = 10
 """Missing-meter counts the calibration fits a factor for (1..10, as the training draws)."""
 _CAL_EPOCH = 1  # validation draw 0 picked the best epoch; the calibration draws anew
 CAL_MIN_RESIDUALS = 50_000
-"""The calibration draws the validation snapshots' noise this many times over at least
+"""The calibration draws the held-out snapshots' noise this many times over at least
 (at most :data:`CAL_MAX_DRAWS` draws). A network's field error is almost all common to
 every node (the voltage level, read from the PMU magnitudes' noise), so a node's conformal
 quantile is no better than its count of snapshot draws. On the IEEE 123 field year (3,154
@@ -168,7 +168,7 @@ def calibration_years(folder: str | Path, steps: int | None = None,
 
 
 def calibration_draws(n_rows: int, min_residuals: int = CAL_MIN_RESIDUALS) -> int:
-    """How many noise draws of ``n_rows`` validation snapshots the calibration takes."""
+    """How many noise draws of ``n_rows`` held-out snapshots the calibration takes."""
     return max(1, min(CAL_MAX_DRAWS, -(-min_residuals // max(n_rows, 1))))
 
 

@@ -15,8 +15,9 @@ output normalisation. The manifest::
      "calibration": {...}}
 
 Every input also keeps its training range (``min``, ``max`` per feature), and
-``calibration`` the per-node sigmas fitted on the validation snapshots
-(:mod:`training.calibrate`, :mod:`grid.calibration`).
+``calibration`` the per-node sigmas fitted on held-out snapshots: the validation
+snapshots, or calibration years where the caller gives them (:mod:`training.calibrate`,
+:mod:`grid.calibration`).
 """
 
 from __future__ import annotations
