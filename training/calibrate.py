@@ -115,7 +115,7 @@ def calibrate(ds: Dataset, split: Split, seed: int, onnx_path: str | Path,
     cal = fit_calibration(r_vm, r_va, [(k, *residuals(k)) for k in counts])
     if years:
         cal = replace(cal, info={"source": "calibration years",
-                                 "year_seeds": [t.metadata.get("seed") for t in years],
+                                 "year_seeds": year_seeds(years),
                                  "snapshots_per_year": int(sets[0][1].size)})
     else:
         cal = replace(cal, info={"source": "validation snapshots"})
@@ -130,6 +130,11 @@ def year_rows(truth: Truth, n: int, seed: int, k: int) -> np.ndarray:
         return np.arange(truth.steps)
     rng = np.random.default_rng([int(seed), 6, int(k)])
     return np.sort(rng.choice(truth.steps, size=n, replace=False))
+
+
+def year_seeds(years: Sequence[Truth]) -> list[int]:
+    """The profile seed each calibration year was simulated with."""
+    return [int(t.metadata["seed"]) for t in years]
 
 
 def calibration_years(folder: str | Path, steps: int | None = None,

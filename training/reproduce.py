@@ -34,7 +34,7 @@ from typing import Any
 import numpy as np
 
 from grid.feeder import Feeder
-from training.calibrate import calibration_years
+from training.calibrate import calibration_years, year_seeds
 from training.conditions import Conditions
 from training.dataset import Dataset
 from training.evaluate import (
@@ -46,7 +46,7 @@ from training.evaluate import (
 )
 from training.profiles import ProfileConfig
 from training.simulate import Truth, simulate
-from training.study import fitted_baselines, study_config
+from training.study import fitted_baselines, ship_models, study_config
 from training.train import (
     TrainJob,
     TrainResult,
@@ -120,7 +120,6 @@ def reproduce(
         field_model_dir: the field models' folder (``feeder.json``, ``conditions.json``).
         field_budget_s: training time limit of each field network (full runs).
     """
-    from training.export import export
     from training.opendss import import_feeder, write_feeder
 
     t_start = time.perf_counter()
@@ -232,15 +231,8 @@ def reproduce(
     figures.append(_plot_missing(results["missing_meters"]["1"], out / "fig_missing_meters.png"))
 
     if ship and not quick:
-        export(s1, model_dir, extra={"reproduce": {"split": "random", "seed": seed}},
-               calibration_years=cal_years)
-        # the other plans' models beside it: the service picks one per snapshot
-        for sc in ("2", "3"):
-            name = trained[sc]["p2n2"].dataset.plan.scenario.name
-            export(trained[sc]["p2n2"], model_dir, onnx_name=f"p2n2.{name}.onnx",
-                   manifest_name=f"manifest.{name}.json",
-                   extra={"reproduce": {"split": "random", "seed": seed}},
-                   calibration_years=cal_years)
+        # scenario 1 the default, the other plans' models beside it
+        ship_models(trained, model_dir, seed, cal_years=cal_years)
 
     if field:
         # the lab's figures first, so that a field study that fails leaves them on disk
@@ -260,7 +252,7 @@ def reproduce(
         "machine": f"{platform.machine()}, {platform.python_version()}",
         "paper": {"nu": PAPER_NU, "seconds_per_snapshot": PAPER_S},
         "timings": {k: round(v, 1) for k, v in timings.items()},
-        "calibration_years": [int(t.metadata.get("seed", -1)) for t in cal_years],
+        "calibration_years": year_seeds(cal_years),
     }
     (out / "results.json").write_text(json.dumps(_clean(results), indent=1) + "\n")
     (out / "README.md").write_text(render_readme(results))
@@ -278,7 +270,7 @@ def field_study(field_dss: str | Path, model_dir: str | Path, tmp: Path, quick: 
     """
     from training.conditions import load_conditions, save_conditions
     from training.opendss import import_feeder, write_feeder
-    from training.study import folder_study, ship_models
+    from training.study import folder_study
 
     doc = import_feeder(field_dss, list(FIELD_PMUS), name=FIELD_NAME)
     cond = Conditions.field()

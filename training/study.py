@@ -34,7 +34,7 @@ import numpy as np
 
 from grid.errors import DsseError
 from grid.feeder import Feeder
-from training.calibrate import calibration_years
+from training.calibrate import calibration_years, year_seeds
 from training.conditions import Conditions, load_conditions, save_conditions
 from training.dataset import Dataset
 from training.simulate import Truth, simulate
@@ -213,7 +213,7 @@ def folder_study(
         results["skipped_scenarios"] = skipped
         results["truth"] = truth_summary(truth)
         results["fresh_truth"] = truth_summary(fresh)
-        results["calibration_years"] = [int(t.metadata.get("seed", -1)) for t in cal_years]
+        results["calibration_years"] = year_seeds(cal_years)
         results["feeder"] = {"name": feeder.name, "nodes": feeder.n_nodes,
                              "buses": len(feeder.bus_names), "loads": len(feeder.loads),
                              "pmu_buses": [p.bus for p in feeder.pmus],
