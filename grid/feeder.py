@@ -108,6 +108,10 @@ class Load:
         model: OpenDSS load model number (1 constant PQ, 2 constant Z, 5 constant |I|).
         vminpu: below this voltage a constant-PQ load behaves as constant Z.
         vmaxpu: above this voltage a constant-PQ load behaves as constant Z.
+        cvr_watts: model 4 (CVR): the exponent of ``|V|`` in its active power
+            (OpenDSS's ``CVRwatts``, default 1).
+        cvr_vars: model 4 (CVR): the exponent of ``|V|`` in its reactive power
+            (``CVRvars``, default 2).
     """
 
     name: str
@@ -120,6 +124,8 @@ class Load:
     model: int
     vminpu: float = 0.95
     vmaxpu: float = 1.05
+    cvr_watts: float = 1.0
+    cvr_vars: float = 2.0
     kind: str = "load"
     elements: tuple[tuple[int, int | None], ...] | None = None
     base_v: float | None = None
@@ -309,6 +315,8 @@ class Feeder:
                 model=int(ld.get("model", 1)),
                 vminpu=float(ld.get("vminpu", 0.95)),
                 vmaxpu=float(ld.get("vmaxpu", 1.05)),
+                cvr_watts=float(ld.get("cvr_watts", 1.0)),
+                cvr_vars=float(ld.get("cvr_vars", 2.0)),
                 kind=str(ld.get("kind", "load")),
                 elements=tuple((int(a), None if int(b) < 0 else int(b))
                                for a, b in ld["elements"]) if "elements" in ld else None,
@@ -382,7 +390,7 @@ class Feeder:
         """
         def loads(f: Feeder) -> list[tuple[Any, ...]]:
             return [(ld.name, tuple(ld.terminals), ld.kw, ld.kvar, ld.model, ld.kind,
-                     round(ld.v_base_v, 6)) for ld in f.loads]
+                     round(ld.v_base_v, 6), ld.cvr_watts, ld.cvr_vars) for ld in f.loads]
 
         if (self.nodes != other.nodes or loads(self) != loads(other)
                 or self.source_bus != other.source_bus

@@ -40,7 +40,7 @@ stays small and well conditioned. Gauss-Newton runs on ``u``.
     phase split         (structural; sigma ``structural_sigma_pu``) a load of several
                         elements shares its power as OpenDSS does: each element gets the
                         same nominal share scaled by ``|U|**k``, ``k`` the load model's
-                        exponent for P and for Q (:data:`LOAD_EXPONENTS`)
+                        exponent for P and for Q (:func:`load_exponents`)
 
 **Gauss-Newton** starts from the no-load profile (or a given voltage profile, e.g.
 P2N2's) with each measured load's current set to its measured power at those voltages
@@ -124,7 +124,7 @@ from scipy.stats import chi2
 from grid import _wls_kernels
 from grid.errors import ConvergenceError, InvalidMeasurement, NotObservableError
 from grid.estimate import Estimate, WlsDiagnostics
-from grid.feeder import S_BASE_VA, Feeder, FeederState
+from grid.feeder import S_BASE_VA, Feeder, FeederState, Load
 from grid.measurements import (
     CHANNELS,
     DISCRETE_KINDS,
@@ -135,11 +135,23 @@ from grid.measurements import (
 from grid.util import OwnerCache
 
 KW_PER_PU = S_BASE_VA / 1e3  # 1 p.u. of power is 1000 kW
-LOAD_EXPONENTS: dict[int, tuple[int, int]] = {
-    1: (0, 0), 2: (2, 2), 3: (0, 2), 4: (1, 2), 5: (1, 1), 6: (0, 0), 7: (0, 2)}
+LOAD_EXPONENTS: dict[int, tuple[float, float]] = {
+    1: (0, 0), 2: (2, 2), 3: (0, 2), 5: (1, 1), 6: (0, 0), 7: (0, 2)}
 """(P, Q) exponents of the voltage dependence of each OpenDSS load model inside its
-voltage band (model 4 with OpenDSS's default CVR factors). Model 8 (ZIP) needs
-coefficients feeder.json does not keep: its elements get no phase-split rows."""
+voltage band. Model 4 (CVR) has its load's own (:func:`load_exponents`). Model 8 (ZIP)
+needs coefficients feeder.json does not keep: its elements get no phase-split rows."""
+
+
+def load_exponents(load: Load) -> tuple[float, float] | None:
+    """The (P, Q) exponents of ``|V|`` in a load's power inside its voltage band.
+
+    None for a model whose dependence is not a power of ``|V|`` (ZIP).
+    """
+    if load.model == 4:
+        return (load.cvr_watts, load.cvr_vars)
+    return LOAD_EXPONENTS.get(load.model)
+
+
 FACTORIZATIONS = ("auto", "dense", "sparse")
 FORMULATIONS = ("auto", "reduced", "sparse")
 GAINS = ("structured", "exact")
@@ -323,11 +335,12 @@ class _Network:
         split_k: list[tuple[int, int]] = []
         for k, ld in enumerate(self.feeder.loads):
             elems = self.load_elements[k]
-            if len(elems) > 1 and ld.model in LOAD_EXPONENTS:
+            k_pq = load_exponents(ld)
+            if len(elems) > 1 and k_pq is not None:
                 for a, b in pairwise(elems):
                     split_a.append(a)
                     split_b.append(b)
-                    split_k.append(LOAD_EXPONENTS[ld.model])
+                    split_k.append(k_pq)
         return (np.asarray(split_a, dtype=int), np.asarray(split_b, dtype=int),
                 np.asarray(split_k, dtype=float).reshape(-1, 2))
 

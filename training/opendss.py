@@ -564,10 +564,13 @@ class _Importer:
             kw, kvar, kv = float(dss.Loads.kW()), float(dss.Loads.kvar()), float(dss.Loads.kV())
             model = int(dss.Loads.Model())
             vmin, vmax = float(dss.Loads.Vminpu()), float(dss.Loads.Vmaxpu())
+            cvr = {"cvr_watts": float(dss.Loads.CVRwatts()),
+                   "cvr_vars": float(dss.Loads.CVRvars())} if model == 4 else {}
             lname = name.split(".", 1)[1]
         else:
             kw, kvar, kv = self._der_rating(el, kind)
             model, vmin, vmax = 1, 0.0, 10.0
+            cvr = {}
             lname = name
             self.ders.append({"name": name, "kind": kind, "bus": buses[0], "nodes": nodes,
                               "kva": abs(complex(kw, kvar))})
@@ -576,7 +579,7 @@ class _Importer:
             "name": lname, "kind": kind, "bus": buses[0], "nodes": nodes,
             "conn": "delta" if delta else "wye", "elements": elements,
             "kw": kw, "kvar": kvar, "kv": kv, "v_base_v": vbase, "model": model,
-            "vminpu": vmin, "vmaxpu": vmax,
+            "vminpu": vmin, "vmaxpu": vmax, **cvr,
         })
 
     def _is_delta(self, el: str, kind: str) -> bool:

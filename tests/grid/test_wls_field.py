@@ -177,3 +177,33 @@ def test_kirchhoff_holds_beside_stiff_switches_on_noisy_snapshots(field):
         net, cons = est.net, est.cons_nodes
         kcl = net.y[cons] @ u[:net.n] - net.inc[cons] @ u[net.n:]
         assert np.abs(kcl).max() < 1e-6
+
+
+@pytest.mark.parametrize(("load_model", "exponents"), [
+    ("model=1", None),
+    ("model=2", None),
+    ("model=5", None),
+    ("model=4", (1.0, 2.0)),  # OpenDSS's default CVR factors
+    ("model=4 cvrwatts=0.8 cvrvars=3", (0.8, 3.0)),  # EPRI ckt5's and ckt24's
+])
+def test_a_three_phase_load_splits_by_its_own_model(tmp_path, load_model, exponents):
+    from tests.feeders import write_generated_feeder
+
+    path = write_generated_feeder(tmp_path)
+    text = path.read_text()
+    wye = "New Load.w3 bus1=m2 phases=3 conn=wye model=1"
+    assert wye in text
+    path.write_text(text.replace(wye, f"New Load.w3 bus1=m2 phases=3 conn=wye {load_model}"))
+    f = Feeder(import_feeder(path, ["m3"]))
+    w3 = f.load_by_name["w3"]
+    if exponents is not None:
+        assert (w3.cvr_watts, w3.cvr_vars) == exponents
+    pf = PowerFlow(f)
+    dss.Text.Command("Set Tolerance=1e-12")
+    pf.solve()
+    plan = make_plan(f, load_scenario("1"))
+    v, vals, sig = pf.sample(plan)
+    est = estimate_wls(f, plan.to_measurements(vals, sig))
+    dvm, dva = errors(est.v_pu, v)
+    assert dvm < 1e-7 and dva < 1e-5
+    assert est.wls.objective < 1e-6
