@@ -1,8 +1,9 @@
 """The public OpenDSS test feeders (from ../shared/feeders where present).
 
 Each imports with exactly OpenDSS's nodes and ``Y V = I`` at its solved point with taps
-off neutral; on IEEE 13, 37, the IEEE 123 reference, the European LV feeder and IEEE 8500
-a noiseless scenario-1 snapshot is estimated by WLS at the power-flow truth.
+off neutral; on IEEE 13, 37, the IEEE 123 reference, the European LV feeder, IEEE 8500
+and EPRI ckt24 (its three-phase CVR loads) a noiseless scenario-1 snapshot is estimated
+by WLS at the power-flow truth.
 """
 
 from __future__ import annotations
@@ -74,3 +75,24 @@ def test_wls_converges_on_noisy_snapshots(public, seed):
     assert est.wls.iterations <= 10
     # pseudo loads of 10 % sigma and two PMUs: errors of the order of the noise
     assert np.abs(np.abs(est.v_pu) - np.abs(v)).max() < 0.03
+
+
+def test_wls_is_the_power_flow_truth_on_ckt24():
+    # 252 three-phase loads of OpenDSS model 4 with CVRwatts 0.8 and CVRvars 3: their
+    # phase-split rows must take those exponents, not OpenDSS's defaults (1 and 2)
+    (name, entry, _mid), = [k for k in KNOWN_FEEDERS if k[0] == "ckt24"]
+    path = SHARED / entry
+    if not path.is_file():
+        pytest.skip(f"{path} not found (../shared is absent)")
+    f = Feeder(import_feeder(path, ["sourcebus", "n292562"], name=name))
+    cvr = [ld for ld in f.loads if ld.model == 4 and len(ld.terminals) == 3]
+    assert len(cvr) >= 250 and {(ld.cvr_watts, ld.cvr_vars) for ld in cvr} == {(0.8, 3.0)}
+    pf = PowerFlow(f)
+    dss.Text.Command("Set Tolerance=1e-10")
+    pf.solve()
+    plan = make_plan(f, load_scenario("1"))
+    v, vals, sig = pf.sample(plan)
+    est = estimate_wls(f, plan.to_measurements(vals, sig), covariance=False)
+    assert np.abs(np.abs(est.v_pu) - np.abs(v)).max() < 1e-6
+    assert np.abs(np.degrees(np.angle(est.v_pu * np.conj(v)))).max() < 1e-4
+    assert est.wls.objective < 1e-4
