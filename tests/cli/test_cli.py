@@ -85,10 +85,15 @@ def test_training_command_on_a_serve_only_install_says_so(tmp_path):
         "sys.meta_path.insert(0, _Block())\n")
     import os
 
+    # the feeder without a simulated year (a checkout where one was simulated has
+    # models/ieee123/truth, from which a snapshot needs no training tools)
+    folder = tmp_path / "ieee123"
+    folder.mkdir()
+    shutil.copy(MODEL_DIR / "feeder.json", folder / "feeder.json")
     env = {**os.environ, "PYTHONPATH": f"{tmp_path}{os.pathsep}{os.environ.get('PYTHONPATH', '')}"}
-    r = subprocess.run([sys.executable, "-m", "dsse.cli", "snapshot", "models/ieee123",
+    r = subprocess.run([sys.executable, "-m", "dsse.cli", "snapshot", str(folder),
                         "--scenario", "1", "--index", "4"], capture_output=True, text=True,
-                       env=env, cwd=os.path.dirname(os.path.dirname(os.path.dirname(__file__))))
+                       env=env, cwd=MODEL_DIR.parent.parent)
     assert r.returncode == 1
     lines = r.stderr.strip().splitlines()
     assert len(lines) == 1, r.stderr
