@@ -234,19 +234,16 @@ def _forward(ls: np.ndarray, v: np.ndarray, y: np.ndarray) -> None:
 
 @njit(cache=True)
 def node_covariance(r: np.ndarray, k: int, tv_a: np.ndarray, ls: np.ndarray,
-                    tv: np.ndarray, b_cplx: np.ndarray, inv: np.ndarray, crr: np.ndarray,
-                    cii: np.ndarray, cri: np.ndarray) -> None:
+                    sq_inv: np.ndarray, crr: np.ndarray, cii: np.ndarray,
+                    cri: np.ndarray) -> None:
     """``Cov(Re V), Cov(Im V), Cov(Re V, Im V)`` of every node (see ``node_covariance``).
 
     ``r``: the node rows (every Re row, then every Im) times ``[K^T, X]``; the first
     ``k`` columns are the Woodbury part, the rest the Schur part against ``tv_a``.
-    ``tv``: the complex node rows, whose columns ``b_cplx`` meet the blocks' inverses
-    ``inv`` (``i00, i01, i11``): a node row ``a + jb`` over a block is ``[a, -b]`` (Re V)
-    and ``[b, a]`` (Im V).
+    ``sq_inv``: the layout's ``a^2, b^2, ab`` rows times the blocks' ``(i00, i11, i01)``.
     """
     nn = crr.shape[0]
     na = ls.shape[0]
-    nb = b_cplx.shape[0]
     # the Schur part of every node row at once: L^-1 (R_a - T_a)^T, a row op at a time
     v = np.empty((na, 2 * nn))
     for p in range(2 * nn):
@@ -254,18 +251,12 @@ def node_covariance(r: np.ndarray, k: int, tv_a: np.ndarray, ls: np.ndarray,
             v[j, p] = r[p, k + j] - tv_a[p, j]
     y = _lower_solve(ls, v)
     for i in range(nn):
-        c_rr = 0.0
-        c_ii = 0.0
-        c_ri = 0.0
-        for j in range(nb):
-            t = tv[i, b_cplx[j]]
-            a = t.real
-            b = t.imag
-            i00, i01, i11 = inv[j, 0], inv[j, 1], inv[j, 2]
-            aa, bb, ab = a * a, b * b, a * b
-            c_rr += aa * i00 - 2.0 * ab * i01 + bb * i11
-            c_ii += bb * i00 + 2.0 * ab * i01 + aa * i11
-            c_ri += ab * (i00 - i11) + (aa - bb) * i01
+        a2_0, a2_1, a2_2 = sq_inv[i, 0], sq_inv[i, 1], sq_inv[i, 2]
+        b2_0, b2_1, b2_2 = sq_inv[nn + i, 0], sq_inv[nn + i, 1], sq_inv[nn + i, 2]
+        ab_0, ab_1, ab_2 = sq_inv[2 * nn + i, 0], sq_inv[2 * nn + i, 1], sq_inv[2 * nn + i, 2]
+        c_rr = a2_0 + 2.0 * ab_2 + b2_1
+        c_ii = b2_0 - 2.0 * ab_2 + a2_1
+        c_ri = -ab_0 + (a2_2 - b2_2) + ab_1
         for c in range(k):
             pr = r[i, c]
             pi = r[nn + i, c]

@@ -565,8 +565,7 @@ class _Partition:
     on_rows: np.ndarray  # block rows that have a b block
     blk_of: np.ndarray  # ... and its block
     n_nodes: int
-    b_cplx: np.ndarray  # complex columns of u holding the b blocks
-    tv: np.ndarray  # the layout's complex node rows (the estimator's own array)
+    tv_sq: np.ndarray  # (3 nodes, nblk): a^2, b^2, ab of the node rows over the b blocks
     tv_b32: np.ndarray  # node-voltage rows (every Re row, then every Im) over b, float32
     tv_a: np.ndarray  # ... over the a coordinates
 
@@ -658,8 +657,9 @@ class _StructuredGain:
         ktx = np.hstack([self.kt.T, self.x]).astype(np.float32)
         r = (part.tv_b32 @ ktx).astype(np.float64)
         crr, cii, cri = np.empty(nn), np.empty(nn), np.empty(nn)
-        _wls_kernels.node_covariance(r, self.kt.shape[0], part.tv_a, self.ls, part.tv,
-                                     part.b_cplx, self.inv, crr, cii, cri)
+        sq_inv = part.tv_sq @ self.inv[:, [0, 2, 1]]
+        _wls_kernels.node_covariance(r, self.kt.shape[0], part.tv_a, self.ls, sq_inv,
+                                     crr, cii, cri)
         return crr, cii, cri
 
     def dense_row_variance(self) -> np.ndarray:
@@ -1285,7 +1285,9 @@ class WlsEstimator:
             ent_a_col=np.where(on_b, -1, a_of_col[self.ns + ent_el]),
             ent_dtv_a=self.dtv[ent_el][:, a_cplx], nblk=len(b_cplx),
             on_rows=np.flatnonzero(row_blk >= 0), blk_of=row_blk[row_blk >= 0],
-            n_nodes=net.n, b_cplx=b_cplx, tv=self.tv,
+            n_nodes=net.n,
+            tv_sq=np.vstack([self.tv[:, b_cplx].real ** 2, self.tv[:, b_cplx].imag ** 2,
+                             -self.tv[:, b_cplx].real * self.tv[:, b_cplx].imag]),
             tv_b32=np.vstack([self.tv_real[0::2], self.tv_real[1::2]])[
                 :, np.concatenate([2 * b_cplx, 2 * b_cplx + 1])].astype(np.float32),
             tv_a=np.vstack([self.tv_real[0::2], self.tv_real[1::2]])[

@@ -70,31 +70,24 @@ def test_a_block_that_is_not_positive_definite_is_reported() -> None:
 
 def test_node_covariance_is_the_numpy_formulas() -> None:
     rng = np.random.default_rng(1)
-    nn, k, na, nu, nb = 7, 4, 3, 9, 5
+    nn, k, na = 7, 4, 3
     r = rng.standard_normal((2 * nn, k + na))
     tv_a = rng.standard_normal((2 * nn, na))
     m = rng.standard_normal((na, na))
     ls = np.linalg.cholesky(m @ m.T + na * np.eye(na))
-    tv = rng.standard_normal((nn, nu)) + 1j * rng.standard_normal((nn, nu))
-    b_cplx = np.array([7, 1, 4, 0, 8])
-    inv = rng.standard_normal((nb, 3))  # i00, i01, i11 of each block
+    sq_inv = rng.standard_normal((3 * nn, 3))
     crr, cii, cri = np.empty(nn), np.empty(nn), np.empty(nn)
-    kern.node_covariance(r, k, tv_a, ls, tv, b_cplx, inv, crr, cii, cri)
-    # the blocks' part: each node's Re and Im rows over a block, [a, -b] and [b, a]
-    t = tv[:, b_cplx]
-    re_rows = np.stack([t.real, -t.imag], axis=2)  # (node, block, 2)
-    im_rows = np.stack([t.imag, t.real], axis=2)
-    blocks = np.stack([np.stack([inv[:, 0], inv[:, 1]], 1),
-                       np.stack([inv[:, 1], inv[:, 2]], 1)], 1)  # (block, 2, 2)
-    b_rr = np.einsum("nbi,bij,nbj->n", re_rows, blocks, re_rows)
-    b_ii = np.einsum("nbi,bij,nbj->n", im_rows, blocks, im_rows)
-    b_ri = np.einsum("nbi,bij,nbj->n", re_rows, blocks, im_rows)
+    kern.node_covariance(r, k, tv_a, ls, sq_inv, crr, cii, cri)
     y = sla.solve_triangular(ls, (r[:, k:] - tv_a).T, lower=True)
+    a2, b2, ab = sq_inv[:nn], sq_inv[nn:2 * nn], sq_inv[2 * nn:]
     wr, wi = r[:nn, :k], r[nn:, :k]
     yr, yi = y[:, :nn], y[:, nn:]
-    np.testing.assert_allclose(crr, b_rr - (wr ** 2).sum(1) + (yr ** 2).sum(0), rtol=1e-12)
-    np.testing.assert_allclose(cii, b_ii - (wi ** 2).sum(1) + (yi ** 2).sum(0), rtol=1e-12)
-    np.testing.assert_allclose(cri, b_ri - (wr * wi).sum(1) + (yr * yi).sum(0), rtol=1e-12)
+    np.testing.assert_allclose(crr, a2[:, 0] + 2 * ab[:, 2] + b2[:, 1]
+                               - (wr ** 2).sum(1) + (yr ** 2).sum(0), rtol=1e-12)
+    np.testing.assert_allclose(cii, b2[:, 0] - 2 * ab[:, 2] + a2[:, 1]
+                               - (wi ** 2).sum(1) + (yi ** 2).sum(0), rtol=1e-12)
+    np.testing.assert_allclose(cri, -ab[:, 0] + a2[:, 2] - b2[:, 2] + ab[:, 1]
+                               - (wr * wi).sum(1) + (yr * yi).sum(0), rtol=1e-12)
 
 
 def test_block_row_variance_is_the_numpy_formulas() -> None:
