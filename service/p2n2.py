@@ -561,11 +561,40 @@ class P2N2Model:
         t0 = time.perf_counter()
         if not batch:
             return _Prepared(t0, np.zeros((0, self.layout.size), np.float32), [], [], [], [])
+        if len(batch) == 1:
+            one = self._prepare_one(batch[0], t0)
+            if one is not None:
+                return one
         x, imputed, ignored, problems = self.encode_batch(batch)
         out: list[Estimate | DsseError] = [InvalidMeasurement(problems[b]) if b in problems
                                            else ModelError("") for b in range(len(batch))]
         ok = [b for b in range(len(batch)) if b not in problems]
         return _Prepared(t0, x[ok] if problems else x, ok, out, imputed, ignored)
+
+    def _prepare_one(self, measurements: Sequence[Measurement], t0: float) -> _Prepared | None:
+        """One measurement block encoded as :meth:`encode_batch` would, or None.
+
+        The service's common request, one snapshot of a layout seen before, without the
+        batch's grouping: the same inputs, some 30 µs sooner (``dsse bench --only
+        p2n2``). None where the batch path has something to say (no encoding, none of
+        the model's inputs, a value beyond float32).
+        """
+        if not isinstance(measurements, MeasurementBlock):
+            return None
+        enc = self._encoding(measurements.layout)
+        if enc is None or enc.none_given:
+            return None
+        vals = measurements.values
+        x = enc.base.copy()
+        if len(enc.magnitude):
+            mag, ang = vals[enc.magnitude], np.radians(vals[enc.angle])
+            x[enc.phasor_column] = mag * np.cos(ang)
+            x[enc.imag_column] = mag * np.sin(ang)
+        x[enc.raw_column] = vals[enc.raw_position]
+        if not np.abs(x).max(initial=0.0) <= _F32_MAX:
+            return None
+        return _Prepared(t0, x.astype(np.float32)[None, :], [0], [ModelError("")],
+                         [list(enc.imputed)], [list(enc.ignored)])
 
     def _finish(self, prep: _Prepared, vm: np.ndarray, va: np.ndarray) -> list[
             Estimate | DsseError]:

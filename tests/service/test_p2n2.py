@@ -149,6 +149,33 @@ def test_blocks_encode_as_measurement_lists(model: P2N2Model, ieee123: Feeder,
     model.check(blocks[0], allow_unknown=False)
 
 
+def test_one_block_is_prepared_as_a_batch_would_be(
+        model: P2N2Model, ieee123: Feeder, snapshot: Callable[..., dict[str, Any]]) -> None:
+    import time
+
+    from service.snapshot import SnapshotParser
+
+    parser = SnapshotParser(ieee123, model.plan)
+    blocks = [parser.parse(b) for b in snapshots(snapshot)]
+    assert all(isinstance(b, MeasurementBlock) for b in blocks)
+    for block in blocks:  # scenario 3's leaves loads out: imputed ids
+        one = model._prepare_one(block, time.perf_counter())
+        assert one is not None
+        x, imputed, ignored, problems = model.encode_batch([block, block])
+        assert not problems
+        np.testing.assert_array_equal(one.x, x[:1])
+        assert one.x.dtype == np.float32
+        assert (one.imputed, one.ignored, one.ok) == (imputed[:1], ignored[:1], [0])
+    assert any(model._prepare_one(b, 0.0).imputed[0] for b in blocks)  # type: ignore[union-attr]
+    # the batch path speaks for what the model cannot take, and for measurement lists
+    lists = parse_snapshot(ieee123, snapshots(snapshot)[0], model.plan)
+    assert model._prepare_one(lists, 0.0) is None
+    huge = MeasurementBlock(blocks[0].layout, blocks[0].values * 1e300, blocks[0].sigmas)
+    assert model._prepare_one(huge, 0.0) is None
+    with pytest.raises(InvalidMeasurement, match="beyond float32"):
+        model.estimate(huge)
+
+
 def test_async_estimates_equal_sync_ones_batched_or_not(
         model: P2N2Model, ieee123: Feeder, snapshot: Callable[..., dict[str, Any]]) -> None:
     import asyncio
