@@ -1,9 +1,8 @@
 """The public OpenDSS test feeders (from ../shared/feeders where present).
 
 Each imports with exactly OpenDSS's nodes and ``Y V = I`` at its solved point with taps
-off neutral; on IEEE 13, 37, the IEEE 123 reference, the European LV feeder, IEEE 8500
-and EPRI ckt24 (its three-phase CVR loads) a noiseless scenario-1 snapshot is estimated
-by WLS at the power-flow truth.
+off neutral, and a noiseless scenario-1 snapshot of it is estimated by WLS at the
+power-flow truth (EPRI ckt24, with its three-phase CVR loads, in a test of its own).
 """
 
 from __future__ import annotations
@@ -20,7 +19,7 @@ from training.feeder_table import KNOWN_FEEDERS, middle_bus
 from training.opendss import PowerFlow, import_feeder
 
 SHARED = ROOT.parent / "shared" / "feeders"
-EXACT = {"ieee13", "ieee37", "ieee123", "lv", "ieee8500"}
+EXACT = {"ieee13", "ieee34", "ieee37", "ieee123", "lv", "ckt5", "ieee8500"}
 
 
 @pytest.fixture(scope="module", params=[k for k in KNOWN_FEEDERS if k[0] != "ckt24"],
@@ -50,10 +49,8 @@ def test_nodes_and_ybus_are_opendss_own(public):
         assert any(r.tap != 0 for r in f.regulators)  # a point with taps off neutral
 
 
-def test_wls_is_the_power_flow_truth(public):
-    name, f = public
-    if name not in EXACT:
-        pytest.skip(f"{name}: exactness is checked on {', '.join(sorted(EXACT))}")
+def assert_wls_is_the_power_flow_truth(f: Feeder) -> None:
+    """A noiseless scenario-1 snapshot of OpenDSS's solution is estimated at it."""
     pf = PowerFlow(f)
     dss.Text.Command("Set Tolerance=1e-10")
     pf.solve()
@@ -62,6 +59,14 @@ def test_wls_is_the_power_flow_truth(public):
     est = estimate_wls(f, plan.to_measurements(vals, sig), covariance=False)
     assert np.abs(np.abs(est.v_pu) - np.abs(v)).max() < 1e-6
     assert np.abs(np.degrees(np.angle(est.v_pu * np.conj(v)))).max() < 1e-4
+    assert est.wls.objective < 1e-4  # the measurements fit the model: nothing spread
+
+
+def test_wls_is_the_power_flow_truth(public):
+    name, f = public
+    if name not in EXACT:
+        pytest.skip(f"{name}: exactness is checked on {', '.join(sorted(EXACT))}")
+    assert_wls_is_the_power_flow_truth(f)
 
 
 @pytest.mark.parametrize("seed", [7, 8])
@@ -87,12 +92,4 @@ def test_wls_is_the_power_flow_truth_on_ckt24():
     f = Feeder(import_feeder(path, ["sourcebus", "n292562"], name=name))
     cvr = [ld for ld in f.loads if ld.model == 4 and len(ld.terminals) == 3]
     assert len(cvr) >= 250 and {(ld.cvr_watts, ld.cvr_vars) for ld in cvr} == {(0.8, 3.0)}
-    pf = PowerFlow(f)
-    dss.Text.Command("Set Tolerance=1e-10")
-    pf.solve()
-    plan = make_plan(f, load_scenario("1"))
-    v, vals, sig = pf.sample(plan)
-    est = estimate_wls(f, plan.to_measurements(vals, sig), covariance=False)
-    assert np.abs(np.abs(est.v_pu) - np.abs(v)).max() < 1e-6
-    assert np.abs(np.degrees(np.angle(est.v_pu * np.conj(v)))).max() < 1e-4
-    assert est.wls.objective < 1e-4
+    assert_wls_is_the_power_flow_truth(f)
