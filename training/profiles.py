@@ -103,14 +103,14 @@ def _ar1_lognormal(rng: np.random.Generator, steps: int, n: int, sigma: float,
 
     phi = float(np.exp(-(STEP_MINUTES / 60.0) / tau_hours))
     s = np.sqrt(np.log1p(sigma**2))
-    eps = rng.standard_normal((n, steps))
-    # stationary AR(1): x0 ~ N(0, 1), x_t = phi x_{t-1} + sqrt(1 - phi^2) eps_t
-    zi = (phi * eps[:, :1]) if steps else np.zeros((n, 1))
-    x = np.empty_like(eps)
-    x[:, 0] = eps[:, 0]
-    x[:, 1:] = lfilter([np.sqrt(1.0 - phi**2)], [1.0, -phi], eps[:, 1:], axis=-1, zi=zi)[0]
-    x = x.T
-    return np.exp(s * x - 0.5 * s**2)
+    # stationary AR(1): x0 ~ N(0, 1), x_t = phi x_{t-1} + sqrt(1 - phi^2) eps_t, in place
+    # (a year of every load of EPRI ckt24 is 136 million numbers: no temporaries)
+    x = rng.standard_normal((n, steps))
+    zi = (phi * x[:, :1]) if steps else np.zeros((n, 1))
+    x[:, 1:] = lfilter([np.sqrt(1.0 - phi**2)], [1.0, -phi], x[:, 1:], axis=-1, zi=zi)[0]
+    x *= s
+    x -= 0.5 * s**2
+    return np.exp(x, out=x).T
 
 
 def make_profiles(feeder: Feeder, config: ProfileConfig | None = None) -> Profiles:
