@@ -434,3 +434,127 @@ def dense_row_variance(lm: np.ndarray, ls: np.ndarray, d_b: np.ndarray, d_a: np.
         for j in range(k):
             out[j] += q[i, j] * q[i, j]
     return out
+
+
+CHORD_CONVERGED = 0
+CHORD_REGAIN = 1  # an update above ``keep_pu``: a new gain at the new point
+CHORD_DIVERGED = 2
+CHORD_NOT_FINITE = 3
+CHORD_EXHAUSTED = 4  # ``last`` reached
+
+
+@njit(cache=True)
+def _anderson_mix(x: np.ndarray, dx: np.ndarray, xh: np.ndarray, fh: np.ndarray,
+                  count: int) -> int:
+    """Anderson mixing of the kept-gain iteration, in place on ``x``; the new count.
+
+    With a kept gain the iteration ``x -> x + dx(x)`` converges linearly at the rate of
+    what the gain leaves out; mixing the last updates (as GMRES would the linear
+    iteration's) speeds it up, to the same fixed point (``dx = 0``, the WLS estimate).
+    ``xh``, ``fh``: the last iterates and their updates (rows, ``count`` of them, at most
+    ``xh.shape[0]``); the least-squares combination of the updates' differences
+    (``lstsq``, NumPy's default cutoff) corrects ``x + dx``.
+    """
+    cap = xh.shape[0]
+    if count == cap:
+        for i in range(cap - 1):
+            xh[i] = xh[i + 1]
+            fh[i] = fh[i + 1]
+        count -= 1
+    xh[count] = x
+    fh[count] = dx
+    count += 1
+    n = x.shape[0]
+    if count == 1:
+        for j in range(n):
+            x[j] += dx[j]
+        return count
+    m = count - 1
+    df = np.empty((n, m))
+    for c in range(m):
+        for j in range(n):
+            df[j, c] = fh[c + 1, j] - fh[c, j]
+    gamma = np.linalg.lstsq(df, dx, rcond=np.finfo(np.float64).eps * max(n, m))[0]
+    for j in range(n):
+        acc = x[j] + dx[j]
+        for c in range(m):
+            acc -= (xh[c + 1, j] - xh[c, j] + df[j, c]) * gamma[c]
+        x[j] = acc
+    return count
+
+
+@njit(cache=True)
+def chord_iterations(x: np.ndarray, first: int, last: int, keep_pu: float, tol_pu: float,
+                     diverged_pu: float, memory: int, dtv: np.ndarray, el_cols: np.ndarray,
+                     pw_el: np.ndarray, pw_row: np.ndarray, pq_target: np.ndarray,
+                     sc: np.ndarray, split_a: np.ndarray, split_b: np.ndarray,
+                     split_k: np.ndarray, sw: np.ndarray, tv_vm: np.ndarray,
+                     vm_target: np.ndarray, vm_sc: np.ndarray, h_lin: np.ndarray,
+                     z_lin: np.ndarray, b_idx: np.ndarray, a_idx: np.ndarray,
+                     inv: np.ndarray, kt: np.ndarray, g_ab: np.ndarray, xs: np.ndarray,
+                     ls: np.ndarray, tv: np.ndarray, r_nl: np.ndarray, r_lin: np.ndarray,
+                     dx: np.ndarray) -> tuple[int, float, int]:
+    """Gauss-Newton iterations ``first..last`` on one structured gain, in place on ``x``.
+
+    Each iteration: the residuals and the exact gradient at ``x`` (the nonlinear rows as
+    :func:`nonlinear_terms`, the phasor rows ``h_lin``), the update through the gain's
+    pieces (:func:`structured_solve`), its largest node-voltage change (``tv``), then
+    ``x + dx`` (converged) or Anderson's mix of the updates since the gain was made.
+    Stops at convergence, at an update above ``keep_pu`` (the caller makes a new gain
+    at the new ``x``), divergence, a non-finite update, or after ``last``. ``r_nl``,
+    ``r_lin`` and ``dx`` are the last iteration's residuals (at ``x`` before its
+    update) and update.
+
+    Returns:
+        ``(iteration, step, status)``, status one of the ``CHORD_*`` codes.
+    """
+    nu = dtv.shape[1]
+    ne = dtv.shape[0]
+    n = x.shape[0]
+    n_ent = 2 * pw_el.shape[0] + 4 * split_a.shape[0]
+    alpha = np.empty(n_ent, dtype=np.complex128)
+    beta = np.empty(n_ent, dtype=np.complex128)
+    gamma = np.empty(vm_target.shape[0], dtype=np.complex128)
+    agg = np.empty(ne, dtype=np.complex128)
+    aggb = np.empty(ne, dtype=np.complex128)
+    wv = np.empty(nu, dtype=np.complex128)
+    u = np.empty(nu, dtype=np.complex128)
+    vol = np.empty(ne, dtype=np.complex128)
+    g = np.empty(n)
+    xh = np.empty((memory + 1, n))
+    fh = np.empty((memory + 1, n))
+    count = 0
+    step = np.inf
+    dxc = np.empty(nu, dtype=np.complex128)
+    for it in range(first, last + 1):
+        for j in range(nu):
+            u[j] = x[2 * j] + 1j * x[2 * j + 1]
+        vol[:] = np.dot(dtv, u)  # the products through BLAS, as NumPy's
+        wv[:] = 0.0
+        nonlinear_terms(u, vol, el_cols, pw_el, pw_row, pq_target, sc, split_a, split_b,
+                        split_k, sw, tv_vm, vm_target, vm_sc, r_nl, alpha, beta, gamma, agg,
+                        aggb, wv)
+        wv += np.dot(agg, dtv)
+        for e in range(ne):
+            wv[el_cols[e]] += aggb[e]
+        for j in range(nu):
+            g[2 * j] = wv[j].real
+            g[2 * j + 1] = -wv[j].imag
+        r_lin[:] = z_lin - np.dot(h_lin, x)
+        g += np.dot(r_lin, h_lin)
+        structured_solve(g, b_idx, a_idx, inv, kt, g_ab, xs, ls, dx)
+        if not np.isfinite(dx).all():
+            return it, step, CHORD_NOT_FINITE
+        for j in range(nu):
+            dxc[j] = dx[2 * j] + 1j * dx[2 * j + 1]
+        step = np.abs(np.dot(tv, dxc)).max()
+        if step < tol_pu:
+            for j in range(n):
+                x[j] += dx[j]
+            return it, step, CHORD_CONVERGED
+        count = _anderson_mix(x, dx, xh, fh, count)
+        if step > diverged_pu:
+            return it, step, CHORD_DIVERGED
+        if step > keep_pu:
+            return it, step, CHORD_REGAIN
+    return last, step, CHORD_EXHAUSTED

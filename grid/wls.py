@@ -1367,38 +1367,44 @@ class WlsEstimator:
             return None
         h_lin, z_lin = self._linear(snap, weight[:nl0])
         x = x0.copy()
-        step = math.inf
-        fac: _StructuredGain | None = None
-        xs: list[np.ndarray] = []  # Anderson's history while the gain is kept
-        fs: list[np.ndarray] = []
-        for it in range(1, opts.max_iterations + 1):
-            r_nl, alpha, beta, h_vm, g_nl = self._nl_terms(x.view(complex), snap, weight[nl0:])
-            r_lin = z_lin - h_lin @ x
+        w = weight[nl0:]
+        npw, nv, k2 = len(self.power_meas), len(self.vm_node), len(self.split_a)
+        sc = snap.pq_scale * w[:2 * npw].reshape(npw, 2)
+        sw = w[2 * npw + nv:].reshape(k2, 2) / opts.structural_sigma_pu
+        vm_sc = snap.vm_scale * w[2 * npw:2 * npw + nv]
+        r_nl = np.empty(2 * npw + nv + 2 * k2)
+        r_lin = np.empty(nl0)
+        dx = np.empty(2 * self.nu)
+        it = 1
+        while True:
             # a gain at the start and again while the updates are large: once they are
             # small the rate is the structured gain's own (what it leaves out), which a
             # new gain at a nearby point would not change
-            if fac is None or step > _STRUCTURED_KEEP_PU:
-                try:
-                    fac = self._structured_gain(part, h_lin, alpha, beta, h_vm)
-                except np.linalg.LinAlgError:
-                    return None
-                if fac.min_pivot < opts.pivot_tolerance and it == 1:
-                    return None
-                xs, fs = [], []
-            assert fac is not None
-            g_nl += h_lin.T @ r_lin
-            dx = fac.solve(g_nl)
-            if not np.isfinite(dx).all():
+            _, alpha, beta, h_vm, _ = self._nl_terms(x.view(complex), snap, w)
+            try:
+                fac = self._structured_gain(part, h_lin, alpha, beta, h_vm)
+            except np.linalg.LinAlgError:
                 return None
-            step = float(np.abs(self.tv @ dx.view(complex)).max())
-            if step < opts.tolerance_pu:
-                x += dx
+            if fac.min_pivot < opts.pivot_tolerance and it == 1:
+                return None
+            # the iterations on this gain, compiled: what their NumPy calls cost was most
+            # of a snapshot's time (dsse bench --only wls)
+            it, step, status = _wls_kernels.chord_iterations(
+                x, it, opts.max_iterations, _STRUCTURED_KEEP_PU, opts.tolerance_pu,
+                _DIVERGED_PU, _ANDERSON_MEMORY, self.dtv, self.el_cols, self.pw_el,
+                self.pw_row_of_el, snap.pq_target, sc, self.split_a, self.split_b,
+                self.split_k, sw, self.tv_vm, snap.vm_target, vm_sc, h_lin, z_lin,
+                part.b_idx, part.a_idx, fac.inv, fac.kt, fac.g_ab, fac.x, fac.ls, self.tv,
+                r_nl, r_lin, dx)
+            if status == _wls_kernels.CHORD_CONVERGED:
                 break
-            x = self._anderson(x, dx, xs, fs)
-            if step > _DIVERGED_PU:
+            if status == _wls_kernels.CHORD_NOT_FINITE:
+                return None
+            if status == _wls_kernels.CHORD_DIVERGED:
                 raise _diverged(it, step)
-        else:
-            raise _not_converged(opts, step)
+            if status == _wls_kernels.CHORD_EXHAUSTED or it >= opts.max_iterations:
+                raise _not_converged(opts, step)
+            it += 1  # CHORD_REGAIN
         # the last update is small: the residual carried over linearly
         r = np.concatenate([r_lin, r_nl])
         npw = len(self.power_meas)
@@ -1409,27 +1415,6 @@ class WlsEstimator:
         dof = int((weight > 0).sum()) - self.n_state
         return _Solution(u=x, iterations=it, objective=float(r @ r), dof=dof, factor=fac,
                          h=fac.d, r=r)
-
-    @staticmethod
-    def _anderson(x: np.ndarray, dx: np.ndarray, xs: list[np.ndarray], fs: list[np.ndarray]
-                  ) -> np.ndarray:
-        """The next iterate of the kept-gain iteration ``x -> x + dx(x)``, accelerated.
-
-        With a kept gain the iteration converges linearly at the rate of what the gain
-        leaves out. Anderson mixing over the last ``_ANDERSON_MEMORY`` updates combines
-        them as GMRES would the linear iteration's; the fixed point (``dx = 0``, the WLS
-        estimate) is the same.
-        """
-        xs.append(x.copy())
-        fs.append(dx.copy())
-        if len(xs) == 1:
-            return x + dx
-        if len(xs) > _ANDERSON_MEMORY + 1:
-            del xs[0], fs[0]
-        df = np.stack([b - a for a, b in pairwise(fs)], axis=1)
-        dxs = np.stack([b - a for a, b in pairwise(xs)], axis=1)
-        gamma = np.linalg.lstsq(df, dx, rcond=None)[0]
-        return x + dx - (dxs + df) @ gamma
 
     def _statistics_structured(self, sol: _Solution, weight: np.ndarray) -> dict[str, Any]:
         """:meth:`_statistics` from the structured gain's pieces."""

@@ -105,3 +105,31 @@ def test_block_row_variance_is_the_numpy_formulas() -> None:
     want[on_rows] = own - wood
     want += (sla.solve_triangular(ls, hbx.T, lower=True) ** 2).sum(0)
     np.testing.assert_allclose(out, want, rtol=1e-10, atol=1e-12)
+
+
+def test_anderson_mixing_is_the_numpy_formula() -> None:
+    from itertools import pairwise
+
+    rng = np.random.default_rng(4)
+    n, memory = 12, 3
+    xh, fh = np.empty((memory + 1, n)), np.empty((memory + 1, n))
+    count = 0
+    xs: list[np.ndarray] = []
+    fs: list[np.ndarray] = []
+    x = rng.standard_normal(n)
+    for k in range(7):  # past the memory: the oldest go first
+        dx = rng.standard_normal(n) * 0.5 ** k
+        want = x + dx
+        xs.append(x.copy())
+        fs.append(dx.copy())
+        if len(xs) > memory + 1:
+            del xs[0], fs[0]
+        if len(xs) > 1:
+            df = np.stack([b - a for a, b in pairwise(fs)], axis=1)
+            dxs = np.stack([b - a for a, b in pairwise(xs)], axis=1)
+            want = x + dx - (dxs + df) @ np.linalg.lstsq(df, dx, rcond=None)[0]
+        got = x.copy()
+        count = kern._anderson_mix(got, dx, xh, fh, count)
+        assert count == len(xs)
+        np.testing.assert_allclose(got, want, rtol=1e-12, atol=1e-12)
+        x = got
