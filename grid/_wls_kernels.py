@@ -444,6 +444,57 @@ CHORD_EXHAUSTED = 4  # ``last`` reached
 
 
 @njit(cache=True)
+def _least_squares(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """``argmin |a g - b|`` over the few columns of ``a``, by Gram-Schmidt and back substitution.
+
+    Orthogonalized twice; a column within rounding of the span of those before it gets
+    0. What ``np.linalg.lstsq`` gives for well-conditioned columns, in loops that compile
+    in a second (its LAPACK driver took some five at the first start).
+    """
+    n, m = a.shape
+    q = a.copy()
+    r = np.zeros((m, m))
+    keep = np.ones(m, dtype=np.bool_)
+    largest = 0.0
+    for c in range(m):
+        acc = 0.0
+        for j in range(n):
+            acc += a[j, c] * a[j, c]
+        largest = max(largest, np.sqrt(acc))
+    tol = np.finfo(np.float64).eps * max(n, m) * largest
+    for c in range(m):
+        for _ in range(2):  # twice is enough (Kahan, Parlett)
+            for i in range(c):
+                if keep[i]:
+                    d = 0.0
+                    for j in range(n):
+                        d += q[j, i] * q[j, c]
+                    r[i, c] += d
+                    for j in range(n):
+                        q[j, c] -= d * q[j, i]
+        acc = 0.0
+        for j in range(n):
+            acc += q[j, c] * q[j, c]
+        nrm = np.sqrt(acc)
+        if nrm <= tol:
+            keep[c] = False
+            continue
+        r[c, c] = nrm
+        for j in range(n):
+            q[j, c] /= nrm
+    g = np.zeros(m)
+    for c in range(m - 1, -1, -1):
+        if keep[c]:
+            acc = 0.0
+            for j in range(n):
+                acc += q[j, c] * b[j]
+            for k in range(c + 1, m):
+                acc -= r[c, k] * g[k]
+            g[c] = acc / r[c, c]
+    return g
+
+
+@njit(cache=True)
 def _anderson_mix(x: np.ndarray, dx: np.ndarray, xh: np.ndarray, fh: np.ndarray,
                   count: int) -> int:
     """Anderson mixing of the kept-gain iteration, in place on ``x``; the new count.
@@ -453,7 +504,7 @@ def _anderson_mix(x: np.ndarray, dx: np.ndarray, xh: np.ndarray, fh: np.ndarray,
     iteration's) speeds it up, to the same fixed point (``dx = 0``, the WLS estimate).
     ``xh``, ``fh``: the last iterates and their updates (rows, ``count`` of them, at most
     ``xh.shape[0]``); the least-squares combination of the updates' differences
-    (``lstsq``, NumPy's default cutoff) corrects ``x + dx``.
+    (:func:`_least_squares`) corrects ``x + dx``.
     """
     cap = xh.shape[0]
     if count == cap:
@@ -474,7 +525,7 @@ def _anderson_mix(x: np.ndarray, dx: np.ndarray, xh: np.ndarray, fh: np.ndarray,
     for c in range(m):
         for j in range(n):
             df[j, c] = fh[c + 1, j] - fh[c, j]
-    gamma = np.linalg.lstsq(df, dx, rcond=np.finfo(np.float64).eps * max(n, m))[0]
+    gamma = _least_squares(df, dx)
     for j in range(n):
         acc = x[j] + dx[j]
         for c in range(m):
