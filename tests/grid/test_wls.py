@@ -461,3 +461,13 @@ def test_superlu_complaints_go_to_stderr_not_into_a_cli_s_json(capfd):
     out, err = capfd.readouterr()
     assert "DTRSV" in err and "DTRSV" not in out
     assert out == "{}\n"
+
+
+@pytest.mark.parametrize("factor", [100, 300, 1000])
+def test_loads_no_feeder_could_carry_end_in_a_convergence_error(ieee123, truth123, factor):
+    plan = make_plan(ieee123, load_scenario("1"))
+    ms = [dataclasses.replace(m, values=tuple(v * factor for v in m.values))
+          if m.kind == "power" else m for m in snapshot(plan, truth123, 0)]
+    with pytest.raises(ConvergenceError, match=r"diverged at iteration \d+: a node voltage "
+                                                r"moved|did not converge in 30 iterations"):
+        estimate_wls(ieee123, ms)
