@@ -615,19 +615,6 @@ class _StructuredGain:
             raise np.linalg.LinAlgError("a load's power rows do not determine its current")
         self.min_pivot = float(min_pivot)
 
-    def apply_binv(self, a: np.ndarray) -> np.ndarray:
-        """``A B^-1`` for rows ``a`` over the b coordinates (Re parts, then Im parts)."""
-        out = np.empty_like(a)
-        _wls_kernels.apply_binv(a, self.inv, out)
-        return out
-
-    def solve(self, rhs: np.ndarray) -> np.ndarray:
-        """``G^-1 rhs`` over the real reduced state."""
-        out = np.empty_like(rhs)
-        _wls_kernels.structured_solve(rhs, self.part.b_idx, self.part.a_idx, self.inv,
-                                      self.kt, self.g_ab, self.x, self.ls, out)
-        return out
-
     def _hb_times(self, m: np.ndarray) -> np.ndarray:
         """The block rows' b part times ``m`` (b coordinates x columns), block rows out."""
         part = self.part
@@ -1295,35 +1282,36 @@ class WlsEstimator:
         self._partitions[key] = part
         return part
 
-    def _nl_terms(self, u: np.ndarray, snap: _Snapshot, w: np.ndarray
-                  ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-        """Residuals of the nonlinear rows at ``u``, their entries and magnitude rows.
+    def _gain_terms(self, u: np.ndarray, snap: _Snapshot, sc: np.ndarray, sw: np.ndarray,
+                    vm_sc: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """What a structured gain at ``u`` needs of the nonlinear rows.
+
+        Args:
+            u: the reduced state (complex).
+            snap: the snapshot's targets.
+            sc: the power rows' whitening (P, Q per measurement).
+            sw: the phase-split rows' whitening (P, Q per pair).
+            vm_sc: the magnitude rows' whitening.
 
         Returns:
-            ``(r, alpha, beta, h_vm, g)``: whitened residuals, the entries'
-            coefficients (``Re(alpha dU_e + beta dI_e)``, whitened), the magnitude rows'
-            real Jacobian, and the exact gradient ``H^T r`` of all nonlinear rows (real).
+            ``(alpha, beta, h_vm)``: the entries' coefficients (``Re(alpha dU_e + beta
+            dI_e)``, whitened) and the magnitude rows' real Jacobian.
         """
-        npw, nv, k2 = len(self.power_meas), len(self.vm_node), len(self.split_a)
+        nv = len(self.vm_node)
         n_ent = len(self.ent_row)
-        r = np.empty(2 * npw + nv + 2 * k2)
         alpha = np.empty(n_ent, dtype=complex)
         beta = np.empty(n_ent, dtype=complex)
         gamma = np.empty(nv, dtype=complex)
-        wv = np.zeros(self.nu, dtype=complex)
-        agg = np.empty(self.net.ne, dtype=complex)
-        aggb = np.empty(self.net.ne, dtype=complex)
-        sc = snap.pq_scale * w[:2 * npw].reshape(npw, 2)
-        sw = w[2 * npw + nv:].reshape(k2, 2) / self.options.structural_sigma_pu
+        ne = self.net.ne
         _wls_kernels.nonlinear_terms(
             u, self.dtv @ u, self.el_cols, self.pw_el, self.pw_row_of_el, snap.pq_target, sc,
-            self.split_a, self.split_b, self.split_k, sw, self.tv_vm, snap.vm_target,
-            snap.vm_scale * w[2 * npw:2 * npw + nv], r, alpha, beta, gamma, agg, aggb, wv)
-        wv += agg @ self.dtv
-        wv[self.el_cols] += aggb
+            self.split_a, self.split_b, self.split_k, sw, self.tv_vm, snap.vm_target, vm_sc,
+            np.empty(2 * len(self.power_meas) + nv + 2 * len(self.split_a)), alpha, beta,
+            gamma, np.empty(ne, dtype=complex), np.empty(ne, dtype=complex),
+            np.zeros(self.nu, dtype=complex))
         h_vm = (np.conj(gamma[:, None] * self.tv_vm).view(np.float64) if nv
                 else np.zeros((0, 2 * self.nu)))
-        return r, alpha, beta, h_vm, np.conj(wv).view(np.float64)
+        return alpha, beta, h_vm
 
     def _structured_gain(self, part: _Partition, h_lin: np.ndarray, alpha: np.ndarray,
                          beta: np.ndarray, h_vm: np.ndarray) -> _StructuredGain:
@@ -1380,7 +1368,7 @@ class WlsEstimator:
             # a gain at the start and again while the updates are large: once they are
             # small the rate is the structured gain's own (what it leaves out), which a
             # new gain at a nearby point would not change
-            _, alpha, beta, h_vm, _ = self._nl_terms(x.view(complex), snap, w)
+            alpha, beta, h_vm = self._gain_terms(x.view(complex), snap, sc, sw, vm_sc)
             try:
                 fac = self._structured_gain(part, h_lin, alpha, beta, h_vm)
             except np.linalg.LinAlgError:

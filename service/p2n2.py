@@ -584,16 +584,11 @@ class P2N2Model:
         enc = self._encoding(measurements.layout)
         if enc is None or enc.none_given:
             return None
-        vals = measurements.values
-        x = enc.base.copy()
-        if len(enc.magnitude):
-            mag, ang = vals[enc.magnitude], np.radians(vals[enc.angle])
-            x[enc.phasor_column] = mag * np.cos(ang)
-            x[enc.imag_column] = mag * np.sin(ang)
-        x[enc.raw_column] = vals[enc.raw_position]
+        x = enc.base[None, :].copy()
+        self._fill(enc, x, [measurements], [0])
         if not np.abs(x).max(initial=0.0) <= _F32_MAX:
             return None
-        return _Prepared(t0, x.astype(np.float32)[None, :], [0], [ModelError("")],
+        return _Prepared(t0, x.astype(np.float32), [0], [ModelError("")],
                          [list(enc.imputed)], [list(enc.ignored)])
 
     def _finish(self, prep: _Prepared, vm: np.ndarray, va: np.ndarray) -> list[
