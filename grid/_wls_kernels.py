@@ -275,6 +275,87 @@ def node_covariance(r: np.ndarray, k: int, tv_a: np.ndarray, ls: np.ndarray,
 
 
 @njit(cache=True)
+def _row_update(yr: np.ndarray, yi: np.ndarray, i: int, j: int, fr: float, fi: float) -> None:
+    """Row ``i`` of ``y = yr + j yi`` less ``(fr + j fi)`` times row ``j``."""
+    for c in range(yr.shape[1]):
+        a = yr[j, c]
+        b = yi[j, c]
+        yr[i, c] -= fr * a - fi * b
+        yi[i, c] -= fr * b + fi * a
+
+
+@njit(cache=True)
+def _row_scale(yr: np.ndarray, yi: np.ndarray, i: int, dr: float, di: float) -> None:
+    """Row ``i`` of ``y = yr + j yi`` divided by ``dr + j di``."""
+    den = dr * dr + di * di
+    qr = dr / den
+    qi = -di / den
+    for c in range(yr.shape[1]):
+        a = yr[i, c]
+        b = yi[i, c]
+        yr[i, c] = a * qr - b * qi
+        yi[i, c] = a * qi + b * qr
+
+
+@njit(cache=True)
+def sparse_node_rows(l_ptr: np.ndarray, l_idx: np.ndarray, l_re: np.ndarray,
+                     l_im: np.ndarray, u_ptr: np.ndarray, u_idx: np.ndarray,
+                     u_re: np.ndarray, u_im: np.ndarray, perm_r: np.ndarray,
+                     perm_c: np.ndarray, other: np.ndarray, b_ptr: np.ndarray,
+                     b_pos: np.ndarray, b_val: np.ndarray, w: np.ndarray,
+                     nn: int) -> np.ndarray:
+    """The node rows over the b coordinates times ``w``, through the sparse LU of ``Y_oo``.
+
+    What ``tv_b @ w`` gives (every node's Re row, then every Im row) without the dense
+    node-by-load matrix: the b blocks' currents ``w`` (every Re part, then every Im, by
+    columns) enter at their nodes (``b_ptr``, ``b_pos``: positions among the non-source
+    nodes, ``b_val``: incidence), and ``Y_oo V = i`` is solved for every column at once
+    with the factors ``Pr Y_oo Pc = L U`` (rows of L and U as CSR, real and imaginary
+    parts apart). The source nodes' rows are zero. Cost: the factors' nonzeros times the
+    columns, where the dense product costs the nodes times the loads times the columns.
+    """
+    n = perm_r.shape[0]
+    nblk = b_ptr.shape[0] - 1
+    m = w.shape[1]
+    yr = np.zeros((n, m))
+    yi = np.zeros((n, m))
+    for j in range(nblk):
+        for q in range(b_ptr[j], b_ptr[j + 1]):
+            p = perm_r[b_pos[q]]
+            c = b_val[q]
+            for k in range(m):
+                yr[p, k] += c * w[j, k]
+                yi[p, k] += c * w[nblk + j, k]
+    for i in range(n):  # L y = Pr i
+        dr, di = 1.0, 0.0
+        for q in range(l_ptr[i], l_ptr[i + 1]):
+            j = l_idx[q]
+            if j < i:
+                _row_update(yr, yi, i, j, l_re[q], l_im[q])
+            elif j == i:
+                dr, di = l_re[q], l_im[q]
+        if dr != 1.0 or di != 0.0:
+            _row_scale(yr, yi, i, dr, di)
+    for i in range(n - 1, -1, -1):  # U z = y
+        dr, di = 1.0, 0.0
+        for q in range(u_ptr[i], u_ptr[i + 1]):
+            j = u_idx[q]
+            if j > i:
+                _row_update(yr, yi, i, j, u_re[q], u_im[q])
+            elif j == i:
+                dr, di = u_re[q], u_im[q]
+        _row_scale(yr, yi, i, dr, di)
+    out = np.zeros((2 * nn, m))
+    for i in range(n):  # V_o = Pc z
+        src = perm_c[i]
+        node = other[i]
+        for k in range(m):
+            out[node, k] = yr[src, k]
+            out[nn + node, k] = yi[src, k]
+    return out
+
+
+@njit(cache=True)
 def block_row_variance(h0: np.ndarray, h1: np.ndarray, blk: np.ndarray, on_rows: np.ndarray,
                        inv: np.ndarray, kt: np.ndarray, hbx_minus_ha: np.ndarray,
                        ls: np.ndarray, out: np.ndarray) -> None:

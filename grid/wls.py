@@ -377,6 +377,15 @@ class _Network:
         return spla.splu(y_oo)
 
     @cached_property
+    def y_oo_rows(self) -> tuple[np.ndarray, ...]:
+        """``y_oo_lu``'s factors for :func:`grid._wls_kernels.sparse_node_rows`.
+
+        The rows of ``L`` and ``U`` (index pointers, columns, real and imaginary parts),
+        the row and column permutations, and the non-source nodes in ``Y_oo``'s order.
+        """
+        return lu_rows(self.y_oo_lu, self.other)
+
+    @cached_property
     def v_flat(self) -> np.ndarray:
         """The no-load voltage profile, the flat start."""
         flat = np.zeros(self.n, dtype=complex)
@@ -453,6 +462,27 @@ def _network(feeder: Feeder, state: FeederState | None = None) -> _Network:
                 nets.pop(next(iter(nets)))
             nets[st] = net
         return net
+
+
+def lu_rows(lu: Any, other: np.ndarray) -> tuple[np.ndarray, ...]:
+    """A SuperLU factorization as :func:`grid._wls_kernels.sparse_node_rows` takes it.
+
+    Args:
+        lu: ``scipy.sparse.linalg.splu`` of a complex matrix over the nodes ``other``.
+        other: the node of each of its rows.
+
+    Returns:
+        The rows of ``L`` and ``U`` (index pointers, columns, real and imaginary parts),
+        the row and column permutations, and ``other``, all contiguous.
+    """
+    out: list[np.ndarray] = []
+    for factor in (lu.L, lu.U):
+        rows = factor.tocsr()
+        rows.sort_indices()
+        out += [rows.indptr.astype(np.int64), rows.indices.astype(np.int64),
+                np.ascontiguousarray(rows.data.real), np.ascontiguousarray(rows.data.imag)]
+    return (*out, lu.perm_r.astype(np.int64), lu.perm_c.astype(np.int64),
+            np.asarray(other, dtype=np.int64))
 
 
 def _real_rows(a: np.ndarray) -> np.ndarray:
@@ -565,9 +595,11 @@ class _Partition:
     on_rows: np.ndarray  # block rows that have a b block
     blk_of: np.ndarray  # ... and its block
     n_nodes: int
-    tv_sq: np.ndarray  # (3 nodes, nblk): a^2, b^2, ab of the node rows over the b blocks
-    tv_b32: np.ndarray  # node-voltage rows (every Re row, then every Im) over b, float32
-    tv_a: np.ndarray  # ... over the a coordinates
+    tv_sq: np.ndarray  # (3 nodes, nblk): a^2, b^2, ab of the node rows over b (float32)
+    tv_a: np.ndarray  # node-voltage rows (every Re row, then every Im) over a
+    # where the b blocks' currents enter Y_oo (index pointers, positions, incidence)
+    b_inc: tuple[np.ndarray, np.ndarray, np.ndarray]
+    y_rows: tuple[np.ndarray, ...]  # the network's _Network.y_oo_rows
 
 
 class _StructuredGain:
@@ -634,17 +666,21 @@ class _StructuredGain:
 
         Node voltages are complex-linear in the state (``V = T u``), so over a b block
         the Re and Im rows are ``[a, b]`` and ``[-b, a]`` with ``a, b`` fixed by the
-        layout: their ``B^-1`` part needs only the layout's ``a^2, b^2, ab``. The
-        Woodbury and Schur parts come from one product in single precision (the PMUs'
-        information is a small share of a node's prior variance, so nothing is lost to
-        cancellation there).
+        layout: their ``B^-1`` part needs only the layout's ``a^2, b^2, ab`` (in single
+        precision: the PMUs' information is a small share of a node's prior variance, so
+        nothing is lost to cancellation). The Woodbury and Schur parts need the node rows
+        over b times ``[K^T, X]``: a solve with the sparse LU of ``Y_oo``
+        (:func:`~grid._wls_kernels.sparse_node_rows`), whose cost grows with the factors'
+        nonzeros where the product with the dense node-by-load rows grew with the nodes
+        times the loads (0.20 against 1.06 ms on the 363-node feeder of ``dsse bench
+        --only pgm``).
         """
         part = self.part
         nn = part.n_nodes
-        ktx = np.hstack([self.kt.T, self.x]).astype(np.float32)
-        r = (part.tv_b32 @ ktx).astype(np.float64)
+        r = _wls_kernels.sparse_node_rows(*part.y_rows, *part.b_inc,
+                                          np.hstack([self.kt.T, self.x]), nn)
         crr, cii, cri = np.empty(nn), np.empty(nn), np.empty(nn)
-        sq_inv = part.tv_sq @ self.inv[:, [0, 2, 1]]
+        sq_inv = (part.tv_sq @ self.inv[:, [0, 2, 1]].astype(np.float32)).astype(np.float64)
         _wls_kernels.node_covariance(r, self.kt.shape[0], part.tv_a, self.ls, sq_inv,
                                      crr, cii, cri)
         return crr, cii, cri
@@ -1264,6 +1300,8 @@ class WlsEstimator:
         row_blk = np.full(len(blk_rows), -1)
         on_b = blk_of_el[ent_el] >= 0
         row_blk[ent_pos[on_b]] = blk_of_el[ent_el[on_b]]
+        b_inc = net.inc[net.other][:, b_els].tocsc()
+        b_inc.sort_indices()
         part = _Partition(
             b_idx=np.concatenate([2 * b_cplx, 2 * b_cplx + 1]),
             a_idx=np.stack([2 * a_cplx, 2 * a_cplx + 1], axis=1).ravel(),
@@ -1274,9 +1312,11 @@ class WlsEstimator:
             on_rows=np.flatnonzero(row_blk >= 0), blk_of=row_blk[row_blk >= 0],
             n_nodes=net.n,
             tv_sq=np.vstack([self.tv[:, b_cplx].real ** 2, self.tv[:, b_cplx].imag ** 2,
-                             -self.tv[:, b_cplx].real * self.tv[:, b_cplx].imag]),
-            tv_b32=np.vstack([self.tv_real[0::2], self.tv_real[1::2]])[
-                :, np.concatenate([2 * b_cplx, 2 * b_cplx + 1])].astype(np.float32),
+                             -self.tv[:, b_cplx].real * self.tv[:, b_cplx].imag]
+                            ).astype(np.float32),
+            b_inc=(b_inc.indptr.astype(np.int64), b_inc.indices.astype(np.int64),
+                   b_inc.data.astype(np.float64)),
+            y_rows=net.y_oo_rows,
             tv_a=np.vstack([self.tv_real[0::2], self.tv_real[1::2]])[
                 :, np.stack([2 * a_cplx, 2 * a_cplx + 1], axis=1).ravel()])
         self._partitions[key] = part

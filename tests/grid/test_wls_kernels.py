@@ -152,3 +152,34 @@ def test_least_squares_drops_a_dependent_column() -> None:
     assert g[3] == 0.0
     want = np.linalg.lstsq(a, b, rcond=None)[0]
     assert np.linalg.norm(a @ g - b) == pytest.approx(np.linalg.norm(a @ want - b), rel=1e-12)
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_sparse_node_rows_solve_the_admittance_system(seed: int) -> None:
+    import scipy.sparse as sp
+    import scipy.sparse.linalg as spla
+
+    from grid.wls import lu_rows
+
+    rng = np.random.default_rng(seed)
+    n_src, n_o, nblk, m = 3, 30, 12, 5
+    nn = n_src + n_o
+    y = sp.random(n_o, n_o, density=0.1, random_state=seed, format="csc", dtype=complex,
+                  data_rvs=lambda k: rng.standard_normal(k) + 1j * rng.standard_normal(k))
+    y = (y + y.T + sp.diags(10.0 + 5j + rng.random(n_o))).tocsc()  # nonsingular
+    other = rng.permutation(nn)[:n_o]
+    # each block's current enters at one node, or leaves one and enters another
+    inc = np.zeros((n_o, nblk))
+    for j in range(nblk):
+        a, b = rng.choice(n_o, 2, replace=False)
+        inc[a, j] = -1.0
+        if j % 2:
+            inc[b, j] = 1.0
+    cols = sp.csc_matrix(inc)
+    w = rng.standard_normal((2 * nblk, m))
+    got = kern.sparse_node_rows(*lu_rows(spla.splu(y), other), cols.indptr.astype(np.int64),
+                                cols.indices.astype(np.int64), cols.data, w, nn)
+    v = np.linalg.solve(y.toarray(), inc @ (w[:nblk] + 1j * w[nblk:]))
+    want = np.zeros((2 * nn, m))
+    want[other], want[nn + other] = v.real, v.imag
+    np.testing.assert_allclose(got, want, rtol=1e-10, atol=1e-12)
