@@ -690,3 +690,91 @@ def chord_iterations(x: np.ndarray, first: int, last: int, keep_pu: float, tol_p
         if step > keep_pu:
             return it, step, CHORD_REGAIN
     return last, step, CHORD_EXHAUSTED
+
+
+@njit(cache=True)
+def structured_statistics(v: np.ndarray, y_rows: tuple, b_inc: tuple, kt: np.ndarray,
+                          xs: np.ndarray, inv: np.ndarray, tv_sq: np.ndarray,
+                          tv_a: np.ndarray, ls: np.ndarray, lm: np.ndarray,
+                          d_b: np.ndarray, d_a: np.ndarray, h0: np.ndarray, h1: np.ndarray,
+                          blk: np.ndarray, on_rows: np.ndarray, ha: np.ndarray,
+                          dense_pos: np.ndarray, blk_pos: np.ndarray, r: np.ndarray,
+                          weight: np.ndarray, row_meas: np.ndarray, omega_min: float
+                          ) -> tuple[np.ndarray, np.ndarray, float, int]:
+    """The structured gain's statistics in one call: node sigmas and the largest residual.
+
+    ``v``: the estimated node voltages; ``y_rows``, ``b_inc``: as
+    :func:`sparse_node_rows` takes them; ``kt``, ``xs``, ``inv``, ``ls``, ``lm``, ``d_b``,
+    ``d_a``: the gain's pieces (:func:`structured_factor`); ``tv_sq``: the node rows'
+    ``a^2, b^2, ab`` over the b blocks (single precision); ``h0``, ``h1``, ``blk``,
+    ``on_rows``, ``ha``: the block rows. ``dense_pos``, ``blk_pos``: each dense and block
+    row's place among all rows (-1: none); ``r``: the whitened residuals. A row's variance
+    in the residual is ``1 - diag(H G^-1 H^T)``; rows without a variance (the phase
+    splits) count as fully used.
+
+    Returns:
+        ``(sigma_vm_pu, sigma_va_deg, lnr, lnr_row)``: ``lnr`` -1 and ``lnr_row`` -1 where
+        no measured row keeps ``omega_min`` of its variance.
+    """
+    nn = v.shape[0]
+    k = kt.shape[0]
+    na = ls.shape[0]
+    nb = kt.shape[1]
+    w = np.empty((nb, k + na))
+    for i in range(nb):
+        for c in range(k):
+            w[i, c] = kt[c, i]
+        for j in range(na):
+            w[i, k + j] = xs[i, j]
+    rows = sparse_node_rows(y_rows[0], y_rows[1], y_rows[2], y_rows[3], y_rows[4],
+                            y_rows[5], y_rows[6], y_rows[7], y_rows[8], y_rows[9],
+                            y_rows[10], b_inc[0], b_inc[1], b_inc[2], w, nn)
+    inv3 = np.empty((inv.shape[0], 3), dtype=np.float32)
+    for b in range(inv.shape[0]):
+        inv3[b, 0] = inv[b, 0]
+        inv3[b, 1] = inv[b, 2]
+        inv3[b, 2] = inv[b, 1]
+    sq_inv = np.dot(tv_sq, inv3).astype(np.float64)
+    crr = np.empty(nn)
+    cii = np.empty(nn)
+    cri = np.empty(nn)
+    node_covariance(rows, k, tv_a, ls, sq_inv, crr, cii, cri)
+    svm = np.empty(nn)
+    sva = np.empty(nn)
+    for i in range(nn):
+        vabs = max(abs(v[i]), 1e-12)
+        c = v[i].real / vabs
+        s = v[i].imag / vabs
+        svm[i] = np.sqrt(max(c * c * crr[i] + 2.0 * c * s * cri[i] + s * s * cii[i], 0.0))
+        sva[i] = np.degrees(np.sqrt(max(s * s * crr[i] - 2.0 * c * s * cri[i]
+                                        + c * c * cii[i], 0.0)) / vabs)
+    var_d = dense_row_variance(lm, ls, d_b, d_a, xs)
+    n_blk = blk_pos.shape[0]
+    n = inv.shape[0]
+    hx = np.empty((n_blk, na))
+    for p in range(n_blk):
+        for j in range(na):
+            hx[p, j] = -ha[p, j]
+    for i in range(on_rows.shape[0]):
+        p = on_rows[i]
+        b = blk[i]
+        for j in range(na):
+            hx[p, j] += h0[i] * xs[b, j] + h1[i] * xs[n + b, j]
+    var_b = np.zeros(n_blk)
+    block_row_variance(h0, h1, blk, on_rows, inv, kt, hx, ls, var_b)
+    var = np.ones(r.shape[0])
+    for i in range(dense_pos.shape[0]):
+        if dense_pos[i] >= 0:
+            var[dense_pos[i]] = var_d[i]
+    for p in range(n_blk):
+        var[blk_pos[p]] = var_b[p]
+    lnr = -1.0
+    lnr_row = -1
+    for i in range(r.shape[0]):
+        omega = 1.0 - var[i]
+        if omega > omega_min and weight[i] > 0 and row_meas[i] >= 0:
+            rn = abs(r[i]) / np.sqrt(omega)
+            if rn > lnr:
+                lnr = rn
+                lnr_row = i
+    return svm, sva, lnr, lnr_row

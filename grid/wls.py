@@ -600,6 +600,8 @@ class _Partition:
     # where the b blocks' currents enter Y_oo (index pointers, positions, incidence)
     b_inc: tuple[np.ndarray, np.ndarray, np.ndarray]
     y_rows: tuple[np.ndarray, ...]  # the network's _Network.y_oo_rows
+    dense_pos: np.ndarray  # each dense row's place among all rows (-1: no residual)
+    blk_pos: np.ndarray  # each block row's place among all rows
 
 
 class _StructuredGain:
@@ -661,8 +663,10 @@ class _StructuredGain:
         """The block rows (of this gain) times a real state update."""
         return self._hb_times(dx[self.part.b_idx]) + self.ha @ dx[self.part.a_idx]
 
-    def node_covariance(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """``Cov(Re V), Cov(Im V), Cov(Re V, Im V)`` of every node.
+    def statistics(self, v: np.ndarray, r: np.ndarray, weight: np.ndarray,
+                   row_meas: np.ndarray, omega_min: float
+                   ) -> tuple[np.ndarray, np.ndarray, float | None, int]:
+        """Node sigmas and the largest normalized residual, in one compiled call.
 
         Node voltages are complex-linear in the state (``V = T u``), so over a b block
         the Re and Im rows are ``[a, b]`` and ``[-b, a]`` with ``a, b`` fixed by the
@@ -673,33 +677,27 @@ class _StructuredGain:
         (:func:`~grid._wls_kernels.sparse_node_rows`), whose cost grows with the factors'
         nonzeros where the product with the dense node-by-load rows grew with the nodes
         times the loads (0.20 against 1.06 ms on the 363-node feeder of ``dsse bench
-        --only pgm``).
+        --only pgm``). A row's variance in the residual is ``1 - diag(H G^-1 H^T)``: for
+        the dense rows its Woodbury part is ``diag(I - M^-1)`` (``D_b B^-1 D_b^T = M - I``).
+
+        Args:
+            v: the estimated node voltages.
+            r: the whitened residuals of every row.
+            weight: every row's weight (0: removed).
+            row_meas: every row's measurement (-1: none).
+            omega_min: rows keeping less of their variance have no normalized residual.
+
+        Returns:
+            ``(sigma_vm_pu, sigma_va_deg, lnr, lnr_row)``; ``lnr`` None and ``lnr_row``
+            -1 where no row has a normalized residual.
         """
         part = self.part
-        nn = part.n_nodes
-        r = _wls_kernels.sparse_node_rows(*part.y_rows, *part.b_inc,
-                                          np.hstack([self.kt.T, self.x]), nn)
-        crr, cii, cri = np.empty(nn), np.empty(nn), np.empty(nn)
-        sq_inv = (part.tv_sq @ self.inv[:, [0, 2, 1]].astype(np.float32)).astype(np.float64)
-        _wls_kernels.node_covariance(r, self.kt.shape[0], part.tv_a, self.ls, sq_inv,
-                                     crr, cii, cri)
-        return crr, cii, cri
-
-    def dense_row_variance(self) -> np.ndarray:
-        """``diag(D G^-1 D^T)`` of the dense rows.
-
-        Its Woodbury part is ``diag(I - M^-1)`` (``D_b B^-1 D_b^T = M - I``).
-        """
-        return _wls_kernels.dense_row_variance(self.lm, self.ls, self.d_b, self.d_a, self.x)
-
-    def block_row_variance(self) -> np.ndarray:
-        """``diag(H G^-1 H^T)`` of the block rows (H: this gain's rows)."""
-        part = self.part
-        out = np.zeros(len(part.blk_rows))
-        _wls_kernels.block_row_variance(self.h0, self.h1, part.blk_of, part.on_rows,
-                                        self.inv, self.kt, self._hb_times(self.x) - self.ha,
-                                        self.ls, out)
-        return out
+        svm, sva, lnr, row = _wls_kernels.structured_statistics(
+            v, part.y_rows, part.b_inc, self.kt, self.x, self.inv, part.tv_sq, part.tv_a,
+            self.ls, self.lm, self.d_b, self.d_a, self.h0, self.h1, part.blk_of,
+            part.on_rows, self.ha, part.dense_pos, part.blk_pos, r, weight, row_meas,
+            omega_min)
+        return svm, sva, (float(lnr) if row >= 0 else None), int(row)
 
 
 # --- one measurement set ------------------------------------------------------------------
@@ -1277,7 +1275,7 @@ class WlsEstimator:
         if key in self._partitions:
             return self._partitions[key]
         net = self.net
-        npw = len(self.power_meas)
+        npw, nv, nl0 = len(self.power_meas), len(self.vm_node), self.n_lin_rows
         is_blk = np.zeros(len(w_nl), dtype=bool)
         is_blk[:2 * npw] = True
         measured = sorted({int(self._power_load[i]) for i in range(npw) if active[2 * i]})
@@ -1317,6 +1315,9 @@ class WlsEstimator:
             b_inc=(b_inc.indptr.astype(np.int64), b_inc.indices.astype(np.int64),
                    b_inc.data.astype(np.float64)),
             y_rows=net.y_oo_rows,
+            dense_pos=np.concatenate([np.arange(nl0), nl0 + 2 * npw + np.arange(nv),
+                                      np.full(2 * len(self.split_a), -1)]).astype(np.int64),
+            blk_pos=(nl0 + blk_rows).astype(np.int64),
             tv_a=np.vstack([self.tv_real[0::2], self.tv_real[1::2]])[
                 :, np.stack([2 * a_cplx, 2 * a_cplx + 1], axis=1).ravel()])
         self._partitions[key] = part
@@ -1448,33 +1449,16 @@ class WlsEstimator:
         """:meth:`_statistics` from the structured gain's pieces."""
         fac = sol.factor
         assert isinstance(fac, _StructuredGain)
-        part = fac.part
         v = self.tv @ sol.u.view(complex)
         thr = _chi2_threshold(sol.dof, self.options.chi2_confidence)
         out: dict[str, Any] = {"v": v, "svm": None, "sva": None, "lnr": None, "lnr_meas": -1,
                                "threshold": thr, "chi2_passed": bool(sol.objective <= thr)}
         if not self.options.covariance:
             return out
-        crr, cii, cri = fac.node_covariance()
-        vabs = np.maximum(np.abs(v), 1e-12)
-        c, s = v.real / vabs, v.imag / vabs
-        out["svm"] = np.sqrt(np.maximum(c * c * crr + 2 * c * s * cri + s * s * cii, 0.0))
-        out["sva"] = np.degrees(np.sqrt(np.maximum(s * s * crr - 2 * c * s * cri + c * c * cii,
-                                                   0.0)) / vabs)
-        nl0 = self.n_lin_rows
-        npw, nv = len(self.power_meas), len(self.vm_node)
-        var_d = fac.dense_row_variance()
-        var = np.ones(self.n_rows)  # the phase-split rows have no normalized residual
-        var[:nl0] = var_d[:nl0]
-        var[nl0 + 2 * npw:nl0 + 2 * npw + nv] = var_d[nl0:nl0 + nv]
-        var[nl0 + part.blk_rows] = fac.block_row_variance()
-        omega = 1.0 - var
-        ok = (omega > self.options.omega_min) & (weight > 0) & (self.row_meas >= 0)
-        if ok.any():
-            rn = np.where(ok, np.abs(sol.r) / np.sqrt(np.where(ok, omega, 1.0)), -1.0)
-            i = int(np.argmax(rn))
-            out["lnr"] = float(rn[i])
-            out["lnr_meas"] = int(self.row_meas[i])
+        out["svm"], out["sva"], out["lnr"], row = fac.statistics(
+            v, sol.r, weight, self.row_meas, self.options.omega_min)
+        if row >= 0:
+            out["lnr_meas"] = int(self.row_meas[row])
         return out
 
     # --- statistics ------------------------------------------------------------------------
