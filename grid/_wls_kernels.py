@@ -450,34 +450,45 @@ def _lower_solve(lm: np.ndarray, b: np.ndarray) -> np.ndarray:
 
 
 @njit(cache=True)
-def structured_factor(d: np.ndarray, b_idx: np.ndarray, a_idx: np.ndarray, h0: np.ndarray,
-                      h1: np.ndarray, blk: np.ndarray, n: int, ha: np.ndarray,
-                      on_rows: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray,
-                                                    np.ndarray, np.ndarray, np.ndarray,
-                                                    np.ndarray, np.ndarray, float]:
+def structured_factor(d: np.ndarray, rows_b: np.ndarray, rows_a: np.ndarray,
+                      b_idx: np.ndarray, a_idx: np.ndarray, h0: np.ndarray, h1: np.ndarray,
+                      blk: np.ndarray, n: int, ha: np.ndarray, on_rows: np.ndarray
+                      ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray,
+                                 np.ndarray, np.ndarray, np.ndarray, np.ndarray, float]:
     """The pieces of ``_StructuredGain`` (see its docstring), in one call.
 
-    Returns ``(inv, d_b, d_a, lm, kt, g_ab, x, ls, min_pivot)``; ``min_pivot`` is -1 where
-    a load block is not positive definite (the other pieces are then empty).
+    ``rows_b``: the dense rows ``D`` with entries over the b coordinates; ``rows_a``: those
+    over the a coordinates alone (a PMU at the source), which add to ``G_aa`` only and
+    stay out of the Woodbury part (``D_b``, ``M``, ``K``), each of whose rows costs.
+
+    Returns ``(inv, d_b, d_a, d0_a, lm, kt, g_ab, x, ls, min_pivot)`` (``d0_a``: the
+    ``rows_a`` over a); ``min_pivot`` is -1 where a load block is not positive definite
+    (the other pieces are then empty).
 
     Raises:
         numpy.linalg.LinAlgError: ``M`` or the Schur complement is not positive definite.
     """
-    k = d.shape[0]
+    k = rows_b.shape[0]
+    k0 = rows_a.shape[0]
     nb = b_idx.shape[0]
     na = a_idx.shape[0]
     inv = np.empty((n, 3))
     min_pivot = block_inverse(h0, h1, blk, n, inv)
     empty = np.empty((0, 0))
     if min_pivot < 0.0:
-        return inv, empty, empty, empty, empty, empty, empty, empty, -1.0
+        return inv, empty, empty, empty, empty, empty, empty, empty, empty, -1.0
     d_b = np.empty((k, nb))
     d_a = np.empty((k, na))
     for i in range(k):
+        row = rows_b[i]
         for j in range(nb):
-            d_b[i, j] = d[i, b_idx[j]]
+            d_b[i, j] = d[row, b_idx[j]]
         for j in range(na):
-            d_a[i, j] = d[i, a_idx[j]]
+            d_a[i, j] = d[row, a_idx[j]]
+    d0_a = np.empty((k0, na))
+    for i in range(k0):
+        for j in range(na):
+            d0_a[i, j] = d[rows_a[i], a_idx[j]]
     kb = np.empty((k, nb))
     apply_binv(d_b, inv, kb)
     m = kb @ d_b.T
@@ -487,7 +498,7 @@ def structured_factor(d: np.ndarray, b_idx: np.ndarray, a_idx: np.ndarray, h0: n
     kt = _lower_solve(lm, kb)
     g_ab = d_a.T @ d_b
     add_block_coupling(ha, on_rows, blk, h0, h1, n, g_ab)
-    g_aa = d_a.T @ d_a + ha.T @ ha
+    g_aa = d_a.T @ d_a + ha.T @ ha + d0_a.T @ d0_a
     gb = np.empty((na, nb))
     apply_binv(g_ab, inv, gb)
     x = np.ascontiguousarray(gb.T) - kt.T @ (kt @ g_ab.T)  # G_bb^-1 G_ba
@@ -496,23 +507,33 @@ def structured_factor(d: np.ndarray, b_idx: np.ndarray, a_idx: np.ndarray, h0: n
     for j in range(na):
         piv = ls[j, j] * ls[j, j] / max(g_aa[j, j], 1e-300)
         min_pivot = min(min_pivot, piv)
-    return inv, d_b, d_a, lm, kt, g_ab, x, ls, min_pivot
+    return inv, d_b, d_a, d0_a, lm, kt, g_ab, x, ls, min_pivot
 
 
 @njit(cache=True)
 def dense_row_variance(lm: np.ndarray, ls: np.ndarray, d_b: np.ndarray, d_a: np.ndarray,
-                       x: np.ndarray) -> np.ndarray:
-    """``diag(D G^-1 D^T)`` of the dense rows (see ``_StructuredGain.dense_row_variance``)."""
+                       d0_a: np.ndarray, x: np.ndarray) -> np.ndarray:
+    """``diag(D G^-1 D^T)`` of the dense rows: those over b, then those over a alone.
+
+    The Woodbury part of the rows over b is ``diag(I - M^-1)`` (``D_b B^-1 D_b^T =
+    M - I``); the Schur part of every row is its ``D_b X - D_a`` through ``L_S^-1``.
+    """
     k = lm.shape[0]
+    k0 = d0_a.shape[0]
     # diag(M^-1) = the squared column norms of L_M^-1
     linv = _lower_solve(lm, np.eye(k))
-    out = np.ones(k)
+    out = np.ones(k + k0)
     for i in range(k):
         for j in range(k):
             out[j] -= linv[i, j] * linv[i, j]
-    q = _lower_solve(ls, np.ascontiguousarray((d_b @ x - d_a).T))
+    for j in range(k0):
+        out[k + j] = 0.0
+    rows = np.empty((k + k0, ls.shape[0]))
+    rows[:k] = d_b @ x - d_a
+    rows[k:] = -d0_a
+    q = _lower_solve(ls, np.ascontiguousarray(rows.T))
     for i in range(q.shape[0]):
-        for j in range(k):
+        for j in range(k + k0):
             out[j] += q[i, j] * q[i, j]
     return out
 
@@ -696,7 +717,8 @@ def chord_iterations(x: np.ndarray, first: int, last: int, keep_pu: float, tol_p
 def structured_statistics(v: np.ndarray, y_rows: tuple, b_inc: tuple, kt: np.ndarray,
                           xs: np.ndarray, inv: np.ndarray, tv_sq: np.ndarray,
                           tv_a: np.ndarray, ls: np.ndarray, lm: np.ndarray,
-                          d_b: np.ndarray, d_a: np.ndarray, h0: np.ndarray, h1: np.ndarray,
+                          d_b: np.ndarray, d_a: np.ndarray, d0_a: np.ndarray,
+                          h0: np.ndarray, h1: np.ndarray,
                           blk: np.ndarray, on_rows: np.ndarray, ha: np.ndarray,
                           dense_pos: np.ndarray, blk_pos: np.ndarray, r: np.ndarray,
                           weight: np.ndarray, row_meas: np.ndarray, omega_min: float
@@ -705,10 +727,11 @@ def structured_statistics(v: np.ndarray, y_rows: tuple, b_inc: tuple, kt: np.nda
 
     ``v``: the estimated node voltages; ``y_rows``, ``b_inc``: as
     :func:`sparse_node_rows` takes them; ``kt``, ``xs``, ``inv``, ``ls``, ``lm``, ``d_b``,
-    ``d_a``: the gain's pieces (:func:`structured_factor`); ``tv_sq``: the node rows'
+    ``d_a``, ``d0_a``: the gain's pieces (:func:`structured_factor`); ``tv_sq``: the node rows'
     ``a^2, b^2, ab`` over the b blocks (single precision); ``h0``, ``h1``, ``blk``,
-    ``on_rows``, ``ha``: the block rows. ``dense_pos``, ``blk_pos``: each dense and block
-    row's place among all rows (-1: none); ``r``: the whitened residuals. A row's variance
+    ``on_rows``, ``ha``: the block rows. ``dense_pos``, ``blk_pos``: each dense row's
+    (those over b, then those over a alone) and block row's place among all rows (-1:
+    none); ``r``: the whitened residuals. A row's variance
     in the residual is ``1 - diag(H G^-1 H^T)``; rows without a variance (the phase
     splits) count as fully used.
 
@@ -748,7 +771,7 @@ def structured_statistics(v: np.ndarray, y_rows: tuple, b_inc: tuple, kt: np.nda
         svm[i] = np.sqrt(max(c * c * crr[i] + 2.0 * c * s * cri[i] + s * s * cii[i], 0.0))
         sva[i] = np.degrees(np.sqrt(max(s * s * crr[i] - 2.0 * c * s * cri[i]
                                         + c * c * cii[i], 0.0)) / vabs)
-    var_d = dense_row_variance(lm, ls, d_b, d_a, xs)
+    var_d = dense_row_variance(lm, ls, d_b, d_a, d0_a, xs)
     n_blk = blk_pos.shape[0]
     n = inv.shape[0]
     hx = np.empty((n_blk, na))

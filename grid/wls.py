@@ -600,7 +600,9 @@ class _Partition:
     # where the b blocks' currents enter Y_oo (index pointers, positions, incidence)
     b_inc: tuple[np.ndarray, np.ndarray, np.ndarray]
     y_rows: tuple[np.ndarray, ...]  # the network's _Network.y_oo_rows
-    dense_pos: np.ndarray  # each dense row's place among all rows (-1: no residual)
+    rows_b: np.ndarray  # the dense rows with entries over b
+    rows_a: np.ndarray  # ... and those over a alone (a PMU at the source)
+    dense_pos: np.ndarray  # each of rows_b, then rows_a: its place among all rows (-1: none)
     blk_pos: np.ndarray  # each block row's place among all rows
 
 
@@ -641,10 +643,10 @@ class _StructuredGain:
         self.h0, self.h1 = h0, h1
         # one compiled call: some twenty small products and two Choleskys, whose NumPy
         # call overhead was most of their time
-        (self.inv, self.d_b, self.d_a, self.lm, self.kt, self.g_ab, self.x, self.ls,
-         min_pivot) = _wls_kernels.structured_factor(
-            np.ascontiguousarray(d), part.b_idx, part.a_idx, h0, h1, part.blk_of, part.nblk,
-            np.ascontiguousarray(ha), part.on_rows)
+        (self.inv, self.d_b, self.d_a, self.d0_a, self.lm, self.kt, self.g_ab, self.x,
+         self.ls, min_pivot) = _wls_kernels.structured_factor(
+            np.ascontiguousarray(d), part.rows_b, part.rows_a, part.b_idx, part.a_idx, h0, h1,
+            part.blk_of, part.nblk, np.ascontiguousarray(ha), part.on_rows)
         if min_pivot < 0:
             raise np.linalg.LinAlgError("a load's power rows do not determine its current")
         self.min_pivot = float(min_pivot)
@@ -694,7 +696,7 @@ class _StructuredGain:
         part = self.part
         svm, sva, lnr, row = _wls_kernels.structured_statistics(
             v, part.y_rows, part.b_inc, self.kt, self.x, self.inv, part.tv_sq, part.tv_a,
-            self.ls, self.lm, self.d_b, self.d_a, self.h0, self.h1, part.blk_of,
+            self.ls, self.lm, self.d_b, self.d_a, self.d0_a, self.h0, self.h1, part.blk_of,
             part.on_rows, self.ha, part.dense_pos, part.blk_pos, r, weight, row_meas,
             omega_min)
         return svm, sva, (float(lnr) if row >= 0 else None), int(row)
@@ -1298,6 +1300,14 @@ class WlsEstimator:
         row_blk = np.full(len(blk_rows), -1)
         on_b = blk_of_el[ent_el] >= 0
         row_blk[ent_pos[on_b]] = blk_of_el[ent_el[on_b]]
+        on_b_lin = np.repeat((self.lin_u[:, b_cplx] != 0).any(axis=1), 2)
+        on_b_vm = (self.tv_vm[:, b_cplx] != 0).any(axis=1)
+        dense_on_b = np.concatenate([on_b_lin, on_b_vm,
+                                     np.ones(2 * len(self.split_a), dtype=bool)])
+        rows_b = np.flatnonzero(dense_on_b).astype(np.int64)
+        rows_a = np.flatnonzero(~dense_on_b).astype(np.int64)
+        dense_pos = np.concatenate([np.arange(nl0), nl0 + 2 * npw + np.arange(nv),
+                                    np.full(2 * len(self.split_a), -1)]).astype(np.int64)
         b_inc = net.inc[net.other][:, b_els].tocsc()
         b_inc.sort_indices()
         part = _Partition(
@@ -1315,8 +1325,7 @@ class WlsEstimator:
             b_inc=(b_inc.indptr.astype(np.int64), b_inc.indices.astype(np.int64),
                    b_inc.data.astype(np.float64)),
             y_rows=net.y_oo_rows,
-            dense_pos=np.concatenate([np.arange(nl0), nl0 + 2 * npw + np.arange(nv),
-                                      np.full(2 * len(self.split_a), -1)]).astype(np.int64),
+            rows_b=rows_b, rows_a=rows_a, dense_pos=dense_pos[np.concatenate([rows_b, rows_a])],
             blk_pos=(nl0 + blk_rows).astype(np.int64),
             tv_a=np.vstack([self.tv_real[0::2], self.tv_real[1::2]])[
                 :, np.stack([2 * a_cplx, 2 * a_cplx + 1], axis=1).ravel()])

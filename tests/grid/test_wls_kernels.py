@@ -9,63 +9,83 @@ import scipy.linalg as sla
 from grid import _wls_kernels as kern
 
 
-def _case(k: int, n: int, na: int, seed: int = 0):
-    """Dense rows ``d`` over 2n b and na a coordinates, two power rows a block, block rows."""
+def _case(k: int, n: int, na: int, k0: int = 0, seed: int = 0):
+    """Dense rows over 2n b and na a coordinates (the last ``k0`` over a alone), two power
+    rows a block, block rows."""
     rng = np.random.default_rng(seed)
     nb = 2 * n
-    d = rng.standard_normal((k, nb + na))
+    d = rng.standard_normal((k + k0, nb + na))
     b_idx = rng.permutation(nb + na)[:nb].astype(np.int64)
     a_idx = np.setdiff1d(np.arange(nb + na), b_idx).astype(np.int64)
+    d[k:, b_idx] = 0.0
+    rows_b = np.arange(k, dtype=np.int64)
+    rows_a = np.arange(k, k + k0, dtype=np.int64)
     blk = np.repeat(np.arange(n), 2).astype(np.int64)
     h0, h1 = rng.standard_normal(2 * n), rng.standard_normal(2 * n)
     on_rows = np.arange(2 * n, dtype=np.int64)
     ha = rng.standard_normal((2 * n, na))
-    return d, b_idx, a_idx, h0, h1, blk, n, ha, on_rows
+    return d, rows_b, rows_a, b_idx, a_idx, h0, h1, blk, n, ha, on_rows
 
 
-def _reference(d, b_idx, a_idx, h0, h1, blk, n, ha, on_rows):
+def _reference(d, rows_b, rows_a, b_idx, a_idx, h0, h1, blk, n, ha, on_rows):
     """The pieces as NumPy and SciPy compute them (the formulas of ``_StructuredGain``)."""
     inv = np.empty((n, 3))
     kern.block_inverse(h0, h1, blk, n, inv)
-    d_b, d_a = d[:, b_idx], d[:, a_idx]
+    d_b, d_a = d[rows_b][:, b_idx], d[rows_b][:, a_idx]
+    d0_a = d[rows_a][:, a_idx]
     kb = np.empty_like(d_b)
     kern.apply_binv(d_b, inv, kb)
     lm = np.linalg.cholesky(np.eye(len(d_b)) + kb @ d_b.T)
     kt = sla.solve_triangular(lm, kb, lower=True)
     g_ab = d_a.T @ d_b
     kern.add_block_coupling(ha, on_rows, blk, h0, h1, n, g_ab)
-    g_aa = d_a.T @ d_a + ha.T @ ha
+    g_aa = d_a.T @ d_a + ha.T @ ha + d0_a.T @ d0_a
     gb = np.empty_like(g_ab)
     kern.apply_binv(g_ab, inv, gb)
     x = gb.T - kt.T @ (kt @ g_ab.T)
     s = g_aa - g_ab @ x
     ls = np.linalg.cholesky((s + s.T) / 2)
-    linv = sla.lapack.dtrtri(lm, lower=1)[0]
-    q = sla.solve_triangular(ls, (d_b @ x - d_a).T, lower=True)
-    dense_var = 1.0 - np.einsum("ij,ij->j", linv, linv) + np.einsum("ij,ij->j", q, q)
-    return inv, d_b, d_a, lm, kt, g_ab, x, ls, dense_var
+    return inv, d_b, d_a, d0_a, lm, kt, g_ab, x, ls
 
 
-@pytest.mark.parametrize(("k", "n", "na"), [(1, 3, 0), (4, 5, 0), (4, 5, 2), (12, 40, 6)])
-def test_structured_factor_is_the_numpy_formulas(k: int, n: int, na: int) -> None:
-    case = _case(k, n, na)
+def _dense_gain(d, b_idx, a_idx, h0, h1, blk, n, ha, on_rows):
+    """The gain the pieces factorize, written out over (b, a): block rows and dense rows."""
+    nb = 2 * n
+    h = np.zeros((ha.shape[0], nb + ha.shape[1]))
+    h[on_rows, blk] = h0
+    h[on_rows, n + blk] = h1
+    h[:, nb:] = ha
+    dd = np.hstack([d[:, b_idx], d[:, a_idx]])
+    return h.T @ h + dd.T @ dd, dd
+
+
+@pytest.mark.parametrize(("k", "n", "na", "k0"),
+                         [(1, 3, 0, 0), (4, 5, 0, 0), (4, 5, 2, 0), (12, 40, 6, 0),
+                          (4, 5, 2, 3), (12, 40, 6, 6)])
+def test_structured_factor_is_the_numpy_formulas(k: int, n: int, na: int, k0: int) -> None:
+    case = _case(k, n, na, k0)
     got = kern.structured_factor(*case)
     want = _reference(*case)
     assert got[-1] > 0  # a positive scaled pivot
-    for g, w in zip(got[:8], want[:8], strict=True):
+    for g, w in zip(got[:9], want, strict=True):
         assert g.shape == w.shape
         # the same formulas summed in another order: rounding, amplified by the
         # random blocks' conditioning
         np.testing.assert_allclose(g, w, rtol=1e-8, atol=1e-10)
-    _, d_b, d_a, lm, _, _, x, ls, _ = got
-    np.testing.assert_allclose(kern.dense_row_variance(lm, ls, d_b, d_a, x), want[8],
-                               rtol=1e-8, atol=1e-10)
+    _, d_b, d_a, d0_a, lm, _, _, x, ls, _ = got
+    d, rows_b, rows_a, b_idx, a_idx, h0, h1, blk, n_, ha, on_rows = case
+    g, dd = _dense_gain(d, b_idx, a_idx, h0, h1, blk, n_, ha, on_rows)
+    dd = dd[np.concatenate([rows_b, rows_a])]
+    np.testing.assert_allclose(kern.dense_row_variance(lm, ls, d_b, d_a, d0_a, x),
+                               np.einsum("ij,ji->i", dd, np.linalg.solve(g, dd.T)),
+                               rtol=1e-7, atol=1e-9)
 
 
 def test_a_block_that_is_not_positive_definite_is_reported() -> None:
-    d, b_idx, a_idx, h0, h1, blk, n, ha, on_rows = _case(3, 4, 2)
+    d, rows_b, rows_a, b_idx, a_idx, h0, h1, blk, n, ha, on_rows = _case(3, 4, 2)
     h1[:2] = h0[:2]  # the first load's two rows alike: its 2 x 2 block is singular
-    assert kern.structured_factor(d, b_idx, a_idx, h0, h1, blk, n, ha, on_rows)[-1] == -1.0
+    assert kern.structured_factor(d, rows_b, rows_a, b_idx, a_idx, h0, h1, blk, n, ha,
+                                  on_rows)[-1] == -1.0
 
 
 def test_node_covariance_is_the_numpy_formulas() -> None:
@@ -91,9 +111,9 @@ def test_node_covariance_is_the_numpy_formulas() -> None:
 
 
 def test_block_row_variance_is_the_numpy_formulas() -> None:
-    d, b_idx, a_idx, h0, h1, blk, n, ha, on_rows = _case(4, 5, 2)
-    inv, _, _, _, kt, _, _, ls, _ = kern.structured_factor(d, b_idx, a_idx, h0, h1, blk, n,
-                                                            ha, on_rows)
+    case = _case(4, 5, 2)
+    _, _, _, _, a_idx, h0, h1, blk, n, _, on_rows = case
+    inv, _, _, _, _, kt, _, _, ls, _ = kern.structured_factor(*case)
     rows = len(on_rows) + 3  # three block rows without a power entry
     hbx = np.random.default_rng(2).standard_normal((rows, len(a_idx)))
     out = np.zeros(rows)
