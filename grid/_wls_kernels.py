@@ -801,3 +801,71 @@ def structured_statistics(v: np.ndarray, y_rows: tuple, b_inc: tuple, kt: np.nda
                 lnr = rn
                 lnr_row = i
     return svm, sva, lnr, lnr_row
+
+
+@njit(cache=True)
+def structured_gain(u: np.ndarray, dtv: np.ndarray, el_cols: np.ndarray, pw_el: np.ndarray,
+                    pw_row: np.ndarray, pq_target: np.ndarray, sc: np.ndarray,
+                    split_a: np.ndarray, split_b: np.ndarray, split_k: np.ndarray,
+                    sw: np.ndarray, tv_vm: np.ndarray, vm_target: np.ndarray,
+                    vm_sc: np.ndarray, h_lin: np.ndarray, ent_row: np.ndarray,
+                    ent_el: np.ndarray, ent_keep: np.ndarray, ent_pos: np.ndarray,
+                    own_col: np.ndarray, ent_on_b: np.ndarray, ent_a_col: np.ndarray,
+                    keep_el: np.ndarray, a_cplx: np.ndarray, n_blk_rows: int,
+                    on_rows: np.ndarray, blk: np.ndarray, nblk: int, rows_b: np.ndarray,
+                    rows_a: np.ndarray, b_idx: np.ndarray, a_idx: np.ndarray) -> tuple:
+    """The structured gain at ``u``, from the rows' derivatives to its factorization.
+
+    The entries' derivatives (:func:`nonlinear_terms`), the block rows
+    (:func:`gain_rows`), the dense rows ``D`` (the phasor rows ``h_lin``, the magnitude
+    rows, the phase splits' entries by :func:`dense_entry_rows`) and the pieces of
+    :func:`structured_factor`: what some twenty NumPy operations and five kernels did
+    between them, in one call. ``keep_el``, ``own_col``: the kept entries' elements and
+    their elements' current columns.
+
+    Returns:
+        ``(d, ha, h0, h1, inv, d_b, d_a, d0_a, lm, kt, g_ab, x, ls, min_pivot)``.
+
+    Raises:
+        numpy.linalg.LinAlgError: as :func:`structured_factor`.
+    """
+    nu = u.shape[0]
+    ne = dtv.shape[0]
+    npw = pq_target.shape[0]
+    nv = vm_target.shape[0]
+    k2 = split_a.shape[0]
+    n_ent = ent_row.shape[0]
+    alpha = np.empty(n_ent, dtype=np.complex128)
+    beta = np.empty(n_ent, dtype=np.complex128)
+    gamma = np.empty(nv, dtype=np.complex128)
+    nonlinear_terms(u, np.dot(dtv, u), el_cols, pw_el, pw_row, pq_target, sc, split_a,
+                    split_b, split_k, sw, tv_vm, vm_target, vm_sc,
+                    np.empty(2 * npw + nv + 2 * k2), alpha, beta, gamma,
+                    np.empty(ne, dtype=np.complex128), np.empty(ne, dtype=np.complex128),
+                    np.zeros(nu, dtype=np.complex128))
+    hb0 = np.zeros(n_blk_rows)
+    hb1 = np.zeros(n_blk_rows)
+    ha = np.zeros((n_blk_rows, 2 * a_cplx.shape[0]))
+    gain_rows(alpha, beta, ent_keep, ent_pos, own_col, ent_on_b, ent_a_col, keep_el, dtv,
+              a_cplx, hb0, hb1, ha)
+    nl0 = h_lin.shape[0]
+    d = np.zeros((nl0 + nv + 2 * k2, 2 * nu))
+    d[:nl0] = h_lin
+    for i in range(nv):
+        for j in range(nu):
+            t = gamma[i] * tv_vm[i, j]  # the row is Re(conj(gamma tv) du) in real form
+            d[nl0 + i, 2 * j] = t.real
+            d[nl0 + i, 2 * j + 1] = -t.imag
+    if k2:
+        first = 2 * pw_el.shape[0]
+        dense_entry_rows(alpha, beta, first, ent_row[first], ent_row, ent_el, dtv, el_cols,
+                         d[nl0 + nv:])
+    h0 = np.empty(on_rows.shape[0])
+    h1 = np.empty(on_rows.shape[0])
+    for i in range(on_rows.shape[0]):
+        h0[i] = hb0[on_rows[i]]
+        h1[i] = hb1[on_rows[i]]
+    (inv, d_b, d_a, d0_a, lm, kt, g_ab, x, ls,
+     min_pivot) = structured_factor(d, rows_b, rows_a, b_idx, a_idx, h0, h1, blk, nblk, ha,
+                                    on_rows)
+    return d, ha, h0, h1, inv, d_b, d_a, d0_a, lm, kt, g_ab, x, ls, min_pivot

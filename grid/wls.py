@@ -590,7 +590,8 @@ class _Partition:
     ent_pos: np.ndarray  # each kept entry's position in blk_rows
     ent_on_b: np.ndarray  # kept entries whose element is a b block (a mask)
     ent_a_col: np.ndarray  # per kept entry: a-local complex column of its element, or -1
-    ent_dtv_a: np.ndarray  # the kept entries' element-voltage rows over the a columns
+    keep_el: np.ndarray  # the kept entries' elements
+    own_col: np.ndarray  # ... and where their elements' currents sit in u
     nblk: int  # b blocks
     on_rows: np.ndarray  # block rows that have a b block
     blk_of: np.ndarray  # ... and its block
@@ -634,19 +635,11 @@ class _StructuredGain:
             definite (the caller then lets the exact gain decide).
     """
 
-    def __init__(self, part: _Partition, d: np.ndarray, hb0: np.ndarray, hb1: np.ndarray,
-                 ha: np.ndarray) -> None:
+    def __init__(self, part: _Partition, pieces: tuple[Any, ...]) -> None:
+        """The gain from :func:`grid._wls_kernels.structured_gain`'s pieces."""
         self.part = part
-        self.d = d
-        self.ha = ha
-        h0, h1 = hb0[part.on_rows], hb1[part.on_rows]
-        self.h0, self.h1 = h0, h1
-        # one compiled call: some twenty small products and two Choleskys, whose NumPy
-        # call overhead was most of their time
-        (self.inv, self.d_b, self.d_a, self.d0_a, self.lm, self.kt, self.g_ab, self.x,
-         self.ls, min_pivot) = _wls_kernels.structured_factor(
-            np.ascontiguousarray(d), part.rows_b, part.rows_a, part.b_idx, part.a_idx, h0, h1,
-            part.blk_of, part.nblk, np.ascontiguousarray(ha), part.on_rows)
+        (self.d, self.ha, self.h0, self.h1, self.inv, self.d_b, self.d_a, self.d0_a, self.lm,
+         self.kt, self.g_ab, self.x, self.ls, min_pivot) = pieces
         if min_pivot < 0:
             raise np.linalg.LinAlgError("a load's power rows do not determine its current")
         self.min_pivot = float(min_pivot)
@@ -1316,7 +1309,8 @@ class WlsEstimator:
             a_cplx=a_cplx, blk_rows=blk_rows, row_blk=row_blk, ent_keep=ent_keep,
             ent_pos=ent_pos, ent_on_b=on_b,
             ent_a_col=np.where(on_b, -1, a_of_col[self.ns + ent_el]),
-            ent_dtv_a=self.dtv[ent_el][:, a_cplx], nblk=len(b_cplx),
+            keep_el=ent_el.astype(np.int64),
+            own_col=self.el_cols[ent_el].astype(np.int64), nblk=len(b_cplx),
             on_rows=np.flatnonzero(row_blk >= 0), blk_of=row_blk[row_blk >= 0],
             n_nodes=net.n,
             tv_sq=np.vstack([self.tv[:, b_cplx].real ** 2, self.tv[:, b_cplx].imag ** 2,
@@ -1332,63 +1326,34 @@ class WlsEstimator:
         self._partitions[key] = part
         return part
 
-    def _gain_terms(self, u: np.ndarray, snap: _Snapshot, sc: np.ndarray, sw: np.ndarray,
-                    vm_sc: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """What a structured gain at ``u`` needs of the nonlinear rows.
+    def _structured_gain(self, part: _Partition, u: np.ndarray, snap: _Snapshot,
+                         sc: np.ndarray, sw: np.ndarray, vm_sc: np.ndarray,
+                         h_lin: np.ndarray) -> _StructuredGain:
+        """The structured gain at ``u`` (complex), in one compiled call.
+
+        The dense rows are the phasor rows, the magnitude rows and the phase splits: these
+        are near-exact (``structural_sigma_pu``), so their couplings to other loads'
+        currents, small in themselves, are not small against the other rows.
 
         Args:
+            part: the b/a split of the active rows.
             u: the reduced state (complex).
             snap: the snapshot's targets.
             sc: the power rows' whitening (P, Q per measurement).
             sw: the phase-split rows' whitening (P, Q per pair).
             vm_sc: the magnitude rows' whitening.
+            h_lin: the phasor rows' whitened Jacobian.
 
-        Returns:
-            ``(alpha, beta, h_vm)``: the entries' coefficients (``Re(alpha dU_e + beta
-            dI_e)``, whitened) and the magnitude rows' real Jacobian.
+        Raises:
+            numpy.linalg.LinAlgError: as :class:`_StructuredGain`.
         """
-        nv = len(self.vm_node)
-        n_ent = len(self.ent_row)
-        alpha = np.empty(n_ent, dtype=complex)
-        beta = np.empty(n_ent, dtype=complex)
-        gamma = np.empty(nv, dtype=complex)
-        ne = self.net.ne
-        _wls_kernels.nonlinear_terms(
-            u, self.dtv @ u, self.el_cols, self.pw_el, self.pw_row_of_el, snap.pq_target, sc,
+        return _StructuredGain(part, _wls_kernels.structured_gain(
+            u, self.dtv, self.el_cols, self.pw_el, self.pw_row_of_el, snap.pq_target, sc,
             self.split_a, self.split_b, self.split_k, sw, self.tv_vm, snap.vm_target, vm_sc,
-            np.empty(2 * len(self.power_meas) + nv + 2 * len(self.split_a)), alpha, beta,
-            gamma, np.empty(ne, dtype=complex), np.empty(ne, dtype=complex),
-            np.zeros(self.nu, dtype=complex))
-        h_vm = (np.conj(gamma[:, None] * self.tv_vm).view(np.float64) if nv
-                else np.zeros((0, 2 * self.nu)))
-        return alpha, beta, h_vm
-
-    def _structured_gain(self, part: _Partition, h_lin: np.ndarray, alpha: np.ndarray,
-                         beta: np.ndarray, h_vm: np.ndarray) -> _StructuredGain:
-        """The structured gain at the point ``alpha``, ``beta`` and ``h_vm`` were taken.
-
-        The dense rows are the phasor rows, the magnitude rows and the phase splits: these
-        are near-exact (``structural_sigma_pu``), so their couplings to other loads'
-        currents, small in themselves, are not small against the other rows.
-        """
-        nblk_rows = len(part.blk_rows)
-        hb0 = np.zeros(nblk_rows)
-        hb1 = np.zeros(nblk_rows)
-        ha = np.zeros((nblk_rows, len(part.a_idx)))
-        _wls_kernels.gain_rows(alpha, beta, part.ent_keep, part.ent_pos,
-                               self.el_cols[self.ent_el[part.ent_keep]], part.ent_on_b,
-                               part.ent_a_col, self.ent_el[part.ent_keep], self.dtv,
-                               part.a_cplx, hb0, hb1, ha)
-        nl0, nv, k2 = self.n_lin_rows, len(h_vm), len(self.split_a)
-        d = np.zeros((nl0 + nv + 2 * k2, 2 * self.nu))
-        d[:nl0] = h_lin
-        d[nl0:nl0 + nv] = h_vm
-        if k2:
-            first = 2 * len(self.pw_el)
-            _wls_kernels.dense_entry_rows(alpha, beta, first, int(self.ent_row[first]),
-                                          self.ent_row, self.ent_el, self.dtv, self.el_cols,
-                                          d[nl0 + nv:])
-        return _StructuredGain(part, d, hb0, hb1, ha)
+            h_lin, self.ent_row, self.ent_el, part.ent_keep, part.ent_pos, part.own_col,
+            part.ent_on_b, part.ent_a_col, part.keep_el, part.a_cplx, len(part.blk_rows),
+            part.on_rows, part.blk_of, part.nblk, part.rows_b, part.rows_a, part.b_idx,
+            part.a_idx))
 
     def _solve_structured(self, snap: _Snapshot, x0: np.ndarray, weight: np.ndarray
                           ) -> _Solution | None:
@@ -1418,9 +1383,8 @@ class WlsEstimator:
             # a gain at the start and again while the updates are large: once they are
             # small the rate is the structured gain's own (what it leaves out), which a
             # new gain at a nearby point would not change
-            alpha, beta, h_vm = self._gain_terms(x.view(complex), snap, sc, sw, vm_sc)
             try:
-                fac = self._structured_gain(part, h_lin, alpha, beta, h_vm)
+                fac = self._structured_gain(part, x.view(complex), snap, sc, sw, vm_sc, h_lin)
             except np.linalg.LinAlgError:
                 return None
             if fac.min_pivot < opts.pivot_tolerance and it == 1:
