@@ -869,3 +869,105 @@ def structured_gain(u: np.ndarray, dtv: np.ndarray, el_cols: np.ndarray, pw_el: 
      min_pivot) = structured_factor(d, rows_b, rows_a, b_idx, a_idx, h0, h1, blk, nblk, ha,
                                     on_rows)
     return d, ha, h0, h1, inv, d_b, d_a, d0_a, lm, kt, g_ab, x, ls, min_pivot
+
+
+@njit(cache=True)
+def snapshot_rows(vals: np.ndarray, sigs: np.ndarray, lin_meas: np.ndarray,
+                  power_meas: np.ndarray, vm_meas: np.ndarray, kw_per_pu: float) -> tuple:
+    """A snapshot's targets and whitening from its values and sigmas (measurements x 2).
+
+    Returns:
+        ``(bad, beta, s_along, s_across, z_along, pq_target, pq_scale, vm_target,
+        vm_scale)`` as :class:`grid.wls._Snapshot` holds them; ``bad`` marks the
+        measurements with a non-finite value or sigma, or a sigma not above zero (their
+        rows are then meaningless).
+    """
+    n = vals.shape[0]
+    bad = np.zeros(n, dtype=np.bool_)
+    for k in range(n):
+        for c in range(2):
+            if not (np.isfinite(vals[k, c]) and np.isfinite(sigs[k, c]) and sigs[k, c] > 0.0):
+                bad[k] = True
+    nl = lin_meas.shape[0]
+    beta = np.empty(nl, dtype=np.complex128)
+    s_along = np.empty(nl)
+    s_across = np.empty(nl)
+    z_along = np.empty(nl)
+    for i in range(nl):
+        m = lin_meas[i]
+        mag = vals[m, 0]
+        ang = np.radians(vals[m, 1])
+        sm = sigs[m, 0]
+        beta[i] = np.cos(ang) - 1j * np.sin(ang)
+        s_along[i] = 1.0 / sm
+        s_across[i] = 1.0 / max(mag * np.radians(sigs[m, 1]), 1e-3 * sm)
+        z_along[i] = mag / sm
+    npw = power_meas.shape[0]
+    pq_target = np.empty((npw, 2))
+    pq_scale = np.empty((npw, 2))
+    for i in range(npw):
+        for c in range(2):
+            pq_target[i, c] = vals[power_meas[i], c] / kw_per_pu
+            pq_scale[i, c] = kw_per_pu / sigs[power_meas[i], c]
+    nv = vm_meas.shape[0]
+    vm_target = np.empty(nv)
+    vm_scale = np.empty(nv)
+    for i in range(nv):
+        vm_target[i] = vals[vm_meas[i], 0]
+        vm_scale[i] = 1.0 / sigs[vm_meas[i], 0]
+    return bad, beta, s_along, s_across, z_along, pq_target, pq_scale, vm_target, vm_scale
+
+
+@njit(cache=True)
+def start_state(v: np.ndarray, src: np.ndarray, nu: int, pq_target: np.ndarray,
+                pw_row: np.ndarray, pw_count: np.ndarray, pw_el: np.ndarray,
+                el_from: np.ndarray, el_to: np.ndarray, el_cols: np.ndarray,
+                dtv_pw: np.ndarray, sweeps: int) -> np.ndarray:
+    """The start of Gauss-Newton (real form) from node voltages ``v`` (see ``_start``)."""
+    u = np.zeros(nu, dtype=np.complex128)
+    for i in range(src.shape[0]):
+        u[i] = v[src[i]]
+    m = pw_el.shape[0]
+    share = np.empty(m, dtype=np.complex128)
+    u_el = np.empty(m, dtype=np.complex128)
+    for i in range(m):
+        r = pw_row[i]
+        share[i] = (pq_target[r, 0] + 1j * pq_target[r, 1]) / pw_count[r]
+        e = pw_el[i]
+        u_el[i] = v[el_from[e]] - (v[el_to[e]] if el_to[e] >= 0 else 0.0)
+    if m:
+        for _ in range(sweeps):
+            for i in range(m):
+                if abs(u_el[i]) > 1e-6:
+                    u[el_cols[pw_el[i]]] = np.conj(share[i] / u_el[i])
+            u_el = np.dot(dtv_pw, u)  # the voltages those currents make
+    x = np.empty(2 * nu)
+    for j in range(nu):
+        x[2 * j] = u[j].real
+        x[2 * j + 1] = u[j].imag
+    return x
+
+
+@njit(cache=True)
+def linear_rows(beta: np.ndarray, lin_u: np.ndarray, s_along: np.ndarray,
+                s_across: np.ndarray, z_along: np.ndarray, weight: np.ndarray
+                ) -> tuple[np.ndarray, np.ndarray]:
+    """The phasor rows' whitened real Jacobian and targets (see ``_linear``).
+
+    Row ``2i`` is phasor ``i`` along its measured direction (``beta``), ``2i + 1``
+    across it.
+    """
+    nl, nu = lin_u.shape
+    h = np.empty((2 * nl, 2 * nu))
+    z = np.zeros(2 * nl)
+    for i in range(nl):
+        wa = s_along[i] * weight[2 * i]
+        wc = s_across[i] * weight[2 * i + 1]
+        for j in range(nu):
+            a = beta[i] * lin_u[i, j]
+            h[2 * i, 2 * j] = a.real * wa
+            h[2 * i, 2 * j + 1] = -a.imag * wa
+            h[2 * i + 1, 2 * j] = a.imag * wc
+            h[2 * i + 1, 2 * j + 1] = a.real * wc
+        z[2 * i] = z_along[i] * weight[2 * i]
+    return h, z

@@ -880,7 +880,6 @@ class WlsEstimator:
         self.dtv_pw = self.dtv[self.pw_el]
         self.dtv_first = self.dtv[self.pw_el[self.pw_start]] if len(groups) else self.dtv[:0]
         self.dtv_extra = self.dtv[self.pw_extra]
-        self.d_el_pw = net.d_el[self.pw_el].tocsr()
         self.vm_meas = np.asarray(vm_meas, dtype=int)
         self.vm_node = np.asarray(vm_node, dtype=int)
         self.tv_vm = tv[self.vm_node]
@@ -946,33 +945,18 @@ class WlsEstimator:
             except ValueError as exc:
                 raise InvalidMeasurement([f"measurement values or sigmas do not match their "
                                           f"types: {exc}"]) from exc
-        vals = vals.reshape(-1, 2)
-        sigs = sigs.reshape(-1, 2)
-        bad = ~(np.isfinite(vals).all(axis=1) & np.isfinite(sigs).all(axis=1)
-                & (sigs > 0).all(axis=1))
+        bad, *rows = _wls_kernels.snapshot_rows(vals.reshape(-1, 2), sigs.reshape(-1, 2),
+                                                self.lin_meas, self.power_meas, self.vm_meas,
+                                                KW_PER_PU)
         if bad.any():
             raise InvalidMeasurement([f"measurement {self.ids[k]!r}: values must be finite and "
                                       "sigmas positive" for k in np.flatnonzero(bad)])
-        lm = self.lin_meas
-        mag = vals[lm, 0]
-        ang = np.radians(vals[lm, 1])
-        sm = sigs[lm, 0]
-        sa = np.radians(sigs[lm, 1])
-        pw = self.power_meas
-        return _Snapshot(
-            beta=np.exp(-1j * ang), s_along=1.0 / sm,
-            s_across=1.0 / np.maximum(mag * sa, 1e-3 * sm), z_along=mag / sm,
-            pq_target=vals[pw] / KW_PER_PU, pq_scale=KW_PER_PU / sigs[pw],
-            vm_target=vals[self.vm_meas, 0], vm_scale=1.0 / sigs[self.vm_meas, 0])
+        return _Snapshot(*rows)
 
     def _linear(self, snap: _Snapshot, weight: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Whitened Jacobian of the phasor rows and their whitened measured values."""
-        h = _real_rows(snap.beta[:, None] * self.lin_u)
-        h[0::2] *= (snap.s_along * weight[0::2])[:, None]
-        h[1::2] *= (snap.s_across * weight[1::2])[:, None]
-        z = np.zeros(self.n_lin_rows)
-        z[0::2] = snap.z_along * weight[0::2]
-        return h, z
+        return _wls_kernels.linear_rows(snap.beta, self.lin_u, snap.s_along, snap.s_across,
+                                        snap.z_along, weight)
 
     def _nonlinear(self, u: np.ndarray, snap: _Snapshot, weight: np.ndarray
                    ) -> tuple[np.ndarray, np.ndarray]:
@@ -1083,19 +1067,10 @@ class WlsEstimator:
             v = np.asarray(start)
             if v.shape != (net.n,) or not np.isfinite(v).all():
                 raise ValueError(f"start must hold {net.n} finite complex node voltages (p.u.)")
-            v = v.astype(complex)
-        u = np.zeros(self.nu, dtype=complex)
-        u[:self.ns] = v[net.src]
-        if len(self.pw_el):
-            s_meas = (snap.pq_target[:, 0] + 1j * snap.pq_target[:, 1])[self.pw_row_of_el]
-            share = s_meas / self.pw_count[self.pw_row_of_el]
-            cols = self.el_cols[self.pw_el]
-            u_el = self.d_el_pw @ v
-            for _ in range(_START_SWEEPS):
-                ok = np.abs(u_el) > 1e-6
-                u[cols[ok]] = np.conj(share[ok] / u_el[ok])
-                u_el = self.dtv_pw @ u  # the voltages those currents make
-        return u.view(np.float64).copy()
+            v = np.ascontiguousarray(v, dtype=complex)
+        return _wls_kernels.start_state(v, net.src, self.nu, snap.pq_target, self.pw_row_of_el,
+                                        self.pw_count, self.pw_el, net.el_from, net.el_to,
+                                        self.el_cols, self.dtv_pw, _START_SWEEPS)
 
     @property
     def dense(self) -> bool:
