@@ -363,9 +363,8 @@ class _Network:
         """Nodes with an electrically floating component."""
         return self._dense_impedance[2]
 
-    @cached_property
-    def y_oo_lu(self) -> Any:
-        """Sparse LU of the admittance matrix without the source nodes.
+    def _y_oo(self) -> sp.csc_matrix:
+        """The admittance matrix without the source nodes.
 
         A tiny anti-float admittance to ground sits on its diagonal, as OpenDSS keeps a
         floating part at zero.
@@ -373,17 +372,24 @@ class _Network:
         o = self.other
         y_oo = self.y[o][:, o].tocsc()
         d = np.abs(y_oo.diagonal())
-        y_oo = (y_oo + sp.diags(1e-9 * np.maximum(d, d.max() * 1e-6))).tocsc()
-        return spla.splu(y_oo)
+        return (y_oo + sp.diags(1e-9 * np.maximum(d, d.max() * 1e-6))).tocsc()
+
+    @cached_property
+    def y_oo_lu(self) -> Any:
+        """Sparse LU of the admittance matrix without the source nodes (``_y_oo``)."""
+        return spla.splu(self._y_oo())
 
     @cached_property
     def y_oo_rows(self) -> tuple[np.ndarray, ...]:
-        """``y_oo_lu``'s factors for :func:`grid._wls_kernels.sparse_node_rows`.
+        """``Y_oo``'s LU for :func:`grid._wls_kernels.sparse_node_rows` (see :func:`lu_rows`).
 
-        The rows of ``L`` and ``U`` (index pointers, columns, real and imaginary parts),
-        the row and column permutations, and the non-source nodes in ``Y_oo``'s order.
+        Ordered by minimum degree on its (symmetric) pattern with diagonal pivots: a
+        radial feeder's factors then have no fill-in (IEEE 123: 2,074 nonzeros against
+        3,323 in ``y_oo_lu``'s column ordering), and a solve costs what they hold.
         """
-        return lu_rows(self.y_oo_lu, self.other)
+        return lu_rows(spla.splu(self._y_oo(), permc_spec="MMD_AT_PLUS_A",
+                                 diag_pivot_thresh=0.0, options={"SymmetricMode": True}),
+                       self.other)
 
     @cached_property
     def v_flat(self) -> np.ndarray:
