@@ -546,50 +546,41 @@ CHORD_EXHAUSTED = 4  # ``last`` reached
 
 
 @njit(cache=True)
-def _least_squares(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """``argmin |a g - b|`` over the few columns of ``a``, by Gram-Schmidt and back substitution.
+def _least_squares(at: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """``argmin |A g - b|`` over the few columns of ``A`` (``at``: its columns as rows).
 
-    Orthogonalized twice; a column within rounding of the span of those before it gets
-    0. What ``np.linalg.lstsq`` gives for well-conditioned columns, in loops that compile
-    in a second (its LAPACK driver took some five at the first start).
+    Gram-Schmidt, orthogonalized twice, and back substitution; a column within rounding
+    of the span of those before it gets 0. What ``np.linalg.lstsq`` gives for
+    well-conditioned columns, in loops that compile in a second (its LAPACK driver took
+    some five at the first start). Rows, so that every product runs along memory.
     """
-    n, m = a.shape
-    q = a.copy()
+    m, n = at.shape
+    q = at.copy()
     r = np.zeros((m, m))
     keep = np.ones(m, dtype=np.bool_)
     largest = 0.0
     for c in range(m):
-        acc = 0.0
-        for j in range(n):
-            acc += a[j, c] * a[j, c]
-        largest = max(largest, np.sqrt(acc))
+        largest = max(largest, np.sqrt(np.dot(at[c], at[c])))
     tol = np.finfo(np.float64).eps * max(n, m) * largest
     for c in range(m):
         for _ in range(2):  # twice is enough (Kahan, Parlett)
             for i in range(c):
                 if keep[i]:
-                    d = 0.0
-                    for j in range(n):
-                        d += q[j, i] * q[j, c]
+                    d = np.dot(q[i], q[c])
                     r[i, c] += d
                     for j in range(n):
-                        q[j, c] -= d * q[j, i]
-        acc = 0.0
-        for j in range(n):
-            acc += q[j, c] * q[j, c]
-        nrm = np.sqrt(acc)
+                        q[c, j] -= d * q[i, j]
+        nrm = np.sqrt(np.dot(q[c], q[c]))
         if nrm <= tol:
             keep[c] = False
             continue
         r[c, c] = nrm
         for j in range(n):
-            q[j, c] /= nrm
+            q[c, j] /= nrm
     g = np.zeros(m)
     for c in range(m - 1, -1, -1):
         if keep[c]:
-            acc = 0.0
-            for j in range(n):
-                acc += q[j, c] * b[j]
+            acc = np.dot(q[c], b)
             for k in range(c + 1, m):
                 acc -= r[c, k] * g[k]
             g[c] = acc / r[c, c]
@@ -623,16 +614,17 @@ def _anderson_mix(x: np.ndarray, dx: np.ndarray, xh: np.ndarray, fh: np.ndarray,
             x[j] += dx[j]
         return count
     m = count - 1
-    df = np.empty((n, m))
+    dft = np.empty((m, n))  # the updates' differences, as rows
     for c in range(m):
         for j in range(n):
-            df[j, c] = fh[c + 1, j] - fh[c, j]
-    gamma = _least_squares(df, dx)
+            dft[c, j] = fh[c + 1, j] - fh[c, j]
+    gamma = _least_squares(dft, dx)
     for j in range(n):
-        acc = x[j] + dx[j]
-        for c in range(m):
-            acc -= (xh[c + 1, j] - xh[c, j] + df[j, c]) * gamma[c]
-        x[j] = acc
+        x[j] += dx[j]
+    for c in range(m):
+        gc = gamma[c]
+        for j in range(n):
+            x[j] -= (xh[c + 1, j] - xh[c, j] + dft[c, j]) * gc
     return count
 
 

@@ -159,8 +159,8 @@ def test_anderson_mixing_is_the_numpy_formula() -> None:
 def test_least_squares_is_lstsq(columns: int) -> None:
     rng = np.random.default_rng(columns)
     a, b = rng.standard_normal((196, columns)), rng.standard_normal(196)
-    np.testing.assert_allclose(kern._least_squares(a, b), np.linalg.lstsq(a, b, rcond=None)[0],
-                               rtol=1e-10, atol=1e-12)
+    np.testing.assert_allclose(kern._least_squares(a.T.copy(), b),
+                               np.linalg.lstsq(a, b, rcond=None)[0], rtol=1e-10, atol=1e-12)
 
 
 def test_least_squares_drops_a_dependent_column() -> None:
@@ -168,7 +168,7 @@ def test_least_squares_drops_a_dependent_column() -> None:
     a = rng.standard_normal((50, 3))
     a = np.column_stack([a, a[:, 0] - 2 * a[:, 2]])
     b = rng.standard_normal(50)
-    g = kern._least_squares(a, b)
+    g = kern._least_squares(a.T.copy(), b)
     assert g[3] == 0.0
     want = np.linalg.lstsq(a, b, rcond=None)[0]
     assert np.linalg.norm(a @ g - b) == pytest.approx(np.linalg.norm(a @ want - b), rel=1e-12)
