@@ -386,11 +386,10 @@ def block_row_variance(h0: np.ndarray, h1: np.ndarray, blk: np.ndarray, on_rows:
 def structured_solve(rhs: np.ndarray, b_idx: np.ndarray, a_idx: np.ndarray, inv: np.ndarray,
                      kt: np.ndarray, g_ab: np.ndarray, x: np.ndarray, ls: np.ndarray,
                      out: np.ndarray) -> None:
-    """``out = G^-1 rhs`` with the structured gain's pieces (see ``_StructuredGain.solve``)."""
+    """``out = G^-1 rhs`` with the structured gain's pieces (see ``_StructuredGain``)."""
     n = inv.shape[0]
     nb = b_idx.shape[0]
     na = a_idx.shape[0]
-    k = kt.shape[0]
     g = np.empty(nb)
     y = np.empty(nb)
     for i in range(nb):
@@ -398,23 +397,12 @@ def structured_solve(rhs: np.ndarray, b_idx: np.ndarray, a_idx: np.ndarray, inv:
     for b in range(n):
         y[b] = g[b] * inv[b, 0] + g[n + b] * inv[b, 1]
         y[n + b] = g[b] * inv[b, 1] + g[n + b] * inv[b, 2]
-    t = np.zeros(k)
-    for c in range(k):
-        acc = 0.0
-        for i in range(nb):
-            acc += kt[c, i] * g[i]
-        t[c] = acc
-    for i in range(nb):
-        acc = 0.0
-        for c in range(k):
-            acc += kt[c, i] * t[c]
-        y[i] -= acc
+    # the products through BLAS: as loops, their sums ran at an addition's latency
+    y -= np.dot(np.dot(kt, g), kt)
+    gy = np.dot(g_ab, y)
     v = np.empty(na)
     for j in range(na):
-        acc = rhs[a_idx[j]]
-        for i in range(nb):
-            acc -= g_ab[j, i] * y[i]
-        v[j] = acc
+        v[j] = rhs[a_idx[j]] - gy[j]
     z = np.empty(na)
     _forward(ls, v, z)
     xa = np.empty(na)
@@ -423,11 +411,9 @@ def structured_solve(rhs: np.ndarray, b_idx: np.ndarray, a_idx: np.ndarray, inv:
         for j in range(i + 1, na):
             acc -= ls[j, i] * xa[j]
         xa[i] = acc / ls[i, i]
+    xx = np.dot(x, xa)
     for i in range(nb):
-        acc = y[i]
-        for j in range(na):
-            acc -= x[i, j] * xa[j]
-        out[b_idx[i]] = acc
+        out[b_idx[i]] = y[i] - xx[i]
     for j in range(na):
         out[a_idx[j]] = xa[j]
 
