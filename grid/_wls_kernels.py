@@ -384,8 +384,8 @@ def block_row_variance(h0: np.ndarray, h1: np.ndarray, blk: np.ndarray, on_rows:
 
 @njit(cache=True)
 def structured_solve(rhs: np.ndarray, b_idx: np.ndarray, a_idx: np.ndarray, inv: np.ndarray,
-                     kt: np.ndarray, g_ab: np.ndarray, x: np.ndarray, ls: np.ndarray,
-                     out: np.ndarray) -> None:
+                     kb: np.ndarray, lm: np.ndarray, g_ab: np.ndarray, x: np.ndarray,
+                     ls: np.ndarray, out: np.ndarray) -> None:
     """``out = G^-1 rhs`` with the structured gain's pieces (see ``_StructuredGain``)."""
     n = inv.shape[0]
     nb = b_idx.shape[0]
@@ -398,7 +398,16 @@ def structured_solve(rhs: np.ndarray, b_idx: np.ndarray, a_idx: np.ndarray, inv:
         y[b] = g[b] * inv[b, 0] + g[n + b] * inv[b, 1]
         y[n + b] = g[b] * inv[b, 1] + g[n + b] * inv[b, 2]
     # the products through BLAS: as loops, their sums ran at an addition's latency
-    y -= np.dot(np.dot(kt, g), kt)
+    t = np.dot(kb, g)
+    k = t.shape[0]
+    tm = np.empty(k)
+    _forward(lm, t, tm)
+    for i in range(k - 1, -1, -1):  # L_M^T t = tm: t = M^-1 kb g
+        acc = tm[i]
+        for c in range(i + 1, k):
+            acc -= lm[c, i] * t[c]
+        t[i] = acc / lm[i, i]
+    y -= np.dot(t, kb)
     gy = np.dot(g_ab, y)
     v = np.empty(na)
     for j in range(na):
@@ -436,6 +445,22 @@ def _lower_solve(lm: np.ndarray, b: np.ndarray) -> np.ndarray:
 
 
 @njit(cache=True)
+def _cho_solve(lm: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """``M^-1 B`` for ``M = L L^T`` (``lm``: L, k x k) and ``B`` (k x m)."""
+    out = _lower_solve(lm, b)
+    k, m = out.shape
+    for i in range(k - 1, -1, -1):  # L^T out = y, a row op at a time
+        for c in range(i + 1, k):
+            f = lm[c, i]
+            for j in range(m):
+                out[i, j] -= f * out[c, j]
+        f = 1.0 / lm[i, i]
+        for j in range(m):
+            out[i, j] *= f
+    return out
+
+
+@njit(cache=True)
 def structured_factor(d: np.ndarray, rows_b: np.ndarray, rows_a: np.ndarray,
                       b_idx: np.ndarray, a_idx: np.ndarray, h0: np.ndarray, h1: np.ndarray,
                       blk: np.ndarray, n: int, ha: np.ndarray, on_rows: np.ndarray
@@ -447,9 +472,10 @@ def structured_factor(d: np.ndarray, rows_b: np.ndarray, rows_a: np.ndarray,
     over the a coordinates alone (a PMU at the source), which add to ``G_aa`` only and
     stay out of the Woodbury part (``D_b``, ``M``, ``K``), each of whose rows costs.
 
-    Returns ``(inv, d_b, d_a, d0_a, lm, kt, g_ab, x, ls, min_pivot)`` (``d0_a``: the
-    ``rows_a`` over a); ``min_pivot`` is -1 where a load block is not positive definite
-    (the other pieces are then empty).
+    Returns ``(inv, d_b, d_a, d0_a, lm, kb, g_ab, x, ls, min_pivot)`` (``d0_a``: the
+    ``rows_a`` over a; ``kb = D_b B^-1``, so that ``K = L_M^-1 kb``, which only the
+    statistics need and make); ``min_pivot`` is -1 where a load block is not positive
+    definite (the other pieces are then empty).
 
     Raises:
         numpy.linalg.LinAlgError: ``M`` or the Schur complement is not positive definite.
@@ -481,19 +507,18 @@ def structured_factor(d: np.ndarray, rows_b: np.ndarray, rows_a: np.ndarray,
     for i in range(k):
         m[i, i] += 1.0
     lm = np.linalg.cholesky(m)
-    kt = _lower_solve(lm, kb)
     g_ab = d_a.T @ d_b
     add_block_coupling(ha, on_rows, blk, h0, h1, n, g_ab)
     g_aa = d_a.T @ d_a + ha.T @ ha + d0_a.T @ d0_a
     gb = np.empty((na, nb))
     apply_binv(g_ab, inv, gb)
-    x = np.ascontiguousarray(gb.T) - kt.T @ (kt @ g_ab.T)  # G_bb^-1 G_ba
+    x = np.ascontiguousarray(gb.T) - kb.T @ _cho_solve(lm, kb @ g_ab.T)  # G_bb^-1 G_ba
     s = g_aa - g_ab @ x
     ls = np.linalg.cholesky((s + s.T) / 2.0)
     for j in range(na):
         piv = ls[j, j] * ls[j, j] / max(g_aa[j, j], 1e-300)
         min_pivot = min(min_pivot, piv)
-    return inv, d_b, d_a, d0_a, lm, kt, g_ab, x, ls, min_pivot
+    return inv, d_b, d_a, d0_a, lm, kb, g_ab, x, ls, min_pivot
 
 
 @njit(cache=True)
@@ -622,7 +647,8 @@ def chord_iterations(x: np.ndarray, first: int, last: int, keep_pu: float, tol_p
                      split_k: np.ndarray, sw: np.ndarray, tv_vm: np.ndarray,
                      vm_target: np.ndarray, vm_sc: np.ndarray, h_lin: np.ndarray,
                      z_lin: np.ndarray, b_idx: np.ndarray, a_idx: np.ndarray,
-                     inv: np.ndarray, kt: np.ndarray, g_ab: np.ndarray, xs: np.ndarray,
+                     inv: np.ndarray, kb: np.ndarray, lm: np.ndarray, g_ab: np.ndarray,
+                     xs: np.ndarray,
                      ls: np.ndarray, tv: np.ndarray, r_nl: np.ndarray, r_lin: np.ndarray,
                      dx: np.ndarray) -> tuple[int, float, int]:
     """Gauss-Newton iterations ``first..last`` on one structured gain, in place on ``x``.
@@ -673,7 +699,7 @@ def chord_iterations(x: np.ndarray, first: int, last: int, keep_pu: float, tol_p
             g[2 * j + 1] = -wv[j].imag
         r_lin[:] = z_lin - np.dot(h_lin, x)
         g += np.dot(r_lin, h_lin)
-        structured_solve(g, b_idx, a_idx, inv, kt, g_ab, xs, ls, dx)
+        structured_solve(g, b_idx, a_idx, inv, kb, lm, g_ab, xs, ls, dx)
         if not np.isfinite(dx).all():
             return it, step, CHORD_NOT_FINITE
         for j in range(nu):
@@ -692,7 +718,7 @@ def chord_iterations(x: np.ndarray, first: int, last: int, keep_pu: float, tol_p
 
 
 @njit(cache=True)
-def structured_statistics(v: np.ndarray, y_rows: tuple, b_inc: tuple, kt: np.ndarray,
+def structured_statistics(v: np.ndarray, y_rows: tuple, b_inc: tuple, kb: np.ndarray,
                           xs: np.ndarray, inv: np.ndarray, tv_sq: np.ndarray,
                           tv_a: np.ndarray, ls: np.ndarray, lm: np.ndarray,
                           d_b: np.ndarray, d_a: np.ndarray, d0_a: np.ndarray,
@@ -704,7 +730,7 @@ def structured_statistics(v: np.ndarray, y_rows: tuple, b_inc: tuple, kt: np.nda
     """The structured gain's statistics in one call: node sigmas and the largest residual.
 
     ``v``: the estimated node voltages; ``y_rows``, ``b_inc``: as
-    :func:`sparse_node_rows` takes them; ``kt``, ``xs``, ``inv``, ``ls``, ``lm``, ``d_b``,
+    :func:`sparse_node_rows` takes them; ``kb``, ``xs``, ``inv``, ``ls``, ``lm``, ``d_b``,
     ``d_a``, ``d0_a``: the gain's pieces (:func:`structured_factor`); ``tv_sq``: the node rows'
     ``a^2, b^2, ab`` over the b blocks (single precision); ``h0``, ``h1``, ``blk``,
     ``on_rows``, ``ha``: the block rows. ``dense_pos``, ``blk_pos``: each dense row's
@@ -718,6 +744,7 @@ def structured_statistics(v: np.ndarray, y_rows: tuple, b_inc: tuple, kt: np.nda
         no measured row keeps ``omega_min`` of its variance.
     """
     nn = v.shape[0]
+    kt = _lower_solve(lm, kb)  # K^T K is the Woodbury part of G_bb^-1
     k = kt.shape[0]
     na = ls.shape[0]
     nb = kt.shape[1]
@@ -802,7 +829,7 @@ def structured_gain(u: np.ndarray, dtv: np.ndarray, el_cols: np.ndarray, pw_el: 
     their elements' current columns.
 
     Returns:
-        ``(d, ha, h0, h1, inv, d_b, d_a, d0_a, lm, kt, g_ab, x, ls, min_pivot)``.
+        ``(d, ha, h0, h1, inv, d_b, d_a, d0_a, lm, kb, g_ab, x, ls, min_pivot)``.
 
     Raises:
         numpy.linalg.LinAlgError: as :func:`structured_factor`.
@@ -843,10 +870,10 @@ def structured_gain(u: np.ndarray, dtv: np.ndarray, el_cols: np.ndarray, pw_el: 
     for i in range(on_rows.shape[0]):
         h0[i] = hb0[on_rows[i]]
         h1[i] = hb1[on_rows[i]]
-    (inv, d_b, d_a, d0_a, lm, kt, g_ab, x, ls,
+    (inv, d_b, d_a, d0_a, lm, kb, g_ab, x, ls,
      min_pivot) = structured_factor(d, rows_b, rows_a, b_idx, a_idx, h0, h1, blk, nblk, ha,
                                     on_rows)
-    return d, ha, h0, h1, inv, d_b, d_a, d0_a, lm, kt, g_ab, x, ls, min_pivot
+    return d, ha, h0, h1, inv, d_b, d_a, d0_a, lm, kb, g_ab, x, ls, min_pivot
 
 
 @njit(cache=True)
@@ -949,3 +976,36 @@ def linear_rows(beta: np.ndarray, lin_u: np.ndarray, s_along: np.ndarray,
             h[2 * i + 1, 2 * j + 1] = a.real * wc
         z[2 * i] = z_along[i] * weight[2 * i]
     return h, z
+
+
+@njit(cache=True)
+def carried_residual(r_lin: np.ndarray, r_nl: np.ndarray, d: np.ndarray, dx: np.ndarray,
+                     npw: int, blk_pos: np.ndarray, on_rows: np.ndarray, blk: np.ndarray,
+                     h0: np.ndarray, h1: np.ndarray, ha: np.ndarray, b_idx: np.ndarray,
+                     a_idx: np.ndarray) -> tuple[np.ndarray, float]:
+    """The residuals after the last update ``dx``, carried over linearly, and their square.
+
+    ``r_lin``, ``r_nl``: the phasor and nonlinear rows' residuals before it; the dense
+    rows ``d`` (phasor rows, then the nonlinear rows from the magnitude rows on) and the
+    block rows (``h0``, ``h1`` on their own load's current, ``ha`` on a) take it back.
+    """
+    nl0 = r_lin.shape[0]
+    nblk = b_idx.shape[0] // 2
+    r = np.empty(nl0 + r_nl.shape[0])
+    r[:nl0] = r_lin
+    r[nl0:] = r_nl
+    dense = np.dot(d, dx)
+    for i in range(nl0):
+        r[i] -= dense[i]
+    for i in range(nl0, d.shape[0]):
+        r[2 * npw + i] -= dense[i]
+    xa = np.empty(a_idx.shape[0])
+    for j in range(a_idx.shape[0]):
+        xa[j] = dx[a_idx[j]]
+    ha_dx = np.dot(ha, xa)
+    for p in range(blk_pos.shape[0]):
+        r[blk_pos[p]] -= ha_dx[p]
+    for i in range(on_rows.shape[0]):
+        b = blk[i]
+        r[blk_pos[on_rows[i]]] -= h0[i] * dx[b_idx[b]] + h1[i] * dx[b_idx[nblk + b]]
+    return r, np.dot(r, r)

@@ -629,8 +629,9 @@ class _StructuredGain:
 
     ``(B + D_b^T D_b)^-1 = B^-1 - K^T K`` (Woodbury: ``K = L_M^-1 D_b B^-1`` with
     ``L_M L_M^T = I + D_b B^-1 D_b^T``, k x k) and the ``a`` part is solved through its
-    Schur complement ``S``. A factorization costs O(n k^2) and a solve O(n k), where
-    the dense gain costs O(n^3) and O(n^2).
+    Schur complement ``S``. Solves apply ``K^T K`` as ``kb^T M^-1 kb`` (``kb = D_b B^-1``)
+    and only the statistics form ``K``. A factorization costs O(n k^2) and a solve
+    O(n k), where the dense gain costs O(n^3) and O(n^2).
 
     It is Gauss-Newton's chord gain: the gradient stays exact, so the iteration
     converges to the same WLS estimate, and the dropped couplings show only in the rate
@@ -645,24 +646,10 @@ class _StructuredGain:
         """The gain from :func:`grid._wls_kernels.structured_gain`'s pieces."""
         self.part = part
         (self.d, self.ha, self.h0, self.h1, self.inv, self.d_b, self.d_a, self.d0_a, self.lm,
-         self.kt, self.g_ab, self.x, self.ls, min_pivot) = pieces
+         self.kb, self.g_ab, self.x, self.ls, min_pivot) = pieces
         if min_pivot < 0:
             raise np.linalg.LinAlgError("a load's power rows do not determine its current")
         self.min_pivot = float(min_pivot)
-
-    def _hb_times(self, m: np.ndarray) -> np.ndarray:
-        """The block rows' b part times ``m`` (b coordinates x columns), block rows out."""
-        part = self.part
-        out = np.zeros((len(part.blk_rows), *m.shape[1:]))
-        b = part.blk_of
-        h0 = self.h0 if m.ndim == 1 else self.h0[:, None]
-        h1 = self.h1 if m.ndim == 1 else self.h1[:, None]
-        out[part.on_rows] = h0 * m[b] + h1 * m[part.nblk + b]
-        return out
-
-    def block_rows_times(self, dx: np.ndarray) -> np.ndarray:
-        """The block rows (of this gain) times a real state update."""
-        return self._hb_times(dx[self.part.b_idx]) + self.ha @ dx[self.part.a_idx]
 
     def statistics(self, v: np.ndarray, r: np.ndarray, weight: np.ndarray,
                    row_meas: np.ndarray, omega_min: float
@@ -694,7 +681,7 @@ class _StructuredGain:
         """
         part = self.part
         svm, sva, lnr, row = _wls_kernels.structured_statistics(
-            v, part.y_rows, part.b_inc, self.kt, self.x, self.inv, part.tv_sq, part.tv_a,
+            v, part.y_rows, part.b_inc, self.kb, self.x, self.inv, part.tv_sq, part.tv_a,
             self.ls, self.lm, self.d_b, self.d_a, self.d0_a, self.h0, self.h1, part.blk_of,
             part.on_rows, self.ha, part.dense_pos, part.blk_pos, r, weight, row_meas,
             omega_min)
@@ -1377,7 +1364,8 @@ class WlsEstimator:
                 _DIVERGED_PU, _ANDERSON_MEMORY, self.dtv, self.el_cols, self.pw_el,
                 self.pw_row_of_el, snap.pq_target, sc, self.split_a, self.split_b,
                 self.split_k, sw, self.tv_vm, snap.vm_target, vm_sc, h_lin, z_lin,
-                part.b_idx, part.a_idx, fac.inv, fac.kt, fac.g_ab, fac.x, fac.ls, self.tv,
+                part.b_idx, part.a_idx, fac.inv, fac.kb, fac.lm, fac.g_ab, fac.x, fac.ls,
+                self.tv,
                 r_nl, r_lin, dx)
             if status == _wls_kernels.CHORD_CONVERGED:
                 break
@@ -1389,14 +1377,11 @@ class WlsEstimator:
                 raise _not_converged(opts, step)
             it += 1  # CHORD_REGAIN
         # the last update is small: the residual carried over linearly
-        r = np.concatenate([r_lin, r_nl])
-        npw = len(self.power_meas)
-        dense = fac.d @ dx
-        r[:nl0] -= dense[:nl0]
-        r[nl0 + 2 * npw:] -= dense[nl0:]
-        r[nl0 + part.blk_rows] -= fac.block_rows_times(dx)
-        dof = int((weight > 0).sum()) - self.n_state
-        return _Solution(u=x, iterations=it, objective=float(r @ r), dof=dof, factor=fac,
+        r, objective = _wls_kernels.carried_residual(
+            r_lin, r_nl, fac.d, dx, npw, part.blk_pos, part.on_rows, part.blk_of, fac.h0,
+            fac.h1, fac.ha, part.b_idx, part.a_idx)
+        dof = int(np.count_nonzero(weight > 0)) - self.n_state
+        return _Solution(u=x, iterations=it, objective=float(objective), dof=dof, factor=fac,
                          h=fac.d, r=r)
 
     def _statistics_structured(self, sol: _Solution, weight: np.ndarray) -> dict[str, Any]:

@@ -36,7 +36,7 @@ def _reference(d, rows_b, rows_a, b_idx, a_idx, h0, h1, blk, n, ha, on_rows):
     kb = np.empty_like(d_b)
     kern.apply_binv(d_b, inv, kb)
     lm = np.linalg.cholesky(np.eye(len(d_b)) + kb @ d_b.T)
-    kt = sla.solve_triangular(lm, kb, lower=True)
+    kt = sla.solve_triangular(lm, kb, lower=True)  # K, with G_bb^-1 = B^-1 - K^T K
     g_ab = d_a.T @ d_b
     kern.add_block_coupling(ha, on_rows, blk, h0, h1, n, g_ab)
     g_aa = d_a.T @ d_a + ha.T @ ha + d0_a.T @ d0_a
@@ -45,7 +45,7 @@ def _reference(d, rows_b, rows_a, b_idx, a_idx, h0, h1, blk, n, ha, on_rows):
     x = gb.T - kt.T @ (kt @ g_ab.T)
     s = g_aa - g_ab @ x
     ls = np.linalg.cholesky((s + s.T) / 2)
-    return inv, d_b, d_a, d0_a, lm, kt, g_ab, x, ls
+    return inv, d_b, d_a, d0_a, lm, kb, g_ab, x, ls
 
 
 def _dense_gain(d, b_idx, a_idx, h0, h1, blk, n, ha, on_rows):
@@ -81,6 +81,21 @@ def test_structured_factor_is_the_numpy_formulas(k: int, n: int, na: int, k0: in
                                rtol=1e-7, atol=1e-9)
 
 
+@pytest.mark.parametrize(("k", "n", "na", "k0"), [(4, 5, 2, 0), (12, 40, 6, 6), (0, 5, 2, 2)])
+def test_structured_solve_is_the_dense_gains_solve(k: int, n: int, na: int, k0: int) -> None:
+    case = _case(k, n, na, k0, seed=3)
+    d, _, _, b_idx, a_idx, h0, h1, blk, n_, ha, on_rows = case
+    inv, _, _, _, lm, kb, g_ab, x, ls, _ = kern.structured_factor(*case)
+    g, _ = _dense_gain(d, b_idx, a_idx, h0, h1, blk, n_, ha, on_rows)
+    order = np.concatenate([b_idx, a_idx])  # the gain's (b, a) coordinates in the state
+    full = np.zeros_like(g)
+    full[np.ix_(order, order)] = g
+    rhs = np.random.default_rng(7).standard_normal(len(order))
+    out = np.empty_like(rhs)
+    kern.structured_solve(rhs, b_idx, a_idx, inv, kb, lm, g_ab, x, ls, out)
+    np.testing.assert_allclose(out, np.linalg.solve(full, rhs), rtol=1e-8, atol=1e-10)
+
+
 def test_a_block_that_is_not_positive_definite_is_reported() -> None:
     d, rows_b, rows_a, b_idx, a_idx, h0, h1, blk, n, ha, on_rows = _case(3, 4, 2)
     h1[:2] = h0[:2]  # the first load's two rows alike: its 2 x 2 block is singular
@@ -113,7 +128,8 @@ def test_node_covariance_is_the_numpy_formulas() -> None:
 def test_block_row_variance_is_the_numpy_formulas() -> None:
     case = _case(4, 5, 2)
     _, _, _, _, a_idx, h0, h1, blk, n, _, on_rows = case
-    inv, _, _, _, _, kt, _, _, ls, _ = kern.structured_factor(*case)
+    inv, _, _, _, lm, kb, _, _, ls, _ = kern.structured_factor(*case)
+    kt = sla.solve_triangular(lm, kb, lower=True)
     rows = len(on_rows) + 3  # three block rows without a power entry
     hbx = np.random.default_rng(2).standard_normal((rows, len(a_idx)))
     out = np.zeros(rows)
