@@ -2,7 +2,9 @@
 
 Each kernel replaces a few dozen small NumPy operations on arrays of a few hundred
 entries, whose call overhead, not their arithmetic, was most of a snapshot's time.
-Compiled by Numba on first use and cached beside this file.
+Compiled by Numba on first use and cached beside this file. They touch no Python object
+and run without the GIL (``nogil``): estimates on several threads of one process (the
+service's estimation pool without worker processes) overlap there.
 """
 
 from __future__ import annotations
@@ -11,7 +13,7 @@ import numpy as np
 from numba import njit
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def nonlinear_terms(u: np.ndarray, vol: np.ndarray, el_cols: np.ndarray, pw_el: np.ndarray,
                     pw_row: np.ndarray, pq_target: np.ndarray, sc: np.ndarray,
                     split_a: np.ndarray, split_b: np.ndarray, split_k: np.ndarray,
@@ -112,7 +114,7 @@ def nonlinear_terms(u: np.ndarray, vol: np.ndarray, el_cols: np.ndarray, pw_el: 
             aggb[b] += be_b * r[row]
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def gain_rows(alpha: np.ndarray, beta: np.ndarray, ent_keep: np.ndarray, ent_pos: np.ndarray,
               own_col: np.ndarray,
               ent_on_b: np.ndarray, ent_a_col: np.ndarray, ent_el: np.ndarray,
@@ -147,7 +149,7 @@ def gain_rows(alpha: np.ndarray, beta: np.ndarray, ent_keep: np.ndarray, ent_pos
             ha[p, 2 * j + 1] -= v.imag
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def dense_entry_rows(alpha: np.ndarray, beta: np.ndarray, first: int, base: int,
                      ent_row: np.ndarray, ent_el: np.ndarray, dtv: np.ndarray,
                      el_cols: np.ndarray, out: np.ndarray) -> None:
@@ -169,7 +171,7 @@ def dense_entry_rows(alpha: np.ndarray, beta: np.ndarray, first: int, base: int,
         out[row, 2 * c + 1] -= beta[i].imag
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def block_inverse(h0: np.ndarray, h1: np.ndarray, blk: np.ndarray, n: int, inv: np.ndarray
                  ) -> float:
     """``B^-1`` of the 2 x 2 load blocks (``inv`` columns i00, i01, i11).
@@ -196,7 +198,7 @@ def block_inverse(h0: np.ndarray, h1: np.ndarray, blk: np.ndarray, n: int, inv: 
     return piv
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def apply_binv(a: np.ndarray, inv: np.ndarray, out: np.ndarray) -> None:
     """``out = A B^-1`` over the b coordinates (every Re part, then every Im)."""
     n = inv.shape[0]
@@ -208,7 +210,7 @@ def apply_binv(a: np.ndarray, inv: np.ndarray, out: np.ndarray) -> None:
             out[r, n + b] = x0 * inv[b, 1] + x1 * inv[b, 2]
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def add_block_coupling(ha: np.ndarray, on_rows: np.ndarray, blk: np.ndarray, h0: np.ndarray,
                        h1: np.ndarray, n: int, g_ab: np.ndarray) -> None:
     """``g_ab += ha^T Hb`` with ``Hb`` the block rows' b part (two entries a row)."""
@@ -221,7 +223,7 @@ def add_block_coupling(ha: np.ndarray, on_rows: np.ndarray, blk: np.ndarray, h0:
             g_ab[j, n + b] += ha[p, j] * h1[i]
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _forward(ls: np.ndarray, v: np.ndarray, y: np.ndarray) -> None:
     """``y = L^-1 v`` for lower-triangular ``L``."""
     n = ls.shape[0]
@@ -232,7 +234,7 @@ def _forward(ls: np.ndarray, v: np.ndarray, y: np.ndarray) -> None:
         y[i] = acc / ls[i, i]
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def node_covariance(r: np.ndarray, k: int, tv_a: np.ndarray, ls: np.ndarray,
                     sq_inv: np.ndarray, crr: np.ndarray, cii: np.ndarray,
                     cri: np.ndarray) -> None:
@@ -274,7 +276,7 @@ def node_covariance(r: np.ndarray, k: int, tv_a: np.ndarray, ls: np.ndarray,
         cri[i] = c_ri
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _row_update(yr: np.ndarray, yi: np.ndarray, i: int, j: int, fr: float, fi: float) -> None:
     """Row ``i`` of ``y = yr + j yi`` less ``(fr + j fi)`` times row ``j``."""
     for c in range(yr.shape[1]):
@@ -284,7 +286,7 @@ def _row_update(yr: np.ndarray, yi: np.ndarray, i: int, j: int, fr: float, fi: f
         yi[i, c] -= fr * b + fi * a
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _row_scale(yr: np.ndarray, yi: np.ndarray, i: int, dr: float, di: float) -> None:
     """Row ``i`` of ``y = yr + j yi`` divided by ``dr + j di``."""
     den = dr * dr + di * di
@@ -297,7 +299,7 @@ def _row_scale(yr: np.ndarray, yi: np.ndarray, i: int, dr: float, di: float) -> 
         yi[i, c] = a * qi + b * qr
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def sparse_node_rows(l_ptr: np.ndarray, l_idx: np.ndarray, l_re: np.ndarray,
                      l_im: np.ndarray, u_ptr: np.ndarray, u_idx: np.ndarray,
                      u_re: np.ndarray, u_im: np.ndarray, perm_r: np.ndarray,
@@ -355,7 +357,7 @@ def sparse_node_rows(l_ptr: np.ndarray, l_idx: np.ndarray, l_re: np.ndarray,
     return out
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def block_row_variance(h0: np.ndarray, h1: np.ndarray, blk: np.ndarray, on_rows: np.ndarray,
                        inv: np.ndarray, kt: np.ndarray, hbx_minus_ha: np.ndarray,
                        ls: np.ndarray, out: np.ndarray) -> None:
@@ -382,7 +384,7 @@ def block_row_variance(h0: np.ndarray, h1: np.ndarray, blk: np.ndarray, on_rows:
 
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def structured_solve(rhs: np.ndarray, b_idx: np.ndarray, a_idx: np.ndarray, inv: np.ndarray,
                      kb: np.ndarray, lm: np.ndarray, g_ab: np.ndarray, x: np.ndarray,
                      ls: np.ndarray, out: np.ndarray) -> None:
@@ -428,7 +430,7 @@ def structured_solve(rhs: np.ndarray, b_idx: np.ndarray, a_idx: np.ndarray, inv:
 
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _lower_solve(lm: np.ndarray, b: np.ndarray) -> np.ndarray:
     """``L^-1 B`` for lower-triangular ``L`` (k x k) and ``B`` (k x m)."""
     k, m = b.shape
@@ -444,7 +446,7 @@ def _lower_solve(lm: np.ndarray, b: np.ndarray) -> np.ndarray:
     return out
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _cho_solve(lm: np.ndarray, b: np.ndarray) -> np.ndarray:
     """``M^-1 B`` for ``M = L L^T`` (``lm``: L, k x k) and ``B`` (k x m)."""
     out = _lower_solve(lm, b)
@@ -460,7 +462,7 @@ def _cho_solve(lm: np.ndarray, b: np.ndarray) -> np.ndarray:
     return out
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def structured_factor(d: np.ndarray, rows_b: np.ndarray, rows_a: np.ndarray,
                       b_idx: np.ndarray, a_idx: np.ndarray, h0: np.ndarray, h1: np.ndarray,
                       blk: np.ndarray, n: int, ha: np.ndarray, on_rows: np.ndarray
@@ -521,7 +523,7 @@ def structured_factor(d: np.ndarray, rows_b: np.ndarray, rows_a: np.ndarray,
     return inv, d_b, d_a, d0_a, lm, kb, g_ab, x, ls, min_pivot
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def dense_row_variance(lm: np.ndarray, ls: np.ndarray, d_b: np.ndarray, d_a: np.ndarray,
                        d0_a: np.ndarray, x: np.ndarray) -> np.ndarray:
     """``diag(D G^-1 D^T)`` of the dense rows: those over b, then those over a alone.
@@ -556,7 +558,7 @@ CHORD_NOT_FINITE = 3
 CHORD_EXHAUSTED = 4  # ``last`` reached
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _least_squares(at: np.ndarray, b: np.ndarray) -> np.ndarray:
     """``argmin |A g - b|`` over the few columns of ``A`` (``at``: its columns as rows).
 
@@ -598,7 +600,7 @@ def _least_squares(at: np.ndarray, b: np.ndarray) -> np.ndarray:
     return g
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _anderson_mix(x: np.ndarray, dx: np.ndarray, xh: np.ndarray, fh: np.ndarray,
                   count: int) -> int:
     """Anderson mixing of the kept-gain iteration, in place on ``x``; the new count.
@@ -639,7 +641,7 @@ def _anderson_mix(x: np.ndarray, dx: np.ndarray, xh: np.ndarray, fh: np.ndarray,
     return count
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def chord_iterations(x: np.ndarray, first: int, last: int, keep_pu: float, tol_pu: float,
                      diverged_pu: float, memory: int, dtv: np.ndarray, el_cols: np.ndarray,
                      pw_el: np.ndarray, pw_row: np.ndarray, pq_target: np.ndarray,
@@ -717,7 +719,7 @@ def chord_iterations(x: np.ndarray, first: int, last: int, keep_pu: float, tol_p
     return last, step, CHORD_EXHAUSTED
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def structured_statistics(v: np.ndarray, y_rows: tuple, b_inc: tuple, kb: np.ndarray,
                           xs: np.ndarray, inv: np.ndarray, tv_sq: np.ndarray,
                           tv_a: np.ndarray, ls: np.ndarray, lm: np.ndarray,
@@ -808,7 +810,7 @@ def structured_statistics(v: np.ndarray, y_rows: tuple, b_inc: tuple, kb: np.nda
     return svm, sva, lnr, lnr_row
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def structured_gain(u: np.ndarray, dtv: np.ndarray, el_cols: np.ndarray, pw_el: np.ndarray,
                     pw_row: np.ndarray, pq_target: np.ndarray, sc: np.ndarray,
                     split_a: np.ndarray, split_b: np.ndarray, split_k: np.ndarray,
@@ -876,7 +878,7 @@ def structured_gain(u: np.ndarray, dtv: np.ndarray, el_cols: np.ndarray, pw_el: 
     return d, ha, h0, h1, inv, d_b, d_a, d0_a, lm, kb, g_ab, x, ls, min_pivot
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def snapshot_rows(vals: np.ndarray, sigs: np.ndarray, lin_meas: np.ndarray,
                   power_meas: np.ndarray, vm_meas: np.ndarray, kw_per_pu: float) -> tuple:
     """A snapshot's targets and whitening from its values and sigmas (measurements x 2).
@@ -923,7 +925,7 @@ def snapshot_rows(vals: np.ndarray, sigs: np.ndarray, lin_meas: np.ndarray,
     return bad, beta, s_along, s_across, z_along, pq_target, pq_scale, vm_target, vm_scale
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def start_state(v: np.ndarray, src: np.ndarray, nu: int, pq_target: np.ndarray,
                 pw_row: np.ndarray, pw_count: np.ndarray, pw_el: np.ndarray,
                 el_from: np.ndarray, el_to: np.ndarray, el_cols: np.ndarray,
@@ -953,7 +955,7 @@ def start_state(v: np.ndarray, src: np.ndarray, nu: int, pq_target: np.ndarray,
     return x
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def linear_rows(beta: np.ndarray, lin_u: np.ndarray, s_along: np.ndarray,
                 s_across: np.ndarray, z_along: np.ndarray, weight: np.ndarray
                 ) -> tuple[np.ndarray, np.ndarray]:
@@ -978,7 +980,7 @@ def linear_rows(beta: np.ndarray, lin_u: np.ndarray, s_along: np.ndarray,
     return h, z
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def carried_residual(r_lin: np.ndarray, r_nl: np.ndarray, d: np.ndarray, dx: np.ndarray,
                      npw: int, blk_pos: np.ndarray, on_rows: np.ndarray, blk: np.ndarray,
                      h0: np.ndarray, h1: np.ndarray, ha: np.ndarray, b_idx: np.ndarray,
