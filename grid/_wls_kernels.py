@@ -235,6 +235,17 @@ def _forward(ls: np.ndarray, v: np.ndarray, y: np.ndarray) -> None:
 
 
 @njit(cache=True, nogil=True)
+def _backward(ls: np.ndarray, z: np.ndarray, x: np.ndarray) -> None:
+    """``x = L^-T z`` for lower-triangular ``L``."""
+    n = ls.shape[0]
+    for i in range(n - 1, -1, -1):
+        acc = z[i]
+        for j in range(i + 1, n):
+            acc -= ls[j, i] * x[j]
+        x[i] = acc / ls[i, i]
+
+
+@njit(cache=True, nogil=True)
 def node_covariance(r: np.ndarray, k: int, tv_a: np.ndarray, ls: np.ndarray,
                     sq_inv: np.ndarray, crr: np.ndarray, cii: np.ndarray,
                     cri: np.ndarray) -> None:
@@ -401,14 +412,9 @@ def structured_solve(rhs: np.ndarray, b_idx: np.ndarray, a_idx: np.ndarray, inv:
         y[n + b] = g[b] * inv[b, 1] + g[n + b] * inv[b, 2]
     # the products through BLAS: as loops, their sums ran at an addition's latency
     t = np.dot(kb, g)
-    k = t.shape[0]
-    tm = np.empty(k)
+    tm = np.empty_like(t)
     _forward(lm, t, tm)
-    for i in range(k - 1, -1, -1):  # L_M^T t = tm: t = M^-1 kb g
-        acc = tm[i]
-        for c in range(i + 1, k):
-            acc -= lm[c, i] * t[c]
-        t[i] = acc / lm[i, i]
+    _backward(lm, tm, t)  # t = M^-1 kb g
     y -= np.dot(t, kb)
     gy = np.dot(g_ab, y)
     v = np.empty(na)
@@ -417,11 +423,7 @@ def structured_solve(rhs: np.ndarray, b_idx: np.ndarray, a_idx: np.ndarray, inv:
     z = np.empty(na)
     _forward(ls, v, z)
     xa = np.empty(na)
-    for i in range(na - 1, -1, -1):  # L^T xa = z
-        acc = z[i]
-        for j in range(i + 1, na):
-            acc -= ls[j, i] * xa[j]
-        xa[i] = acc / ls[i, i]
+    _backward(ls, z, xa)
     xx = np.dot(x, xa)
     for i in range(nb):
         out[b_idx[i]] = y[i] - xx[i]
@@ -448,17 +450,11 @@ def _lower_solve(lm: np.ndarray, b: np.ndarray) -> np.ndarray:
 
 @njit(cache=True, nogil=True)
 def _cho_solve(lm: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """``M^-1 B`` for ``M = L L^T`` (``lm``: L, k x k) and ``B`` (k x m)."""
-    out = _lower_solve(lm, b)
-    k, m = out.shape
-    for i in range(k - 1, -1, -1):  # L^T out = y, a row op at a time
-        for c in range(i + 1, k):
-            f = lm[c, i]
-            for j in range(m):
-                out[i, j] -= f * out[c, j]
-        f = 1.0 / lm[i, i]
-        for j in range(m):
-            out[i, j] *= f
+    """``M^-1 B`` for ``M = L L^T`` (``lm``: L, k x k) and ``B`` (k x m), column by column."""
+    y = _lower_solve(lm, b)
+    out = np.empty_like(y)
+    for j in range(y.shape[1]):
+        _backward(lm, np.ascontiguousarray(y[:, j]), out[:, j])
     return out
 
 
