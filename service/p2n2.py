@@ -45,6 +45,7 @@ from grid.measurements import (
     make_plan,
 )
 from grid.util import file_sha256
+from service import _p2n2_kernels
 from service.batching import InferenceBatcher
 
 FORMAT = "dsse-p2n2/1"
@@ -72,6 +73,7 @@ class _Prepared:
     out: list[Estimate | DsseError]  # the refused snapshots' errors (placeholders for ok)
     imputed: list[list[str]]
     ignored: list[list[str]]
+    outside: bool | None = None  # whether an input leaves the guard's range (None: unknown)
 
 
 @dataclass(frozen=True, eq=False)
@@ -195,12 +197,13 @@ class P2N2Model:
         except (ValueError, TypeError) as exc:
             raise ModelError(f"{mpath}: calibration: {exc}") from exc
         cal = self.calibration
+        # float32 bounds of the guard (the encoded inputs are float32); none without a range
+        self._hi_margin = self._lo_margin = np.zeros(0, dtype=np.float32)
         if cal is not None:
             self._sigma_vm = cal.sigma_vm_pu.copy()
             self._sigma_va = cal.sigma_va_deg.copy()
             self._sigma_vm.flags.writeable = self._sigma_va.flags.writeable = False
             if cal.lo is not None:
-                # float32 bounds of the guard: the encoded inputs are float32
                 margin = cal.margins() * cal.std  # type: ignore[operator]
                 self._hi_margin = (cal.hi + margin).astype(np.float32)  # type: ignore[operator]
                 self._lo_margin = (cal.lo - margin).astype(np.float32)  # type: ignore[operator]
@@ -491,11 +494,8 @@ class P2N2Model:
         """Write the values of ``batch[rows]`` (blocks of ``enc``'s layout) into ``x``."""
         vals = (batch[rows[0]].values[None, :] if len(rows) == 1  # type: ignore[attr-defined]
                 else np.stack([batch[b].values for b in rows]))  # type: ignore[attr-defined]
-        if len(enc.magnitude):
-            mag, ang = vals[:, enc.magnitude], np.radians(vals[:, enc.angle])
-            x[:, enc.phasor_column] = mag * np.cos(ang)
-            x[:, enc.imag_column] = mag * np.sin(ang)
-        x[:, enc.raw_column] = vals[:, enc.raw_position]
+        _p2n2_kernels.fill_rows(vals, x, enc.magnitude, enc.angle, enc.phasor_column,
+                                enc.imag_column, enc.raw_position, enc.raw_column)
 
     def _encode_each(self, batch: Sequence[Sequence[Measurement]], rows: list[int],
                      x: np.ndarray, ignored_all: list[list[str]]) -> None:
@@ -584,18 +584,19 @@ class P2N2Model:
         enc = self._encoding(measurements.layout)
         if enc is None or enc.none_given:
             return None
-        x = enc.base[None, :].copy()
-        self._fill(enc, x, [measurements], [0])
-        if not np.abs(x).max(initial=0.0) <= _F32_MAX:
+        x, fits, outside = _p2n2_kernels.encode_one(
+            measurements.values, enc.base, enc.magnitude, enc.angle, enc.phasor_column,
+            enc.imag_column, enc.raw_position, enc.raw_column, self._hi_margin,
+            self._lo_margin)
+        if not fits:
             return None
-        return _Prepared(t0, x.astype(np.float32), [0], [ModelError("")],
-                         [list(enc.imputed)], [list(enc.ignored)])
+        return _Prepared(t0, x, [0], [ModelError("")], [list(enc.imputed)],
+                         [list(enc.ignored)], outside)
 
     def _finish(self, prep: _Prepared, vm: np.ndarray, va: np.ndarray) -> list[
             Estimate | DsseError]:
         out = prep.out
-        finite = (np.isfinite(vm) & np.isfinite(va)).all(axis=1)
-        vm, va = vm.astype(float), va.astype(float)
+        vm, va, finite = _p2n2_kernels.decode_rows(vm, va)
         sig_vm, sig_va, warnings = self._trust(prep)
         each_ms = (time.perf_counter() - prep.t0) * 1e3 / len(out)
         for row, b in enumerate(prep.ok):
@@ -629,7 +630,7 @@ class P2N2Model:
                                   "answer has no standard deviations"}] for _ in range(n)]
         warnings: list[list[dict[str, Any]]] = [[] for _ in range(n)]
         x = prep.x[:, :self.layout.n_features]
-        outside = cal.lo is not None and bool(
+        outside = prep.outside if prep.outside is not None else cal.lo is not None and bool(
             (x > self._hi_margin).any() or (x < self._lo_margin).any())
         if not outside and not any(prep.imputed[b] for b in prep.ok):
             return self._sigma_vm, self._sigma_va, warnings  # the common case: calibrated
