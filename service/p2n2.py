@@ -530,7 +530,7 @@ class P2N2Model:
     def _run(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         sess = self.batch_session if len(x) >= BATCH_SESSION_MIN_ROWS else self.session
         vm, va = sess.run(self.output_names, {self.input_name: x})
-        return np.asarray(vm), np.asarray(va)
+        return vm, va
 
     def estimate_many(self, batch: Sequence[Sequence[Measurement]]) -> list[
             Estimate | DsseError]:
@@ -629,11 +629,14 @@ class P2N2Model:
                                   "calibration (re-export it or run 'dsse calibrate'): this "
                                   "answer has no standard deviations"}] for _ in range(n)]
         warnings: list[list[dict[str, Any]]] = [[] for _ in range(n)]
-        x = prep.x[:, :self.layout.n_features]
-        outside = prep.outside if prep.outside is not None else cal.lo is not None and bool(
-            (x > self._hi_margin).any() or (x < self._lo_margin).any())
+        outside = prep.outside
+        if outside is None:
+            x = prep.x[:, :self.layout.n_features]
+            outside = cal.lo is not None and bool(
+                (x > self._hi_margin).any() or (x < self._lo_margin).any())
         if not outside and not any(prep.imputed[b] for b in prep.ok):
             return self._sigma_vm, self._sigma_va, warnings  # the common case: calibrated
+        x = prep.x[:, :self.layout.n_features]
         counts = np.fromiter((len(prep.imputed[b]) for b in prep.ok), dtype=float, count=n)
         f_vm, f_va = cal.scale_for_missing(counts)
         widen = np.ones(n)
