@@ -18,9 +18,9 @@ RUN useradd --system --uid 10001 --user-group --no-create-home --shell /usr/sbin
 COPY --from=build /opt/venv /opt/venv
 WORKDIR /app
 COPY models ./models
-# NUMBA_CACHE_DIR: the WLS kernels compile once (15-25 s on a 2-core host, before the
-# first feeder is ready) and are cached where the non-root user can write; later
-# processes (the estimation worker) load them
+# NUMBA_CACHE_DIR: the WLS and P2N2 kernels compile once (about 27 s and 3 s on a 2-core
+# host, before the first feeder is ready) and are cached where the non-root user can
+# write; later processes (the estimation worker) load them
 ENV PATH=/opt/venv/bin:$PATH \
     DSSE_MODELS_DIR=/app/models \
     PYTHONUNBUFFERED=1 \

@@ -314,8 +314,24 @@ class P2N2Model:
             self._run(x)
             times.append(time.perf_counter() - t0)
         self.inference_us = float(np.median(times)) * 1e6
+        self._warm_kernels(vm, va)
         self.batcher = InferenceBatcher(self._run, threaded=self.inference_us > THREADED_MIN_US,
                                         name=f"p2n2-{self.feeder.name}")
+
+    def _warm_kernels(self, vm: np.ndarray, va: np.ndarray) -> None:
+        """Load (the first time: compile, some seconds) the kernels around the inference.
+
+        With arguments of the types requests give them, so that the first request does
+        not wait for them.
+        """
+        none = np.zeros(0, dtype=np.intp)
+        base = self._base.copy()
+        base.flags.writeable = False  # as an encoding's base
+        _p2n2_kernels.encode_one(np.zeros(1), base, none, none, none, none, none, none,
+                                 self._hi_margin, self._lo_margin)
+        _p2n2_kernels.fill_rows(np.zeros((1, 1)), self._base[None, :].copy(), none, none,
+                                none, none, none, none)
+        _p2n2_kernels.decode_rows(vm, va)
 
     # --- estimating ----------------------------------------------------------------------
 
