@@ -10,11 +10,11 @@ many worker processes of their own, each holding its own copy of the registry (f
 and models, loaded once at start-up): the event loop keeps the server's lock to itself.
 
 A job crosses as small, plain data: the feeder's name, the method, and the snapshot as
-its layout (a token, with the layout's pickled bytes for a worker that has not seen it,
-so that each worker keeps one object per layout and its per-layout caches hold) and its
-two rows of numbers. The answer comes back as the estimate's fields (the parent puts its
-own feeder back) or the error's class and fields. The code and inputs are those a thread
-would run, so the answer is the same.
+its layout (a token with the layout's pickled bytes, which a worker unpickles only for a
+token it has not seen, so that each worker keeps one object per layout and its
+per-layout caches hold) and its two rows of numbers. The answer comes back as the
+estimate's fields (the parent puts its own feeder back) or the error's class and
+fields. The code and inputs are those a thread would run, so the answer is the same.
 """
 
 from __future__ import annotations
