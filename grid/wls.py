@@ -1384,32 +1384,20 @@ class WlsEstimator:
         return _Solution(u=x, iterations=it, objective=float(objective), dof=dof, factor=fac,
                          h=fac.d, r=r)
 
-    def _statistics_structured(self, sol: _Solution, weight: np.ndarray) -> dict[str, Any]:
-        """:meth:`_statistics` from the structured gain's pieces."""
-        fac = sol.factor
-        assert isinstance(fac, _StructuredGain)
+    # --- statistics ------------------------------------------------------------------------
+
+    def _statistics(self, sol: _Solution, weight: np.ndarray) -> dict[str, Any]:
         v = self.tv @ sol.u.view(complex)
         thr = _chi2_threshold(sol.dof, self.options.chi2_confidence)
         out: dict[str, Any] = {"v": v, "svm": None, "sva": None, "lnr": None, "lnr_meas": -1,
                                "threshold": thr, "chi2_passed": bool(sol.objective <= thr)}
         if not self.options.covariance:
             return out
-        out["svm"], out["sva"], out["lnr"], row = fac.statistics(
-            v, sol.r, weight, self.row_meas, self.options.omega_min)
-        if row >= 0:
-            out["lnr_meas"] = int(self.row_meas[row])
-        return out
-
-    # --- statistics ------------------------------------------------------------------------
-
-    def _statistics(self, sol: _Solution, weight: np.ndarray) -> dict[str, Any]:
         if isinstance(sol.factor, _StructuredGain):
-            return self._statistics_structured(sol, weight)
-        v = self.tv @ sol.u.view(complex)
-        thr = _chi2_threshold(sol.dof, self.options.chi2_confidence)
-        out: dict[str, Any] = {"v": v, "svm": None, "sva": None, "lnr": None, "lnr_meas": -1,
-                               "threshold": thr, "chi2_passed": bool(sol.objective <= thr)}
-        if not self.options.covariance:
+            out["svm"], out["sva"], out["lnr"], row = sol.factor.statistics(
+                v, sol.r, weight, self.row_meas, self.options.omega_min)
+            if row >= 0:
+                out["lnr_meas"] = int(self.row_meas[row])
             return out
         yh = sol.factor.covariance_rows(sol.h.astype(np.float32))
         yv = sol.factor.covariance_rows(self.tv_real32)

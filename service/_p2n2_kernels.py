@@ -43,8 +43,8 @@ def encode_one(values: np.ndarray, base: np.ndarray, magnitude: np.ndarray,
 
     Returns:
         ``(x, fits, outside)``: ``x`` (1 x inputs, float32); ``fits`` whether every input
-        lies within float32's range; ``outside`` whether one of the first ``len(hi)``
-        inputs (the features) lies above ``hi`` or below ``lo`` (float32 margins).
+        lies within float32's range; ``outside`` as :func:`leaves_range` (float32
+        margins).
     """
     wide = np.empty((1, base.shape[0]))
     wide[0] = base
@@ -52,15 +52,22 @@ def encode_one(values: np.ndarray, base: np.ndarray, magnitude: np.ndarray,
               raw_position, raw_column)
     x = np.empty((1, base.shape[0]), dtype=np.float32)
     fits = True
-    outside = False
     for j in range(base.shape[0]):
         v = wide[0, j]
         if not abs(v) <= F32_MAX:
             fits = False
         x[0, j] = v
-        if j < hi.shape[0] and (x[0, j] > hi[j] or x[0, j] < lo[j]):
-            outside = True
-    return x, fits, outside
+    return x, fits, leaves_range(x, hi, lo)
+
+
+@njit(cache=True, nogil=True)
+def leaves_range(x: np.ndarray, hi: np.ndarray, lo: np.ndarray) -> bool:
+    """Whether a feature of rows ``x`` (its first ``len(hi)`` columns) leaves ``[lo, hi]``."""
+    for r in range(x.shape[0]):
+        for j in range(hi.shape[0]):
+            if x[r, j] > hi[j] or x[r, j] < lo[j]:
+                return True
+    return False
 
 
 @njit(cache=True, nogil=True)

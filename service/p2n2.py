@@ -73,7 +73,7 @@ class _Prepared:
     out: list[Estimate | DsseError]  # the refused snapshots' errors (placeholders for ok)
     imputed: list[list[str]]
     ignored: list[list[str]]
-    outside: bool | None = None  # whether an input leaves the guard's range (None: unknown)
+    outside: bool  # whether an input of these rows leaves the guard's range
 
 
 @dataclass(frozen=True, eq=False)
@@ -331,6 +331,8 @@ class P2N2Model:
                                  self._hi_margin, self._lo_margin)
         _p2n2_kernels.fill_rows(np.zeros((1, 1)), self._base[None, :].copy(), none, none,
                                 none, none, none, none)
+        _p2n2_kernels.leaves_range(np.zeros((1, 1), dtype=np.float32), self._hi_margin,
+                                   self._lo_margin)
         _p2n2_kernels.decode_rows(vm, va)
 
     # --- estimating ----------------------------------------------------------------------
@@ -576,7 +578,8 @@ class P2N2Model:
     def _prepare(self, batch: Sequence[Sequence[Measurement]]) -> _Prepared:
         t0 = time.perf_counter()
         if not batch:
-            return _Prepared(t0, np.zeros((0, self.layout.size), np.float32), [], [], [], [])
+            return _Prepared(t0, np.zeros((0, self.layout.size), np.float32), [], [], [], [],
+                             False)
         if len(batch) == 1:
             one = self._prepare_one(batch[0], t0)
             if one is not None:
@@ -585,7 +588,9 @@ class P2N2Model:
         out: list[Estimate | DsseError] = [InvalidMeasurement(problems[b]) if b in problems
                                            else ModelError("") for b in range(len(batch))]
         ok = [b for b in range(len(batch)) if b not in problems]
-        return _Prepared(t0, x[ok] if problems else x, ok, out, imputed, ignored)
+        x = x[ok] if problems else x
+        return _Prepared(t0, x, ok, out, imputed, ignored,
+                         _p2n2_kernels.leaves_range(x, self._hi_margin, self._lo_margin))
 
     def _prepare_one(self, measurements: Sequence[Measurement], t0: float) -> _Prepared | None:
         """One measurement block encoded as :meth:`encode_batch` would, or None.
@@ -646,10 +651,6 @@ class P2N2Model:
                                   "answer has no standard deviations"}] for _ in range(n)]
         warnings: list[list[dict[str, Any]]] = [[] for _ in range(n)]
         outside = prep.outside
-        if outside is None:
-            x = prep.x[:, :self.layout.n_features]
-            outside = cal.lo is not None and bool(
-                (x > self._hi_margin).any() or (x < self._lo_margin).any())
         if not outside and not any(prep.imputed[b] for b in prep.ok):
             return self._sigma_vm, self._sigma_va, warnings  # the common case: calibrated
         x = prep.x[:, :self.layout.n_features]
