@@ -1007,3 +1007,34 @@ def carried_residual(r_lin: np.ndarray, r_nl: np.ndarray, d: np.ndarray, dx: np.
         b = blk[i]
         r[blk_pos[on_rows[i]]] -= h0[i] * dx[b_idx[b]] + h1[i] * dx[b_idx[nblk + b]]
     return r, np.dot(r, r)
+
+
+@njit(cache=True, nogil=True)
+def ruiz_equilibrated(indptr: np.ndarray, indices: np.ndarray, data: np.ndarray,
+                      sweeps: int) -> tuple[np.ndarray, np.ndarray]:
+    """Symmetric Ruiz equilibration of a symmetric CSC matrix ``A``.
+
+    Each sweep divides ``d`` by the square root of every row's largest ``|d_i a_ij d_j|``
+    (rows without entries keep theirs). Returns ``d`` and the data of ``D A D`` in
+    ``A``'s own pattern (used by :class:`grid.wls.SparseWlsEstimator`'s augmented system).
+    """
+    n = indptr.shape[0] - 1
+    d = np.ones(n)
+    mx = np.empty(n)
+    for _ in range(sweeps):
+        mx[:] = 0.0
+        for j in range(n):
+            dj = d[j]
+            for p in range(indptr[j], indptr[j + 1]):
+                i = indices[p]
+                v = abs(data[p]) * d[i] * dj
+                if v > mx[i]:
+                    mx[i] = v
+        for i in range(n):
+            if mx[i] > 0.0:
+                d[i] /= np.sqrt(mx[i])
+    out = np.empty(data.shape[0])
+    for j in range(n):
+        for p in range(indptr[j], indptr[j + 1]):
+            out[p] = data[p] * d[indices[p]] * d[j]
+    return d, out

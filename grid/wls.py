@@ -179,6 +179,7 @@ _SPARSE_SVD_MAX_NODES = 1000
 # p.u. against the 1e-8 tolerance); updates that stop shrinking within this many
 # tolerances of zero end the iteration
 _STALL_TOLERANCES = 100.0
+_REFINE_BACKWARD = 1e-15  # normwise backward error (about 4.5 eps) that ends refinement
 _AUG_PIVOT_TOL = 1e-18  # a smaller pivot of the equilibrated augmented LU: examine it
 # Once the update is this small the gain is kept (chord steps). The gradient is still
 # recomputed every iteration, so the fixed point is the same; near the solution Gauss-
@@ -1860,16 +1861,9 @@ class SparseWlsEstimator(WlsEstimator):
         pivots meaningful and leaves the solution the same.
         """
         kkt = self._augmented(h)
-        coo = kkt.tocoo()
-        d = np.ones(kkt.shape[0])
-        absval = np.abs(coo.data)
-        for _ in range(4):
-            mx = np.zeros(len(d))
-            np.maximum.at(mx, coo.row, absval * d[coo.row] * d[coo.col])
-            mx[mx == 0] = 1.0
-            d /= np.sqrt(mx)
-        a = sp.csc_matrix((coo.data * d[coo.row] * d[coo.col], (coo.row, coo.col)),
-                          shape=kkt.shape)
+        kkt.sum_duplicates()
+        d, data = _wls_kernels.ruiz_equilibrated(kkt.indptr, kkt.indices, kkt.data, 4)
+        a = sp.csc_matrix((data, kkt.indices, kkt.indptr), shape=kkt.shape)
         try:
             with _c_stdout_to_stderr():
                 lu = spla.splu(a)
@@ -2033,14 +2027,27 @@ class _ScaledLU:
         self.m = m
         self.nx = nx
         self.a = a
+        self.a_norm = float(np.bincount(a.indices, weights=np.abs(a.data),
+                                        minlength=a.shape[0]).max(initial=0.0))
 
     def solve(self, b: np.ndarray, refine: int = 2) -> np.ndarray:
-        """``M^-1 b`` (``b`` a vector or a matrix of columns), iteratively refined."""
+        """``M^-1 b`` (``b`` a vector or a matrix of columns), iteratively refined.
+
+        At most ``refine`` refinements, and none once the solve is backward stable
+        (``|r| <= _REFINE_BACKWARD * (|A| |y| + |b|)`` in the infinity norm, ``A`` the
+        equilibrated matrix): there a refinement in working precision changes nothing.
+        SuperLU's first solve is that on every public test feeder, and each refinement
+        skipped saves a solve (10 ms of IEEE 8500's).
+        """
         d = self.d if b.ndim == 1 else self.d[:, None]
         rhs = np.ascontiguousarray(d * b)
         y = self.lu.solve(rhs)
         for _ in range(refine):
-            y += self.lu.solve(np.ascontiguousarray(rhs - self.a @ y))
+            res = rhs - self.a @ y
+            if (np.abs(res).max(initial=0.0) <= _REFINE_BACKWARD * (
+                    self.a_norm * np.abs(y).max(initial=0.0) + np.abs(rhs).max(initial=0.0))):
+                break
+            y += self.lu.solve(np.ascontiguousarray(res))
         return d * y
 
     def step(self, r: np.ndarray, c_rhs: np.ndarray) -> np.ndarray:

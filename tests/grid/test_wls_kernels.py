@@ -219,3 +219,53 @@ def test_sparse_node_rows_solve_the_admittance_system(seed: int) -> None:
     want = np.zeros((2 * nn, m))
     want[other], want[nn + other] = v.real, v.imag
     np.testing.assert_allclose(got, want, rtol=1e-10, atol=1e-12)
+
+
+@pytest.mark.parametrize("seed", [0, 1])
+def test_ruiz_equilibration_is_the_numpy_sweeps(seed: int) -> None:
+    import scipy.sparse as sp
+
+    rng = np.random.default_rng(seed)
+    n = 60
+    a = sp.random(n, n, density=0.08, random_state=seed, format="csc")
+    a.data *= 10.0 ** rng.uniform(-8, 8, a.nnz)  # Hachtel-like spread of magnitudes
+    a = (a + a.T).tocsc()
+    empty = np.flatnonzero(np.diff(a.indptr) == 0)  # columns, hence rows, without entries
+    coo = a.tocoo()
+    d_ref = np.ones(n)
+    for _ in range(4):
+        mx = np.zeros(n)
+        np.maximum.at(mx, coo.row, np.abs(coo.data) * d_ref[coo.row] * d_ref[coo.col])
+        mx[mx == 0] = 1.0
+        d_ref /= np.sqrt(mx)
+    d, data = kern.ruiz_equilibrated(a.indptr, a.indices, a.data, 4)
+    np.testing.assert_allclose(d, d_ref, rtol=1e-14)
+    scaled = sp.csc_matrix((data, a.indices, a.indptr), shape=a.shape)
+    np.testing.assert_allclose(scaled.toarray(), d_ref[:, None] * a.toarray() * d_ref[None, :],
+                               rtol=1e-14)
+    # the rows' largest entries: at most one, and spread over a millionth of what they were
+    rows = np.flatnonzero(np.diff(sp.csr_matrix(a).indptr))
+    before = abs(a).max(axis=1).toarray().ravel()[rows]
+    after = abs(scaled).max(axis=1).toarray().ravel()[rows]
+    assert after.max() <= 1.0 + 1e-12
+    assert after.max() / after.min() < 1e-6 * before.max() / before.min()
+    assert (d[empty] == 1.0).all()
+
+
+def test_the_augmented_solve_refines_only_a_solve_that_is_not_backward_stable() -> None:
+    import scipy.sparse as sp
+    import scipy.sparse.linalg as spla
+
+    from grid.wls import _ScaledLU
+
+    rng = np.random.default_rng(3)
+    n = 80
+    a = (sp.random(n, n, density=0.05, random_state=3) + sp.identity(n) * 4).tocsc()
+    b = rng.standard_normal(n)
+    exact = _ScaledLU(spla.splu(a), np.ones(n), 0, n, a)
+    np.testing.assert_array_equal(exact.solve(b), exact.lu.solve(b))  # nothing to refine
+    # the factors of a nearby matrix: the first solve is off, refinement recovers it
+    near = _ScaledLU(spla.splu((a + sp.identity(n) * 1e-3).tocsc()), np.ones(n), 0, n, a)
+    once = np.abs(a @ near.solve(b, refine=0) - b).max()
+    twice = np.abs(a @ near.solve(b, refine=2) - b).max()
+    assert once > 1e-6 and twice < 1e-3 * once
