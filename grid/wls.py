@@ -1571,6 +1571,8 @@ class SparseWlsEstimator(WlsEstimator):
         c_cplx = sp.diags(scale) @ c_cplx
         self.c_real = _real_sparse(c_cplx)
         self.n_cons = self.c_real.shape[0]
+        self._h_pattern: _CooPattern | None = None  # set by the first _rows
+        self._kkt_pattern: _AugmentedPattern | None = None
         # reduced-formulation bookkeeping the shared code reads
         self.n_state = self.n_state_full - self.n_cons
         self.ns = len(net.src)
@@ -1697,8 +1699,7 @@ class SparseWlsEstimator(WlsEstimator):
             rr += [2 * i, 2 * i, 2 * i + 1, 2 * i + 1]
             cc += [2 * j, 2 * j + 1, 2 * j, 2 * j + 1]
             vv += [c.real * sa, -c.imag * sa, c.imag * sx, c.real * sx]
-            lin_val = np.zeros(len(self.lin_meas), dtype=complex)
-            np.add.at(lin_val, i, c * u[j])
+            lin_val = _complex_bincount(i, c * u[j], len(self.lin_meas))
             res[0:nl0:2] = snap.z_along * w_lin[0::2] - lin_val.real * snap.s_along * w_lin[0::2]
             res[1:nl0:2] = -lin_val.imag * snap.s_across * w_lin[1::2]
         off = nl0
@@ -1711,8 +1712,7 @@ class SparseWlsEstimator(WlsEstimator):
                 rr += [off + 2 * row[m_], off + 2 * row[m_] + 1]
                 cc += [col[m_], col[m_]]
                 vv += [p_[m_] * sc[row[m_], 0], q_[m_] * sc[row[m_], 1]]
-            s_m = np.zeros(npw, dtype=complex)
-            np.add.at(s_m, row, s_el)
+            s_m = _complex_bincount(row, s_el, npw)
             rp = res[off:off + 2 * npw].reshape(npw, 2)
             rp[:, 0] = (snap.pq_target[:, 0] - s_m.real) * sc[:, 0]
             rp[:, 1] = (snap.pq_target[:, 1] - s_m.imag) * sc[:, 1]
@@ -1731,9 +1731,12 @@ class SparseWlsEstimator(WlsEstimator):
         k2 = len(self.split_a)
         if k2:
             self._split_sparse(u, weight[off:], off, rr, cc, vv, res)
-        h = sp.csr_matrix((np.concatenate(vv), (np.concatenate(rr), np.concatenate(cc))),
-                          shape=(self.n_rows, self.n_state_full))
-        return h, res
+        rows, cols = np.concatenate(rr), np.concatenate(cc)
+        pattern = self._h_pattern
+        if pattern is None or not pattern.matches(rows, cols):
+            pattern = self._h_pattern = _CooPattern.of(rows, cols,
+                                                       (self.n_rows, self.n_state_full))
+        return pattern.csr(np.concatenate(vv)), res
 
     def _split_sparse(self, u: np.ndarray, weight: np.ndarray, off: int, rr: list,
                       cc: list, vv: list, res: np.ndarray) -> None:
@@ -1848,11 +1851,10 @@ class SparseWlsEstimator(WlsEstimator):
         own solution meets it to about 1e-9); exact, the stiffest directions would be
         resolved from round-off instead of from the measurements.
         """
-        m = h.shape[0]
-        reg = sp.identity(self.n_cons, format="csr") * -_KIRCHHOFF_SIGMA ** 2
-        return sp.bmat([[sp.identity(m, format="csr"), h, None],
-                        [h.T, None, self.c_real.T],
-                        [None, self.c_real, reg]], format="csc")
+        pattern = self._kkt_pattern
+        if pattern is None or not pattern.fits(h):
+            pattern = self._kkt_pattern = _AugmentedPattern.of(h, self.c_real)
+        return pattern.matrix(h)
 
     def _factor_kkt(self, h: sp.csr_matrix, check: bool) -> _ScaledLU:
         """SuperLU of the augmented matrix, symmetrically equilibrated (Ruiz).
@@ -1861,7 +1863,6 @@ class SparseWlsEstimator(WlsEstimator):
         pivots meaningful and leaves the solution the same.
         """
         kkt = self._augmented(h)
-        kkt.sum_duplicates()
         d, data = _wls_kernels.ruiz_equilibrated(kkt.indptr, kkt.indices, kkt.data, 4)
         a = sp.csc_matrix((data, kkt.indices, kkt.indptr), shape=kkt.shape)
         try:
@@ -2014,6 +2015,93 @@ class SparseWlsEstimator(WlsEstimator):
         return []
 
 
+@dataclass(frozen=True, eq=False)
+class _CooPattern:
+    """The CSR form of a fixed list of (row, column) entries, duplicates summed.
+
+    The sparse formulation's Jacobian has the same entries at every iteration and
+    snapshot of an estimator (its layout and feeder state); only their values change.
+    :meth:`csr` sums the values into the kept pattern (one ``bincount``) where SciPy's
+    COO conversion would sort and sum them again.
+    """
+
+    rows: np.ndarray
+    cols: np.ndarray
+    slot: np.ndarray  # each entry's place in the CSR data
+    indices: np.ndarray
+    indptr: np.ndarray
+    shape: tuple[int, int]
+
+    @classmethod
+    def of(cls, rows: np.ndarray, cols: np.ndarray, shape: tuple[int, int]) -> _CooPattern:
+        """The pattern of these entries."""
+        lin = rows.astype(np.int64) * shape[1] + cols
+        uniq, slot = np.unique(lin, return_inverse=True)
+        counts = np.bincount(uniq // shape[1], minlength=shape[0])
+        indptr = np.concatenate([[0], np.cumsum(counts)]).astype(np.int32)
+        return cls(rows, cols, slot, (uniq % shape[1]).astype(np.int32), indptr, shape)
+
+    def matches(self, rows: np.ndarray, cols: np.ndarray) -> bool:
+        """Whether these are the pattern's entries, in its order."""
+        return np.array_equal(rows, self.rows) and np.array_equal(cols, self.cols)
+
+    def csr(self, values: np.ndarray) -> sp.csr_matrix:
+        """The matrix of the entries with these values (duplicates summed)."""
+        data = np.bincount(self.slot, weights=values, minlength=self.indices.size)
+        return sp.csr_matrix((data, self.indices, self.indptr), shape=self.shape)
+
+
+@dataclass(frozen=True, eq=False)
+class _AugmentedPattern:
+    """The CSC pattern of ``[[I, H, 0], [H^T, 0, C^T], [0, C, -d^2 I]]`` for one ``H`` pattern.
+
+    Each entry takes its value from ``H``'s data or from the constant blocks: one
+    gather instead of SciPy's block assembly (which took 0.8-3.5 ms on IEEE 13 and
+    IEEE 123, 10 ms on IEEE 8500).
+    """
+
+    h_indptr: np.ndarray
+    h_indices: np.ndarray
+    src: np.ndarray  # per entry: its index in (H's data, then the constants)
+    constants: np.ndarray
+    indices: np.ndarray
+    indptr: np.ndarray
+    size: int
+
+    @classmethod
+    def of(cls, h: sp.csr_matrix, c: sp.csr_matrix) -> _AugmentedPattern:
+        """The pattern for ``h``'s pattern and the constraint rows ``c``."""
+        m, nx = h.shape
+        nc = c.shape[0]
+        nh, ncc = h.indices.size, c.indices.size
+        hr = np.repeat(np.arange(m), np.diff(h.indptr))
+        hc = h.indices.astype(np.int64)
+        cr = np.repeat(np.arange(nc), np.diff(c.indptr))
+        cc = c.indices.astype(np.int64)
+        e, lam = np.arange(m), m + nx + np.arange(nc)
+        rows = np.concatenate([e, hr, m + hc, m + cc, m + nx + cr, lam])
+        cols = np.concatenate([e, m + hc, hr, m + nx + cr, m + cc, lam])
+        src = np.concatenate([nh + e, np.arange(nh), np.arange(nh), nh + m + np.arange(ncc),
+                              nh + m + np.arange(ncc), nh + m + ncc + np.arange(nc)])
+        constants = np.concatenate([np.ones(m), c.data, np.full(nc, -_KIRCHHOFF_SIGMA ** 2)])
+        size = m + nx + nc
+        order = np.lexsort((rows, cols))
+        indptr = np.concatenate([[0], np.cumsum(np.bincount(cols, minlength=size))])
+        return cls(h.indptr, h.indices, src[order], constants,
+                   rows[order].astype(np.int32), indptr.astype(np.int32), size)
+
+    def fits(self, h: sp.csr_matrix) -> bool:
+        """Whether ``h`` has the pattern this was made for."""
+        return ((h.indptr is self.h_indptr and h.indices is self.h_indices)
+                or (np.array_equal(h.indptr, self.h_indptr)
+                    and np.array_equal(h.indices, self.h_indices)))
+
+    def matrix(self, h: sp.csr_matrix) -> sp.csc_matrix:
+        """The augmented matrix of ``h``."""
+        data = np.concatenate([h.data, self.constants])[self.src]
+        return sp.csc_matrix((data, self.indices, self.indptr), shape=(self.size, self.size))
+
+
 class _ScaledLU:
     """Solves with the augmented matrix ``M`` from the LU of ``D M D``.
 
@@ -2068,6 +2156,12 @@ class _ScaledLU:
         b = np.zeros((len(self.d), len(rows)))
         b[rows, np.arange(len(rows))] = 1.0
         return self.solve(b)[rows, np.arange(len(rows))]
+
+
+def _complex_bincount(index: np.ndarray, values: np.ndarray, size: int) -> np.ndarray:
+    """``out[index] += values`` for complex values (``np.add.at`` is ten times slower)."""
+    return (np.bincount(index, weights=values.real, minlength=size)
+            + 1j * np.bincount(index, weights=values.imag, minlength=size))
 
 
 def _real_sparse(a: sp.spmatrix) -> sp.csr_matrix:

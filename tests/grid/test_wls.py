@@ -471,3 +471,31 @@ def test_loads_no_feeder_could_carry_end_in_a_convergence_error(ieee123, truth12
     with pytest.raises(ConvergenceError, match=r"diverged at iteration \d+: a node voltage "
                                                 r"moved|did not converge in 30 iterations"):
         estimate_wls(ieee123, ms)
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_the_sparse_formulations_kept_patterns_give_scipys_matrices(seed: int) -> None:
+    import scipy.sparse as sp
+
+    rng = np.random.default_rng(seed)
+    m, nx, nc = 30, 50, 20
+    rows = rng.integers(0, m, 400)  # duplicates among them, summed as SciPy sums them
+    cols = rng.integers(0, nx, 400)
+    pattern = wls._CooPattern.of(rows, cols, (m, nx))
+    assert pattern.matches(rows, cols) and not pattern.matches(rows, cols[::-1])
+    c = sp.random(nc, nx, density=0.1, random_state=seed, format="csr")
+    aug = None
+    for _ in range(2):  # the same pattern with other values
+        vals = rng.standard_normal(400)
+        h = pattern.csr(vals)
+        expect = sp.csr_matrix((vals, (rows, cols)), shape=(m, nx))
+        np.testing.assert_allclose(h.toarray(), expect.toarray(), rtol=1e-15, atol=1e-15)
+        aug = aug or wls._AugmentedPattern.of(h, c)
+        assert aug.fits(h)
+        reg = sp.identity(nc) * -wls._KIRCHHOFF_SIGMA ** 2
+        ref = sp.bmat([[sp.identity(m), h, None], [h.T, None, c.T], [None, c, reg]])
+        got = aug.matrix(h)
+        assert got.has_sorted_indices
+        np.testing.assert_array_equal(got.toarray(), ref.toarray())
+    other = sp.csr_matrix((np.ones(3), ([0, 1, 2], [0, 1, 2])), shape=(m, nx))
+    assert not aug.fits(other)
