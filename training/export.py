@@ -3,8 +3,8 @@
 The exported graph takes the raw :class:`~grid.features.InputLayout` vector ``x`` of
 shape (batch, size) and gives ``vm_pu`` and ``va_deg`` of shape (batch, nodes), nodes in
 the feeder's order. The masks are baked in (every weight is its masked value; pruned
-weights are stored as zeros or, for pruned neurons, not at all) and so are the input and
-output normalisation. The manifest::
+weights are stored as zeros, or not at all where they lie outside a row block's window
+or belong to pruned neurons) and so are the input and output normalisation. The manifest::
 
     {"format": "dsse-p2n2/1", "feeder", "feeder_sha256", "arch", "scenario",
      "inputs": [per measurement: id, type, bus, features, defaults, mean, std, ...],
@@ -61,6 +61,124 @@ class _BakedLinear(nn.Module):
         return F.linear(x, self.weight, self.bias)
 
 
+BLOCK_OVERHEAD_WEIGHTS = 16384
+"""What one more row block must save in stored weights to be worth its slice and product.
+
+A one-snapshot inference on the CPU reads every stored weight once, and a network of
+IEEE 123's size (2.7 MB of weights) does not stay in a core's L2 cache, so each weight
+stored costs time; each block costs onnxruntime a slice and a product. Measured on the
+shipped IEEE 123 network (alternating rounds of 3,000 inferences, median ratios to the
+chunks as trained): 4,096 gave 0.91, 8,192 0.89, 16,384 0.84-0.86, 32,768 0.93."""
+
+
+def row_blocks(nonzero: np.ndarray, overhead: float = BLOCK_OVERHEAD_WEIGHTS,
+               max_rows: int = 512) -> list[tuple[int, int, int, int]]:
+    """Contiguous row blocks of a sparse weight, and the column window each reads.
+
+    The blocks minimise the weights stored (each block's rows times its window) plus
+    ``overhead`` per block: dynamic programming over the row boundaries, blocks of at
+    most ``max_rows`` rows. A row without nonzeros widens no window.
+
+    Args:
+        nonzero: (rows, cols) bool, where the weight can be nonzero.
+        overhead: the cost of one more block, in stored weights.
+        max_rows: the longest block considered.
+
+    Returns:
+        ``(r0, r1, c0, c1)`` per block, in row order, covering every row once.
+    """
+    rows, cols = nonzero.shape
+    if rows == 0:
+        return []
+    any_row = nonzero.any(axis=1)
+    first = np.where(any_row, nonzero.argmax(axis=1), cols)
+    last = np.where(any_row, cols - 1 - nonzero[:, ::-1].argmax(axis=1), -1)
+    best = np.full(rows + 1, np.inf)
+    best[0] = 0.0
+    start = np.zeros(rows + 1, dtype=int)
+    for j in range(1, rows + 1):
+        i0 = max(0, j - max_rows)
+        starts = np.arange(j - 1, i0 - 1, -1)  # the block (i, j) for each i, nearest first
+        lo = np.minimum.accumulate(first[starts])
+        hi = np.maximum.accumulate(last[starts])
+        cost = best[starts] + (j - starts) * np.maximum(hi - lo + 1, 1) + overhead
+        k = int(np.argmin(cost))
+        best[j], start[j] = cost[k], starts[k]
+    blocks = []
+    j = rows
+    while j > 0:
+        i = int(start[j])
+        lo, hi = int(first[i:j].min()), int(last[i:j].max())
+        blocks.append((i, j, *((lo, hi + 1) if hi >= lo else (0, 1))))
+        j = i
+    return blocks[::-1]
+
+
+class _BlockLinear(nn.Module):
+    """A baked linear layer applied as row blocks, each to the window of inputs it reads.
+
+    What it saves: the zeros outside each block's window are neither stored nor read
+    (:data:`BLOCK_OVERHEAD_WEIGHTS`). Each output is the same sum of the same nonzero
+    products.
+    """
+
+    def __init__(self, weight: torch.Tensor, bias: torch.Tensor | None,
+                 overhead: float = BLOCK_OVERHEAD_WEIGHTS) -> None:
+        super().__init__()
+        w = weight.detach()
+        self.in_features = int(w.shape[1])
+        self.windows: list[tuple[int, int]] = []
+        self.blocks = nn.ModuleList()
+        for r0, r1, c0, c1 in row_blocks((w != 0).numpy(), overhead):
+            self.windows.append((c0, c1))
+            self.blocks.append(_BakedLinear(w[r0:r1, c0:c1],
+                                            None if bias is None else bias[r0:r1]))
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        parts = [lin(x if (c0, c1) == (0, self.in_features) else x[:, c0:c1])
+                 for lin, (c0, c1) in zip(self.blocks, self.windows, strict=True)]
+        return parts[0] if len(parts) == 1 else torch.cat(parts, dim=1)
+
+
+def _layer_weight(chunks: nn.ModuleList, windows: list[tuple[int, int]], width: int,
+                  ) -> tuple[torch.Tensor, torch.Tensor]:
+    """A hidden layer's chunks as one (rows, width) weight and its bias."""
+    ws, bs = [], []
+    for lin, (a, b) in zip(chunks, windows, strict=True):
+        w = torch.zeros(lin.weight.shape[0], width, dtype=lin.weight.dtype)
+        w[:, a:b] = lin.weight
+        ws.append(w)
+        bs.append(lin.bias)
+    return torch.cat(ws), torch.cat(bs)
+
+
+@torch.no_grad()
+def blocked(module: nn.Module, overhead: float = BLOCK_OVERHEAD_WEIGHTS) -> nn.Module:
+    """A baked network with its sparse layers stored as row blocks (changed in place).
+
+    The chunks of each hidden layer (cut as training laid the layer out) become one
+    weight, cut again by :func:`row_blocks`, and one activation; so are the input layer,
+    the readouts, the linear path, the boundary readout and the through readout. The
+    bridge is dense and stays as it is.
+
+    Returns:
+        ``module``.
+    """
+    for j, (chunks, windows) in enumerate(zip(module.hidden, module.hidden_windows,
+                                              strict=True)):
+        width = module.hidden_widths[j]
+        w, b = _layer_weight(chunks, windows, width)
+        module.hidden[j] = nn.ModuleList([_BlockLinear(w, b, overhead)])
+        module.hidden_windows[j] = [(0, width)]
+    for name in ("inp", "skip", "anchor", "through"):
+        lin = getattr(module, name)
+        if lin is not None:
+            setattr(module, name, _BlockLinear(lin.weight, lin.bias, overhead))
+    module.readout = nn.ModuleList([_BlockLinear(lin.weight, lin.bias, overhead)
+                                    for lin in module.readout])
+    return module
+
+
 def _effective(lin: nn.Module) -> tuple[torch.Tensor, torch.Tensor | None]:
     if isinstance(lin, MaskedLinear):
         return lin.effective_weight(), lin.bias
@@ -71,7 +189,8 @@ def _effective(lin: nn.Module) -> tuple[torch.Tensor, torch.Tensor | None]:
 def baked(model: PhysicsAwareNet) -> nn.Module:
     """A copy of the model whose layers are plain constants (what gets exported).
 
-    Masked weights are stored as their masked values, and the input scale ``1 / std`` is
+    Masked weights are stored as their masked values, in row blocks (:func:`blocked`),
+    and the input scale ``1 / std`` is
     folded into the layers that read the scaled inputs (the input layer, the linear path
     and the bridge's first half), which saves a pass over every batch. The centring
     ``x - mean`` stays a subtraction: folded into the biases as ``-W mean / std`` it
@@ -92,7 +211,7 @@ def baked(model: PhysicsAwareNet) -> nn.Module:
             setattr(mod, child_name, _BakedLinear(w, b))
     out.scale_inputs = False
     out.center_inputs = True
-    return out
+    return blocked(out)
 
 
 def package_version() -> str:

@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 import shutil
 from dataclasses import replace
+from itertools import pairwise
 
 import numpy as np
 import pytest
@@ -249,6 +250,64 @@ def test_onnx_export_matches_torch_and_manifest_shape(trained, tmp_path):
         assert np.array_equal(vm_1[0], vm_o[i]) and np.array_equal(va_1[0], va_o[i])
     vm_3, va_3 = sess.run(["vm_pu", "va_deg"], {"x": x[5:8]})
     assert np.array_equal(vm_3, vm_o[5:8]) and np.array_equal(va_3, va_o[5:8])
+
+
+def _banded(n: int, half: int) -> np.ndarray:
+    i = np.arange(n)
+    return np.abs(i[:, None] - i[None, :]) <= half
+
+
+def _with_empty_rows() -> np.ndarray:
+    m = _banded(40, 2)
+    m[10:25] = False
+    return m
+
+
+def _two_sides() -> np.ndarray:
+    m = np.zeros((60, 50), dtype=bool)
+    m[:30, :20] = _banded(30, 3)[:, :20]
+    m[30:, 25:] = _banded(30, 4)[:, :25]
+    m[:, -1] = True  # every row reads one column far away (a PMU's)
+    return m
+
+
+@pytest.mark.parametrize("mask", [
+    _banded(50, 3), _with_empty_rows(), _two_sides(), np.zeros((7, 9), dtype=bool),
+    np.ones((12, 5), dtype=bool), np.eye(1, 30, 29, dtype=bool)],
+    ids=["banded", "empty-rows", "two-sides", "all-zero", "dense", "one-row"])
+@pytest.mark.parametrize("overhead", [0.0, 16.0, 1e9])
+def test_row_blocks_cover_every_row_and_every_nonzero(mask: np.ndarray, overhead: float):
+    from training.export import row_blocks
+
+    blocks = row_blocks(mask, overhead)
+    assert blocks[0][0] == 0 and blocks[-1][1] == mask.shape[0]
+    assert all(a[1] == b[0] for a, b in pairwise(blocks))  # contiguous, in order
+    kept = np.zeros_like(mask)
+    for r0, r1, c0, c1 in blocks:
+        assert r1 > r0 and 0 <= c0 < c1 <= mask.shape[1]
+        kept[r0:r1, c0:c1] = True
+    assert not (mask & ~kept).any()  # no nonzero falls outside its block's window
+    stored = sum((r1 - r0) * (c1 - c0) for r0, r1, c0, c1 in blocks)
+    if overhead >= 1e9:
+        assert len(blocks) == 1
+    if overhead == 0.0:  # free blocks: nothing stored beyond each row's own span
+        spans = [np.flatnonzero(r) for r in mask]
+        assert stored == sum(max(s[-1] - s[0] + 1, 1) if s.size else 1 for s in spans)
+
+
+def test_the_exported_graph_stores_the_blocks_not_the_masks(trained, tmp_path):
+    import onnx
+    from onnx import numpy_helper
+
+    from training.export import export_onnx
+
+    path = export_onnx(trained.model, tmp_path / "m.onnx")
+    graph = onnx.load(str(path)).graph
+    stored = sum(numpy_helper.to_array(t).size for t in graph.initializer
+                 if len(t.dims) == 2)
+    dense = sum(lay.mask.numel() for lay in trained.model.masked_layers())
+    nonzero = sum(int(lay.mask.sum()) for lay in trained.model.masked_layers())
+    assert nonzero < stored < dense
 
 
 def test_manifest_layout_serves_a_snapshot_like_training(trained, tmp_path):
