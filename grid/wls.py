@@ -1820,7 +1820,9 @@ class SparseWlsEstimator(WlsEstimator):
             if lu is None or n_fac < 2 or step > _CHORD_STEP_PU or step > 0.05 * prev_step:
                 lu = self._factor_kkt(h, check=it == 1)
                 n_fac += 1
-            dx = lu.step(r, -(self.c_real @ x))
+                dx = lu.step(r, -(self.c_real @ x))
+            else:  # the kept factor's Jacobian, this point's gradient
+                dx = lu.gradient_step(h.T @ r, -(self.c_real @ x))
             if not np.isfinite(dx).all():
                 raise ConvergenceError(f"WLS diverged at iteration {it}")
             x += dx
@@ -2145,6 +2147,18 @@ class _ScaledLU:
         """The Gauss-Newton step: least squares ``H dx ~ r`` subject to ``C dx = c_rhs``."""
         b = np.zeros(len(self.d))
         b[:self.m] = r
+        b[self.m + self.nx:] = c_rhs
+        return self.solve(b)[self.m:self.m + self.nx]
+
+    def gradient_step(self, g: np.ndarray, c_rhs: np.ndarray) -> np.ndarray:
+        """The step ``H^T H dx = g`` subject to ``C dx = c_rhs``, ``H`` the factor's.
+
+        For a gradient ``g = H'^T r`` of another point's Jacobian ``H'`` (a chord step):
+        its fixed point is that of Gauss-Newton, where :meth:`step` would converge to the
+        least squares of the kept Jacobian.
+        """
+        b = np.zeros(len(self.d))
+        b[self.m:self.m + self.nx] = -g
         b[self.m + self.nx:] = c_rhs
         return self.solve(b)[self.m:self.m + self.nx]
 

@@ -499,3 +499,25 @@ def test_the_sparse_formulations_kept_patterns_give_scipys_matrices(seed: int) -
         np.testing.assert_array_equal(got.toarray(), ref.toarray())
     other = sp.csr_matrix((np.ones(3), ([0, 1, 2], [0, 1, 2])), shape=(m, nx))
     assert not aug.fits(other)
+
+
+@pytest.mark.parametrize("seed", [3, 4])
+def test_sparse_chord_steps_converge_to_the_gauss_newton_point(ieee123, truth123, seed,
+                                                               monkeypatch):
+    """Steps on a kept factor use this point's gradient: the answer is Gauss-Newton's."""
+    plan = make_plan(ieee123, load_scenario("1"))
+    ms = snapshot(plan, truth123, 2, np.random.default_rng(seed))
+    factorizations = []
+    factor = wls.SparseWlsEstimator._factor_kkt
+
+    def counted(self, h, check):
+        factorizations.append(1)
+        return factor(self, h, check)
+
+    monkeypatch.setattr(wls.SparseWlsEstimator, "_factor_kkt", counted)
+    chord = estimate_wls(ieee123, ms, formulation="sparse")
+    assert len(factorizations) < chord.wls.iterations  # some steps kept the factor
+    monkeypatch.setattr(wls, "_CHORD_STEP_PU", 0.0)  # a new factor at every step
+    fresh = estimate_wls(ieee123, ms, formulation="sparse")
+    np.testing.assert_allclose(chord.vm_pu, fresh.vm_pu, rtol=0, atol=1e-8)  # the tolerance
+    np.testing.assert_allclose(chord.va_deg, fresh.va_deg, rtol=0, atol=1e-6)
