@@ -780,6 +780,10 @@ class WlsEstimator:
         f = self.feeder
         problems: list[str] = []
         out = _Rows()
+        load_buses = {ld.bus for ld in f.loads}
+        load_position: dict[int, int] = {}
+        for i, ld in enumerate(f.loads):
+            load_position.setdefault(id(ld), i)
         for k, m in enumerate(layout):
             if m.kind in ("voltage_phasor", "voltage_magnitude"):
                 node = f.node_index.get(f"{m.bus}.{m.phase}")
@@ -799,7 +803,7 @@ class WlsEstimator:
             elif m.kind == "zero_injection":
                 if str(m.bus) not in f.bus_nodes:
                     problems.append(f"measurement {m.id!r}: unknown bus {m.bus!r}")
-                elif str(m.bus) == f.source_bus or any(ld.bus == m.bus for ld in f.loads):
+                elif str(m.bus) == f.source_bus or m.bus in load_buses:
                     problems.append(f"measurement {m.id!r}: bus {m.bus} has a load or the "
                                     "source, it cannot be a zero-injection bus")
                 else:
@@ -810,7 +814,7 @@ class WlsEstimator:
                     problems.append(f"measurement {m.id!r}: unknown load {m.element!r}")
                 else:
                     out.power_meas.append(k)
-                    out.power_load.append(f.loads.index(ld))
+                    out.power_load.append(load_position[id(ld)])
             elif m.kind in DISCRETE_KINDS:
                 continue  # the state: already in the admittance this estimator uses
             else:
@@ -1639,22 +1643,27 @@ class SparseWlsEstimator(WlsEstimator):
         ys = sp.csr_matrix((np.concatenate(vv), (np.concatenate(ii), np.concatenate(jj))),
                            shape=(net.n, net.n))
         _n, label = connected_components(abs(ys) > 0, directed=False)
-        ti, tj, tv = list(range(len(cons))), list(range(len(cons))), [1.0 + 0j] * len(cons)
         touched = np.flatnonzero(np.asarray(abs(ys).sum(axis=1)).ravel() > 0)
+        local = np.full(net.n, -1)
+        local[touched] = np.arange(len(touched))
+        dense = ys[touched][:, touched].toarray()  # the stiff elements' nodes only
+        keep = np.ones(len(cons), dtype=bool)  # identity rows that stay
+        ti, tj, tv = [], [], []
         for c in np.unique(label[touched]):
             members = touched[label[touched] == c]
             rows = members[row_of[members] >= 0]
             if len(rows) < 2:
                 continue
-            u = np.linalg.svd(ys[rows][:, members].toarray())[0]
-            for r in rows:  # the block's identity entries, replaced by the rotation
-                tv[row_of[r]] = 0.0
-            for k in range(len(rows)):
-                for j, r in enumerate(rows):
-                    ti.append(int(row_of[rows[k]]))
-                    tj.append(int(row_of[r]))
-                    tv.append(complex(np.conj(u[j, k])))
-        return sp.csr_matrix((tv, (ti, tj)), shape=(len(cons), len(cons)))
+            u = np.linalg.svd(dense[np.ix_(local[rows], local[members])])[0]
+            r_rows = row_of[rows]
+            keep[r_rows] = False  # the block's identity entries, replaced by the rotation
+            ti.append(np.repeat(r_rows, len(rows)))  # row k of the block, then its columns
+            tj.append(np.tile(r_rows, len(rows)))
+            tv.append(np.conj(u[:len(rows), :len(rows)]).T.ravel())
+        eye = np.flatnonzero(keep)
+        return sp.csr_matrix((np.concatenate([np.ones(len(eye), dtype=complex), *tv]),
+                              (np.concatenate([eye, *ti]), np.concatenate([eye, *tj]))),
+                             shape=(len(cons), len(cons)))
 
     # --- rows -------------------------------------------------------------------------------
 
