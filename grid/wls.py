@@ -186,6 +186,14 @@ _AUG_PIVOT_TOL = 1e-18  # a smaller pivot of the equilibrated augmented LU: exam
 # Newton's steps shrink about quadratically, so the kept gain (used for the covariances
 # too) is that of a point within the next, much smaller, step of the solution.
 _CHORD_STEP_PU = 1e-4
+# The sparse formulation keeps its factor while each step shrinks at least this much: a
+# new SuperLU factorization costs some five chord steps there, and on stiff feeders Gauss-
+# Newton itself converges linearly near the answer (the IEEE 123 field feeder: 8.7e-5,
+# then 1.2e-5 on the kept factor, 1.2e-5 again on a new one), so a new factor seldom buys
+# a step. 0.05 cost the field feeder 19.5 ms a known-state snapshot, 0.25 14.3 ms
+# (European LV: 422 and 295 ms); the answer is the same (chord steps take the current
+# gradient).
+_SPARSE_CHORD_CONTRACTION = 0.25
 # the structured gain is kept once the update is below this (its rate is its own: what it
 # leaves out, not how far its point is from the answer)
 _STRUCTURED_KEEP_PU = 1e-3
@@ -1826,7 +1834,8 @@ class SparseWlsEstimator(WlsEstimator):
         nv2 = 2 * self.net.n
         for it in range(1, opts.max_iterations + 1):
             h, r = self._rows(x.view(complex), snap, weight)
-            if lu is None or n_fac < 2 or step > _CHORD_STEP_PU or step > 0.05 * prev_step:
+            if (lu is None or n_fac < 2 or step > _CHORD_STEP_PU
+                    or step > _SPARSE_CHORD_CONTRACTION * prev_step):
                 lu = self._factor_kkt(h, check=it == 1)
                 n_fac += 1
                 dx = lu.step(r, -(self.c_real @ x))
