@@ -1,4 +1,7 @@
-"""Compiled kernels of the structured WLS gain (:class:`grid.wls._StructuredGain`).
+"""Compiled kernels of the WLS estimators.
+
+The structured gain's (:class:`grid.wls._StructuredGain`), and the sparse formulation's
+rows and equilibration (:class:`grid.wls.SparseWlsEstimator`).
 
 Each kernel replaces a few dozen small NumPy operations on arrays of a few hundred
 entries, whose call overhead, not their arithmetic, was most of a snapshot's time.
@@ -1038,3 +1041,227 @@ def ruiz_equilibrated(indptr: np.ndarray, indices: np.ndarray, data: np.ndarray,
         for p in range(indptr[j], indptr[j + 1]):
             out[p] = data[p] * d[indices[p]] * d[j]
     return d, out
+
+
+@njit(cache=True, nogil=True)
+def sparse_rows(u: np.ndarray, weight: np.ndarray, nnz: int,
+                lin_i: np.ndarray, lin_j: np.ndarray, lin_c: np.ndarray, n_lin: int,
+                beta: np.ndarray, s_along: np.ndarray, s_across: np.ndarray,
+                z_along: np.ndarray,
+                pw_el: np.ndarray, pw_row: np.ndarray, el_from: np.ndarray, el_to: np.ndarray,
+                el_cols: np.ndarray, pq_target: np.ndarray, pq_scale: np.ndarray,
+                vm_node: np.ndarray, vm_target: np.ndarray, vm_scale: np.ndarray,
+                split_a: np.ndarray, split_b: np.ndarray, split_k: np.ndarray,
+                structural_sigma: float
+                ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """The sparse formulation's whitened Jacobian (COO) and residual at ``u``.
+
+    :meth:`grid.wls.SparseWlsEstimator._rows`: phasor rows, power rows (``dS = conj(I)
+    dU + U conj(dI)`` of each measured load's elements), magnitude rows and the phase
+    splits' rows ``S_a g(|U_b|) - S_b g(|U_a|)``, in that order, each row's entries in
+    a fixed order, so the entries' places are the same at every call.
+    """
+    nl0 = 2 * n_lin
+    npw = pq_target.shape[0]
+    nv = vm_node.shape[0]
+    k2 = split_a.shape[0]
+    n_rows = nl0 + 2 * npw + nv + 2 * k2
+    rr = np.empty(nnz, dtype=np.int64)
+    cc = np.empty(nnz, dtype=np.int64)
+    vv = np.empty(nnz)
+    res = np.empty(n_rows)
+    p = 0
+    # phasor rows: four entries per coefficient, in four groups
+    ne_lin = lin_i.shape[0]
+    c = np.empty(ne_lin, dtype=np.complex128)
+    for e in range(ne_lin):
+        c[e] = beta[lin_i[e]] * lin_c[e]
+    for g in range(4):
+        for e in range(ne_lin):
+            i, j = lin_i[e], lin_j[e]
+            sa = s_along[i] * weight[2 * i]
+            sx = s_across[i] * weight[2 * i + 1]
+            rr[p] = 2 * i + (g >> 1)
+            cc[p] = 2 * j + (g & 1)
+            if g == 0:
+                vv[p] = c[e].real * sa
+            elif g == 1:
+                vv[p] = -c[e].imag * sa
+            elif g == 2:
+                vv[p] = c[e].imag * sx
+            else:
+                vv[p] = c[e].real * sx
+            p += 1
+    lin_re = np.zeros(n_lin)
+    lin_im = np.zeros(n_lin)
+    for e in range(ne_lin):
+        z = c[e] * u[lin_j[e]]
+        lin_re[lin_i[e]] += z.real
+        lin_im[lin_i[e]] += z.imag
+    for i in range(n_lin):
+        w0, w1 = weight[2 * i], weight[2 * i + 1]
+        res[2 * i] = z_along[i] * w0 - lin_re[i] * s_along[i] * w0
+        res[2 * i + 1] = -lin_im[i] * s_across[i] * w1
+    # power rows
+    off = nl0
+    if npw:
+        p = _element_rows(u, pw_el, el_from, el_to, el_cols, pw_row, off, weight, pq_scale,
+                          rr, cc, vv, p)
+        s_re = np.zeros(npw)
+        s_im = np.zeros(npw)
+        for e in range(pw_el.shape[0]):
+            vol, cur = _element_vi(u, pw_el[e], el_from, el_to, el_cols)
+            s = vol * np.conj(cur)
+            s_re[pw_row[e]] += s.real
+            s_im[pw_row[e]] += s.imag
+        for k in range(npw):
+            res[off + 2 * k] = (pq_target[k, 0] - s_re[k]) * (pq_scale[k, 0] * weight[off + 2 * k])
+            res[off + 2 * k + 1] = ((pq_target[k, 1] - s_im[k])
+                                    * (pq_scale[k, 1] * weight[off + 2 * k + 1]))
+        off += 2 * npw
+    # magnitude rows
+    for g in range(2):
+        for k in range(nv):
+            vn = u[vm_node[k]]
+            va = max(abs(vn), 1e-12)
+            sc_v = vm_scale[k] * weight[off + k]
+            rr[p] = off + k
+            cc[p] = 2 * vm_node[k] + g
+            vv[p] = (vn.real / va if g == 0 else vn.imag / va) * sc_v
+            p += 1
+    for k in range(nv):
+        vn = u[vm_node[k]]
+        res[off + k] = (vm_target[k] - max(abs(vn), 1e-12)) * (vm_scale[k] * weight[off + k])
+    off += nv
+    # phase splits
+    if k2:
+        p = _split_rows(u, weight[off:], off, split_a, split_b, split_k, structural_sigma,
+                        el_from, el_to, el_cols, rr, cc, vv, res, p)
+    return rr[:p], cc[:p], vv[:p], res
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _element_vi(u: np.ndarray, el: int, el_from: np.ndarray, el_to: np.ndarray,
+                el_cols: np.ndarray) -> tuple[complex, complex]:
+    a, b = el_from[el], el_to[el]
+    vol = u[a] - (u[b] if b >= 0 else 0.0)
+    return vol, u[el_cols[el]]
+
+
+@njit(cache=True, nogil=True)
+def _element_dq(vol: complex, cur: complex, g: int) -> tuple[float, float]:
+    """(dP, dQ) of an element's power on its column group ``g`` (see ``_element_col``)."""
+    ir, ii, ur, ui = cur.real, cur.imag, vol.real, vol.imag
+    if g == 0:
+        return ir, -ii
+    if g == 1:
+        return ii, ir
+    if g == 2:
+        return -ir, ii
+    if g == 3:
+        return -ii, -ir
+    if g == 4:
+        return ur, ui
+    return ui, -ur
+
+
+@njit(cache=True, nogil=True)
+def _element_col(el: int, g: int, el_from: np.ndarray, el_to: np.ndarray,
+                 el_cols: np.ndarray) -> int:
+    """Column group ``g`` of an element: V_a (re, im), V_b (re, im), I (re, im); -1: none."""
+    if g < 2:
+        return 2 * el_from[el] + g
+    if g < 4:
+        b = el_to[el]
+        return 2 * b + g - 2 if b >= 0 else -1
+    return 2 * el_cols[el] + g - 4
+
+
+@njit(cache=True, nogil=True)
+def _element_rows(u: np.ndarray, els: np.ndarray, el_from: np.ndarray, el_to: np.ndarray,
+                  el_cols: np.ndarray, row: np.ndarray, off: int, weight: np.ndarray,
+                  pq_scale: np.ndarray, rr: np.ndarray, cc: np.ndarray, vv: np.ndarray,
+                  p: int) -> int:
+    """The power rows' entries: per column group, every element's P entry, then its Q."""
+    for g in range(6):
+        for q in range(2):
+            for e in range(els.shape[0]):
+                el = els[e]
+                col = _element_col(el, g, el_from, el_to, el_cols)
+                if col < 0:
+                    continue
+                vol, cur = _element_vi(u, el, el_from, el_to, el_cols)
+                dp, dq = _element_dq(vol, cur, g)
+                k = row[e]
+                rr[p] = off + 2 * k + q
+                cc[p] = col
+                vv[p] = (dp if q == 0 else dq) * (pq_scale[k, q] * weight[off + 2 * k + q])
+                p += 1
+    return p
+
+
+@njit(cache=True, nogil=True)
+def _split_rows(u: np.ndarray, w: np.ndarray, off: int, split_a: np.ndarray,
+                split_b: np.ndarray, split_k: np.ndarray, sigma: float, el_from: np.ndarray,
+                el_to: np.ndarray, el_cols: np.ndarray, rr: np.ndarray, cc: np.ndarray,
+                vv: np.ndarray, res: np.ndarray, p: int) -> int:
+    """Rows ``F = S_a g(|U_b|) - S_b g(|U_a|)`` (P and Q) of the phase splits."""
+    k2 = split_a.shape[0]
+    pq = np.empty((2, k2, 2))  # each side's element power (P, Q)
+    absu = np.empty((2, k2))
+    gx = np.empty((2, k2, 2))  # |U| ** k
+    dgx = np.empty((2, k2, 2))  # k |U| ** (k - 1)
+    for side in range(2):
+        els = split_a if side == 0 else split_b
+        for e in range(k2):
+            vol, cur = _element_vi(u, els[e], el_from, el_to, el_cols)
+            s = vol * np.conj(cur)
+            pq[side, e, 0] = s.real
+            pq[side, e, 1] = s.imag
+            a = max(abs(vol), 1e-12)
+            absu[side, e] = a
+            for q in range(2):
+                kx = split_k[e, q]
+                gx[side, e, q] = a ** kx
+                dgx[side, e, q] = kx * a ** (kx - 1)
+    for side in range(2):
+        els = split_a if side == 0 else split_b
+        # dS part: S_a's derivative times g(|U_b|), S_b's times -g(|U_a|)
+        for g in range(6):
+            for q in range(2):
+                for e in range(k2):
+                    el = els[e]
+                    col = _element_col(el, g, el_from, el_to, el_cols)
+                    if col < 0:
+                        continue
+                    vol, cur = _element_vi(u, el, el_from, el_to, el_cols)
+                    dp, dq = _element_dq(vol, cur, g)
+                    coef = gx[1, e, q] if side == 0 else -gx[0, e, q]
+                    rr[p] = off + 2 * e + q
+                    cc[p] = col
+                    vv[p] = (dp if q == 0 else dq) * coef * (w[2 * e + q] / sigma)
+                    p += 1
+        # d|U| part: (Ur dUr + Ui dUi) / |U| on node a, minus on node b
+        for g in range(4):
+            for q in range(2):
+                for e in range(k2):
+                    el = els[e]
+                    col = _element_col(el, g, el_from, el_to, el_cols)
+                    if col < 0:
+                        continue
+                    vol, _cur = _element_vi(u, el, el_from, el_to, el_cols)
+                    a = absu[side, e]
+                    val = vol.real / a if g % 2 == 0 else vol.imag / a
+                    if g >= 2:
+                        val = -val
+                    other = ((-pq[1, e, q]) * dgx[0, e, q] if side == 0
+                             else pq[0, e, q] * dgx[1, e, q])
+                    rr[p] = off + 2 * e + q
+                    cc[p] = col
+                    vv[p] = val * other * (w[2 * e + q] / sigma)
+                    p += 1
+    for e in range(k2):
+        for q in range(2):
+            fs = pq[0, e, q] * gx[1, e, q] - pq[1, e, q] * gx[0, e, q]
+            res[off + 2 * e + q] = -(fs * (w[2 * e + q] / sigma))
+    return p
