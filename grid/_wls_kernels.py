@@ -1178,6 +1178,22 @@ def _element_col(el: int, g: int, el_from: np.ndarray, el_to: np.ndarray,
 
 
 @njit(cache=True, nogil=True)
+def _element_entry(u: np.ndarray, el: int, g: int, q: int, el_from: np.ndarray,
+                   el_to: np.ndarray, el_cols: np.ndarray) -> tuple[int, float, complex]:
+    """(column, derivative, voltage) of an element's power in column group ``g``.
+
+    The derivative is of P (``q`` 0) or Q (``q`` 1); the column is -1 where the element
+    has none in the group (no node b).
+    """
+    col = _element_col(el, g, el_from, el_to, el_cols)
+    if col < 0:
+        return -1, 0.0, 0j
+    vol, cur = _element_vi(u, el, el_from, el_to, el_cols)
+    dp, dq = _element_dq(vol, cur, g)
+    return col, (dp if q == 0 else dq), vol
+
+
+@njit(cache=True, nogil=True)
 def _element_rows(u: np.ndarray, els: np.ndarray, el_from: np.ndarray, el_to: np.ndarray,
                   el_cols: np.ndarray, row: np.ndarray, off: int, weight: np.ndarray,
                   pq_scale: np.ndarray, rr: np.ndarray, cc: np.ndarray, vv: np.ndarray,
@@ -1186,16 +1202,13 @@ def _element_rows(u: np.ndarray, els: np.ndarray, el_from: np.ndarray, el_to: np
     for g in range(6):
         for q in range(2):
             for e in range(els.shape[0]):
-                el = els[e]
-                col = _element_col(el, g, el_from, el_to, el_cols)
+                col, d, _vol = _element_entry(u, els[e], g, q, el_from, el_to, el_cols)
                 if col < 0:
                     continue
-                vol, cur = _element_vi(u, el, el_from, el_to, el_cols)
-                dp, dq = _element_dq(vol, cur, g)
                 k = row[e]
                 rr[p] = off + 2 * k + q
                 cc[p] = col
-                vv[p] = (dp if q == 0 else dq) * (pq_scale[k, q] * weight[off + 2 * k + q])
+                vv[p] = d * (pq_scale[k, q] * weight[off + 2 * k + q])
                 p += 1
     return p
 
@@ -1226,39 +1239,23 @@ def _split_rows(u: np.ndarray, w: np.ndarray, off: int, split_a: np.ndarray,
                 dgx[side, e, q] = kx * a ** (kx - 1)
     for side in range(2):
         els = split_a if side == 0 else split_b
-        # dS part: S_a's derivative times g(|U_b|), S_b's times -g(|U_a|)
         for g in range(6):
             for q in range(2):
                 for e in range(k2):
-                    el = els[e]
-                    col = _element_col(el, g, el_from, el_to, el_cols)
+                    col, d, vol = _element_entry(u, els[e], g, q, el_from, el_to, el_cols)
                     if col < 0:
                         continue
-                    vol, cur = _element_vi(u, el, el_from, el_to, el_cols)
-                    dp, dq = _element_dq(vol, cur, g)
-                    coef = gx[1, e, q] if side == 0 else -gx[0, e, q]
+                    # dS: S_a's derivative times g(|U_b|), S_b's times -g(|U_a|)
+                    val = d * (gx[1, e, q] if side == 0 else -gx[0, e, q])
+                    if g < 4:  # d|U| = (Ur dUr + Ui dUi) / |U| on node a, minus on node b
+                        du = (vol.real if g % 2 == 0 else vol.imag) / absu[side, e]
+                        if g >= 2:
+                            du = -du
+                        val += du * ((-pq[1, e, q]) * dgx[0, e, q] if side == 0
+                                     else pq[0, e, q] * dgx[1, e, q])
                     rr[p] = off + 2 * e + q
                     cc[p] = col
-                    vv[p] = (dp if q == 0 else dq) * coef * (w[2 * e + q] / sigma)
-                    p += 1
-        # d|U| part: (Ur dUr + Ui dUi) / |U| on node a, minus on node b
-        for g in range(4):
-            for q in range(2):
-                for e in range(k2):
-                    el = els[e]
-                    col = _element_col(el, g, el_from, el_to, el_cols)
-                    if col < 0:
-                        continue
-                    vol, _cur = _element_vi(u, el, el_from, el_to, el_cols)
-                    a = absu[side, e]
-                    val = vol.real / a if g % 2 == 0 else vol.imag / a
-                    if g >= 2:
-                        val = -val
-                    other = ((-pq[1, e, q]) * dgx[0, e, q] if side == 0
-                             else pq[0, e, q] * dgx[1, e, q])
-                    rr[p] = off + 2 * e + q
-                    cc[p] = col
-                    vv[p] = val * other * (w[2 * e + q] / sigma)
+                    vv[p] = val * (w[2 * e + q] / sigma)
                     p += 1
     for e in range(k2):
         for q in range(2):

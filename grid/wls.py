@@ -1619,9 +1619,9 @@ class SparseWlsEstimator(WlsEstimator):
             np.repeat(self.lin_meas, 2), np.repeat(self.power_meas, 2), self.vm_meas,
             np.full(2 * len(split_a), -1)]).astype(int)
         # the Jacobian's entries at most: four a phasor coefficient, twelve a measured
-        # element, two a magnitude, forty a phase split
+        # element, two a magnitude, twenty-four a phase split
         self._rows_capacity = (4 * len(self.lin_i) + 12 * len(self.pw_el)
-                               + 2 * len(self.vm_node) + 40 * len(split_a))
+                               + 2 * len(self.vm_node) + 24 * len(split_a))
 
     def _stiff_rotation(self, cons: np.ndarray) -> sp.csr_matrix:
         """A unitary recombination of the Kirchhoff rows that isolates stiff admittances.
