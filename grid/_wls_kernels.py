@@ -1105,15 +1105,18 @@ def sparse_rows(u: np.ndarray, weight: np.ndarray, nnz: int,
     # power rows
     off = nl0
     if npw:
-        p = _element_rows(u, pw_el, el_from, el_to, el_cols, pw_row, off, weight, pq_scale,
-                          rr, cc, vv, p)
+        n_el = pw_el.shape[0]
+        vol = np.empty(n_el, dtype=np.complex128)
+        cur = np.empty(n_el, dtype=np.complex128)
         s_re = np.zeros(npw)
         s_im = np.zeros(npw)
-        for e in range(pw_el.shape[0]):
-            vol, cur = _element_vi(u, pw_el[e], el_from, el_to, el_cols)
-            s = vol * np.conj(cur)
+        for e in range(n_el):
+            vol[e], cur[e] = _element_vi(u, pw_el[e], el_from, el_to, el_cols)
+            s = vol[e] * np.conj(cur[e])
             s_re[pw_row[e]] += s.real
             s_im[pw_row[e]] += s.imag
+        p = _element_rows(pw_el, vol, cur, el_from, el_to, el_cols, pw_row, off, weight,
+                          pq_scale, rr, cc, vv, p)
         for k in range(npw):
             res[off + 2 * k] = (pq_target[k, 0] - s_re[k]) * (pq_scale[k, 0] * weight[off + 2 * k])
             res[off + 2 * k + 1] = ((pq_target[k, 1] - s_im[k])
@@ -1178,31 +1181,34 @@ def _element_col(el: int, g: int, el_from: np.ndarray, el_to: np.ndarray,
 
 
 @njit(cache=True, nogil=True)
-def _element_entry(u: np.ndarray, el: int, g: int, q: int, el_from: np.ndarray,
-                   el_to: np.ndarray, el_cols: np.ndarray) -> tuple[int, float, complex]:
-    """(column, derivative, voltage) of an element's power in column group ``g``.
+def _element_entry(el: int, vol: complex, cur: complex, g: int, q: int,
+                   el_from: np.ndarray, el_to: np.ndarray, el_cols: np.ndarray
+                   ) -> tuple[int, float]:
+    """(column, derivative) of an element's power in column group ``g``.
 
-    The derivative is of P (``q`` 0) or Q (``q`` 1); the column is -1 where the element
-    has none in the group (no node b).
+    The derivative is of P (``q`` 0) or Q (``q`` 1) at the element's voltage and current;
+    the column is -1 where the element has none in the group (no node b).
     """
     col = _element_col(el, g, el_from, el_to, el_cols)
     if col < 0:
-        return -1, 0.0, 0j
-    vol, cur = _element_vi(u, el, el_from, el_to, el_cols)
+        return -1, 0.0
     dp, dq = _element_dq(vol, cur, g)
-    return col, (dp if q == 0 else dq), vol
+    return col, (dp if q == 0 else dq)
 
 
 @njit(cache=True, nogil=True)
-def _element_rows(u: np.ndarray, els: np.ndarray, el_from: np.ndarray, el_to: np.ndarray,
-                  el_cols: np.ndarray, row: np.ndarray, off: int, weight: np.ndarray,
-                  pq_scale: np.ndarray, rr: np.ndarray, cc: np.ndarray, vv: np.ndarray,
-                  p: int) -> int:
-    """The power rows' entries: per column group, every element's P entry, then its Q."""
+def _element_rows(els: np.ndarray, vol: np.ndarray, cur: np.ndarray, el_from: np.ndarray,
+                  el_to: np.ndarray, el_cols: np.ndarray, row: np.ndarray, off: int,
+                  weight: np.ndarray, pq_scale: np.ndarray, rr: np.ndarray, cc: np.ndarray,
+                  vv: np.ndarray, p: int) -> int:
+    """The power rows' entries: per column group, every element's P entry, then its Q.
+
+    ``vol``, ``cur``: each of ``els``'s voltage and current.
+    """
     for g in range(6):
         for q in range(2):
             for e in range(els.shape[0]):
-                col, d, _vol = _element_entry(u, els[e], g, q, el_from, el_to, el_cols)
+                col, d = _element_entry(els[e], vol[e], cur[e], g, q, el_from, el_to, el_cols)
                 if col < 0:
                     continue
                 k = row[e]
@@ -1220,18 +1226,20 @@ def _split_rows(u: np.ndarray, w: np.ndarray, off: int, split_a: np.ndarray,
                 vv: np.ndarray, res: np.ndarray, p: int) -> int:
     """Rows ``F = S_a g(|U_b|) - S_b g(|U_a|)`` (P and Q) of the phase splits."""
     k2 = split_a.shape[0]
-    pq = np.empty((2, k2, 2))  # each side's element power (P, Q)
+    vol = np.empty((2, k2), dtype=np.complex128)  # each side's element voltage
+    cur = np.empty((2, k2), dtype=np.complex128)  # and current
+    pq = np.empty((2, k2, 2))  # and power (P, Q)
     absu = np.empty((2, k2))
     gx = np.empty((2, k2, 2))  # |U| ** k
     dgx = np.empty((2, k2, 2))  # k |U| ** (k - 1)
     for side in range(2):
         els = split_a if side == 0 else split_b
         for e in range(k2):
-            vol, cur = _element_vi(u, els[e], el_from, el_to, el_cols)
-            s = vol * np.conj(cur)
+            vol[side, e], cur[side, e] = _element_vi(u, els[e], el_from, el_to, el_cols)
+            s = vol[side, e] * np.conj(cur[side, e])
             pq[side, e, 0] = s.real
             pq[side, e, 1] = s.imag
-            a = max(abs(vol), 1e-12)
+            a = max(abs(vol[side, e]), 1e-12)
             absu[side, e] = a
             for q in range(2):
                 kx = split_k[e, q]
@@ -1242,13 +1250,15 @@ def _split_rows(u: np.ndarray, w: np.ndarray, off: int, split_a: np.ndarray,
         for g in range(6):
             for q in range(2):
                 for e in range(k2):
-                    col, d, vol = _element_entry(u, els[e], g, q, el_from, el_to, el_cols)
+                    v = vol[side, e]
+                    col, d = _element_entry(els[e], v, cur[side, e], g, q, el_from, el_to,
+                                            el_cols)
                     if col < 0:
                         continue
                     # dS: S_a's derivative times g(|U_b|), S_b's times -g(|U_a|)
                     val = d * (gx[1, e, q] if side == 0 else -gx[0, e, q])
                     if g < 4:  # d|U| = (Ur dUr + Ui dUi) / |U| on node a, minus on node b
-                        du = (vol.real if g % 2 == 0 else vol.imag) / absu[side, e]
+                        du = (v.real if g % 2 == 0 else v.imag) / absu[side, e]
                         if g >= 2:
                             du = -du
                         val += du * ((-pq[1, e, q]) * dgx[0, e, q] if side == 0

@@ -325,6 +325,9 @@ class Feeder:
             for ld in data["loads"]
         ]
         self.load_by_name: dict[str, Load] = {ld.name.lower(): ld for ld in self.loads}
+        # the position in ``loads`` of the load ``load_by_name`` gives for a name
+        self.load_index: dict[str, int] = {ld.name.lower(): i for i, ld in enumerate(self.loads)}
+        self.load_buses: frozenset[str] = frozenset(ld.bus for ld in self.loads)
         self.zero_injection_buses: list[str] = list(data["zero_injection_buses"])
         self.pmus: list[Pmu] = [
             Pmu(bus=p["bus"], branches=tuple(p["branches"])) for p in data.get("pmus", [])

@@ -1126,7 +1126,7 @@ def injection_buses(feeder: Feeder) -> set[str]:
     zero = set(feeder.zero_injection_buses)
     keep = {b for b in feeder.bus_names if b not in zero}
     keep.add(feeder.source_bus)
-    keep |= {ld.bus for ld in feeder.loads} | {s.bus for s in feeder.shunts}
+    keep |= feeder.load_buses | {s.bus for s in feeder.shunts}
     keep |= {p.bus for p in feeder.pmus}
     keep |= {c.bus for c in feeder.capacitors}
     keep |= {str(d["bus"]) for d in feeder.data.get("ders", []) or [] if d.get("bus")}

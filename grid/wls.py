@@ -385,20 +385,19 @@ class _Network:
 
     @cached_property
     def y_oo_lu(self) -> Any:
-        """Sparse LU of the admittance matrix without the source nodes (``_y_oo``)."""
-        return spla.splu(self._y_oo())
-
-    @cached_property
-    def y_oo_rows(self) -> tuple[np.ndarray, ...]:
-        """``Y_oo``'s LU for :func:`grid._wls_kernels.sparse_node_rows` (see :func:`lu_rows`).
+        """Sparse LU of the admittance matrix without the source nodes (``_y_oo``).
 
         Ordered by minimum degree on its (symmetric) pattern with diagonal pivots: a
         radial feeder's factors then have no fill-in (IEEE 123: 2,074 nonzeros against
-        3,323 in ``y_oo_lu``'s column ordering), and a solve costs what they hold.
+        3,323 in SuperLU's default column ordering), and a solve costs what they hold.
         """
-        return lu_rows(spla.splu(self._y_oo(), permc_spec="MMD_AT_PLUS_A",
-                                 diag_pivot_thresh=0.0, options={"SymmetricMode": True}),
-                       self.other)
+        return spla.splu(self._y_oo(), permc_spec="MMD_AT_PLUS_A", diag_pivot_thresh=0.0,
+                         options={"SymmetricMode": True})
+
+    @cached_property
+    def y_oo_rows(self) -> tuple[np.ndarray, ...]:
+        """``y_oo_lu`` for :func:`grid._wls_kernels.sparse_node_rows` (see :func:`lu_rows`)."""
+        return lu_rows(self.y_oo_lu, self.other)
 
     @cached_property
     def v_flat(self) -> np.ndarray:
@@ -788,10 +787,6 @@ class WlsEstimator:
         f = self.feeder
         problems: list[str] = []
         out = _Rows()
-        load_buses = {ld.bus for ld in f.loads}
-        load_position: dict[int, int] = {}
-        for i, ld in enumerate(f.loads):
-            load_position.setdefault(id(ld), i)
         for k, m in enumerate(layout):
             if m.kind in ("voltage_phasor", "voltage_magnitude"):
                 node = f.node_index.get(f"{m.bus}.{m.phase}")
@@ -811,18 +806,18 @@ class WlsEstimator:
             elif m.kind == "zero_injection":
                 if str(m.bus) not in f.bus_nodes:
                     problems.append(f"measurement {m.id!r}: unknown bus {m.bus!r}")
-                elif str(m.bus) == f.source_bus or m.bus in load_buses:
+                elif str(m.bus) == f.source_bus or m.bus in f.load_buses:
                     problems.append(f"measurement {m.id!r}: bus {m.bus} has a load or the "
                                     "source, it cannot be a zero-injection bus")
                 else:
                     out.zi_buses.add(str(m.bus))
             elif m.kind == "power":
-                ld = f.load_by_name.get(str(m.element).lower())
-                if ld is None:
+                li = f.load_index.get(str(m.element).lower())
+                if li is None:
                     problems.append(f"measurement {m.id!r}: unknown load {m.element!r}")
                 else:
                     out.power_meas.append(k)
-                    out.power_load.append(load_position[id(ld)])
+                    out.power_load.append(li)
             elif m.kind in DISCRETE_KINDS:
                 continue  # the state: already in the admittance this estimator uses
             else:
@@ -842,9 +837,8 @@ class WlsEstimator:
 
         # reduced state u = [V_source, I, j_free]
         n, ne, ns = net.n, net.ne, len(net.src)
-        load_buses = {ld.bus for ld in f.loads}
         self.free_nodes = np.asarray(
-            [nd for b in f.bus_names if b not in zi_buses and b not in load_buses
+            [nd for b in f.bus_names if b not in zi_buses and b not in f.load_buses
              and b != f.source_bus for nd in f.bus_nodes[b]], dtype=int)
         nf = len(self.free_nodes)
         nu = ns + ne + nf
@@ -1560,8 +1554,7 @@ class SparseWlsEstimator(WlsEstimator):
         n, ne = net.n, net.ne
         self.nu = n + ne
         self.n_state_full = 2 * self.nu
-        load_buses = {ld.bus for ld in f.loads}
-        free = {nd for b in f.bus_names if b not in zi_buses and b not in load_buses
+        free = {nd for b in f.bus_names if b not in zi_buses and b not in f.load_buses
                 and b != f.source_bus for nd in f.bus_nodes[b]}
         self.free_nodes = np.asarray(sorted(free), dtype=int)
         keep = np.ones(n, dtype=bool)
