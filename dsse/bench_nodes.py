@@ -12,7 +12,11 @@ median with the default options (sigmas, chi-square and bad-data test; the spars
 formulation gives no node sigmas where its Kirchhoff basis would exceed 4 million
 numbers) and without covariance.
 ``nodes_loglog_slope`` is the least-squares slope of log ms against log nodes over the
-rows (1: linear, 3: cubic).
+rows (1: linear, 3: cubic). The small feeders' default is the dense reduced formulation,
+an order of magnitude faster there than the sparse one the large feeders need, so each row
+also times the sparse formulation (``sparse_ms``, ``sparse_nocov_ms``; the default's
+figures where that is already sparse), and ``nodes_loglog_slope_sparse`` is how the sparse
+algebra alone grows with the node count.
 """
 
 from __future__ import annotations
@@ -39,25 +43,33 @@ def wls_row(folder: Path) -> dict[str, Any]:
     from threadpoolctl import threadpool_limits
 
     from dsse.bench_feeders import nominal_snapshot
-    from grid.wls import estimate_wls, estimator_for
+    from grid.wls import SparseWlsEstimator, estimate_wls, estimator_for
 
     f, _pf, listed = nominal_snapshot(folder)
     ms = parsed(listed)
     repeats = REPEATS_LARGE if f.n_nodes > _LARGE_NODES else REPEATS
-    row: dict[str, Any] = {"nodes": f.n_nodes}
+
+    def median_ms(**options: Any) -> float:
+        estimate_wls(f, ms, **options)  # the estimator built and cached, untimed
+        times = []
+        for _ in range(repeats):
+            t0 = time.perf_counter()
+            estimate_wls(f, ms, **options)
+            times.append((time.perf_counter() - t0) * 1e3)
+        return round(statistics.median(times), 3)
+
     with threadpool_limits(1):
-        for key, cov in (("wls_ms", True), ("wls_nocov_ms", False)):
-            est = estimate_wls(f, ms, covariance=cov)
-            times = []
-            for _ in range(repeats):
-                t0 = time.perf_counter()
-                estimate_wls(f, ms, covariance=cov)
-                times.append((time.perf_counter() - t0) * 1e3)
-            row[key] = round(statistics.median(times), 3)
-            if cov:
-                row["formulation"] = type(estimator_for(f, ms)).__name__
-                row["sigmas"] = est.sigma_vm_pu is not None
-                row["iterations"] = est.wls.iterations if est.wls else None
+        est = estimate_wls(f, ms)
+        row: dict[str, Any] = {
+            "nodes": f.n_nodes, "formulation": type(estimator_for(f, ms)).__name__,
+            "sigmas": est.sigma_vm_pu is not None,
+            "iterations": est.wls.iterations if est.wls else None,
+            "wls_ms": median_ms(covariance=True), "wls_nocov_ms": median_ms(covariance=False)}
+        if row["formulation"] == SparseWlsEstimator.__name__:
+            row["sparse_ms"], row["sparse_nocov_ms"] = row["wls_ms"], row["wls_nocov_ms"]
+        else:
+            row["sparse_ms"] = median_ms(covariance=True, formulation="sparse")
+            row["sparse_nocov_ms"] = median_ms(covariance=False, formulation="sparse")
     row["repeats"] = repeats
     return row
 
@@ -93,6 +105,10 @@ def bench_nodes(model_dir: Path) -> dict[str, Any]:
         "nodes_loglog_slope": _round(loglog_slope(nodes, [r["wls_ms"] for r in table.values()])),
         "nodes_loglog_slope_nocov": _round(
             loglog_slope(nodes, [r["wls_nocov_ms"] for r in table.values()])),
+        "nodes_loglog_slope_sparse": _round(
+            loglog_slope(nodes, [r["sparse_ms"] for r in table.values()])),
+        "nodes_loglog_slope_sparse_nocov": _round(
+            loglog_slope(nodes, [r["sparse_nocov_ms"] for r in table.values()])),
     }
     if missing:
         out["nodes_missing"] = {

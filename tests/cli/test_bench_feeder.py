@@ -61,3 +61,6 @@ def test_nodes_row_and_slope(small_folder):
     row = wls_row(small_folder)
     assert row["nodes"] == 93 and row["formulation"] == "WlsEstimator" and row["sigmas"]
     assert row["wls_ms"] > 0 and row["wls_nocov_ms"] > 0
+    # the small feeder's default is the reduced formulation: the sparse one timed beside it
+    assert row["sparse_ms"] > 0 and row["sparse_nocov_ms"] > 0
+    assert row["sparse_ms"] != row["wls_ms"]
