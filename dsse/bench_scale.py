@@ -25,18 +25,26 @@ Figures::
     load_auto_non2xx_c16                       non-2xx answers (503: queue full) in those
                                                runs; load_auto_socket_errors_c16 wrk's
                                                socket errors (timeouts, 2 s)
+    load_auto_cores_c16                        where the cores went while one worker
+                                               served auto at 16 connections: the
+                                               server with its estimation process, wrk,
+                                               and the machine's busy share (/proc/stat);
+                                               its workers2_ceiling (cores over the
+                                               server's) bounds load_workers2_vs_1
     load_cpus, load_loadavg_start              what the machine had
 """
 
 from __future__ import annotations
 
 import os
+import resource
 import shutil
 import statistics
 import tempfile
 import threading
 import time
-from contextlib import ExitStack
+from collections.abc import Iterator
+from contextlib import ExitStack, contextmanager
 from pathlib import Path
 from typing import Any
 
@@ -115,7 +123,7 @@ def bench_load(model_dir: Path) -> dict[str, Any]:
         path = f"/v1/feeders/{FEEDER}/estimate?method=auto"
         out: dict[str, Any] = {"load_model": which, "load_cpus": os.cpu_count(),
                                "load_loadavg_start": round(os.getloadavg()[0], 2)}
-        with serve(models, tmp / "one.log") as (one, _), \
+        with serve(models, tmp / "one.log") as (one, one_pid), \
                 serve(models, tmp / "two.log", workers=2) as (two, two_pid):
             reason = httpx.post(one + path, content=body.read_bytes(),
                                 headers={"content-type": "application/json"}).json()["reason"]
@@ -125,9 +133,11 @@ def bench_load(model_dir: Path) -> dict[str, Any]:
             p2n2 = path.replace("method=auto", "method=p2n2")
             workers = worker_pids(two_pid)
             cpu = dict.fromkeys(workers, 0.0)
+            cores = dict.fromkeys(("server", "wrk", "wall", "busy", "all"), 0.0)
             for _ in range(ROUNDS):
                 c1.append(load_wrk(one + path, body, ROUND_S, connections=1))
-                c16.append(load_wrk(one + path, body, ROUND_S, connections=16))
+                with _cores(one_pid, cores):
+                    c16.append(load_wrk(one + path, body, ROUND_S, connections=16))
                 before = {p: cpu_s(p, children=True) for p in workers}
                 w2.append(load_wrk(two + path, body, ROUND_S, connections=16))
                 for p in workers:
@@ -155,6 +165,13 @@ def bench_load(model_dir: Path) -> dict[str, Any]:
             "load_p2n2_rps_c16_workers2": round(p2n2_2, 1),
             "load_p2n2_workers2_vs_1": round(p2n2_2 / p2n2_1, 3),
             "load_workers2_cpu_share": [round(c / total_cpu, 3) for c in cpu.values()],
+            "load_auto_cores_c16": {
+                "server": round(cores["server"] / cores["wall"], 2),
+                "wrk": round(cores["wrk"] / cores["wall"], 2),
+                "machine_busy_share": round(cores["busy"] / (cores["all"] or 1.0), 3),
+                # what a second worker could add at most: the cores one does not use
+                "workers2_ceiling": round((os.cpu_count() or 1) * cores["wall"]
+                                          / (cores["server"] or 1.0), 2)},
             "load_auto_non2xx_c16": sum(r.non2xx for r in c16 + w2) + under.non2xx,
             "load_auto_socket_errors_c16": sum(r.errors - r.non2xx for r in c16 + w2 + [under]),
             "load_p2n2_errors_c16": sum(r.errors for r in p1 + p2),
@@ -174,6 +191,29 @@ def bench_load(model_dir: Path) -> dict[str, Any]:
         return out
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
+
+
+def _machine_jiffies() -> tuple[int, int]:
+    """All CPUs' busy and total jiffies since boot (``/proc/stat``; idle and iowait idle)."""
+    ticks = [int(x) for x in Path("/proc/stat").read_text().split("\n", 1)[0].split()[1:]]
+    total = sum(ticks[:8])  # user nice system idle iowait irq softirq steal
+    return total - ticks[3] - ticks[4], total
+
+
+@contextmanager
+def _cores(server_pid: int, into: dict[str, float]) -> Iterator[None]:
+    """Add the CPU seconds of a server (with its children), of wrk and of the machine."""
+    t0, s0 = time.perf_counter(), cpu_s(server_pid, children=True)
+    kids = resource.getrusage(resource.RUSAGE_CHILDREN)
+    b0, a0 = _machine_jiffies()
+    yield
+    b1, a1 = _machine_jiffies()
+    kids1 = resource.getrusage(resource.RUSAGE_CHILDREN)
+    into["server"] += cpu_s(server_pid, children=True) - s0
+    into["wrk"] += (kids1.ru_utime + kids1.ru_stime) - (kids.ru_utime + kids.ru_stime)
+    into["wall"] += time.perf_counter() - t0
+    into["busy"] += b1 - b0
+    into["all"] += a1 - a0
 
 
 def make_feeder_copies(src: Path, root: Path, count: int, prefix: str = "feeder") -> list[str]:
