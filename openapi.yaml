@@ -973,12 +973,15 @@ components:
           - wls_chi2_failed
           - estimates_disagree
           - uncalibrated
+          - no_sigmas
           title: Code
           description: 'input_out_of_range: an input outside the model''s training range (with input,
             feature, value, range [lo, hi], excess_sigmas: training standard deviations beyond it), the
             sigmas widened; wls_chi2_failed: WLS''s chi-square test failed (with objective, threshold);
             estimates_disagree: auto''s P2N2 and WLS differ by more than 4 combined sigmas (median over
-            nodes; with median_z), WLS answered; uncalibrated: the model has no calibration, no sigmas.'
+            nodes; with median_z), WLS answered; uncalibrated: the model has no calibration, no sigmas;
+            no_sigmas: WLS computes no node standard deviations on a feeder this large (the message says
+            why).'
         message:
           type: string
           title: Message

@@ -1477,9 +1477,14 @@ class WlsEstimator:
             degrees_of_freedom=sol.dof, largest_normalized_residual=lnr,
             largest_residual_id=self.ids[stats["lnr_meas"]] if lnr is not None else None,
             converged=True, bad_data_removed=removed)
-        return Estimate(feeder=self.feeder, v_pu=stats["v"], method="wls",
-                        sigma_vm_pu=stats["svm"], sigma_va_deg=stats["sva"], observable=True,
-                        reason="WLS", wls=diag, elapsed_ms=(time.perf_counter() - t0) * 1e3)
+        est = Estimate(feeder=self.feeder, v_pu=stats["v"], method="wls",
+                       sigma_vm_pu=stats["svm"], sigma_va_deg=stats["sva"], observable=True,
+                       reason="WLS", wls=diag, elapsed_ms=(time.perf_counter() - t0) * 1e3)
+        if stats.get("no_sigmas"):
+            est.warn("no_sigmas", f"WLS gives no node standard deviations on this feeder: "
+                     f"{stats['no_sigmas']}; its chi-square test and normalized residuals "
+                     "stand")
+        return est
 
     def estimate_batch(self, batch: Sequence[Sequence[Any]],
                        starts: Sequence[np.ndarray | None] | None = None
@@ -1837,6 +1842,8 @@ class SparseWlsEstimator(WlsEstimator):
         if basis is not None:
             reduced = self._reduced_covariance(sol.h, basis)
             out["svm"], out["sva"] = self._node_sigmas(reduced, basis, v)
+        else:
+            out["no_sigmas"] = self._no_basis_reason()
         ok_rows = np.flatnonzero((weight > 0) & (self.row_meas >= 0))
         if len(ok_rows):
             top = ok_rows[np.argsort(-np.abs(sol.r[ok_rows]))[:self._LNR_ROWS]]
@@ -1873,7 +1880,7 @@ class SparseWlsEstimator(WlsEstimator):
         n, ne = net.n, net.ne
         cons = self.cons_nodes
         other = np.setdiff1d(np.arange(n), cons)
-        if 4 * (n + ne) * (len(other) + ne) > _SPARSE_BASIS_MAX_ENTRIES:
+        if self._basis_entries() > _SPARSE_BASIS_MAX_ENTRIES:
             return None
         y_c = net.y[cons]
         try:
@@ -1899,6 +1906,22 @@ class SparseWlsEstimator(WlsEstimator):
         real[1::2, 0::2] = basis.imag
         real[1::2, 1::2] = basis.real
         return real / np.linalg.norm(real, axis=0)
+
+    def _no_basis_reason(self) -> str:
+        """Why :attr:`_kirchhoff_null` is None, in words."""
+        net = self.net
+        entries = self._basis_entries()
+        if entries > _SPARSE_BASIS_MAX_ENTRIES:
+            return (f"the basis of Kirchhoff's law they come from would hold "
+                    f"{entries / 1e6:.1f} million numbers (at most "
+                    f"{_SPARSE_BASIS_MAX_ENTRIES / 1e6:g} million are formed)")
+        return (f"the constrained nodes' admittance is singular, and the constraints' SVD "
+                f"is formed only up to {_SPARSE_SVD_MAX_NODES} nodes ({net.n} here)")
+
+    def _basis_entries(self) -> int:
+        """The real entries of the dense Kirchhoff basis: (nodes + elements) x free."""
+        net = self.net
+        return 4 * (net.n + net.ne) * (net.n - len(self.cons_nodes) + net.ne)
 
     @staticmethod
     def _reduced_covariance(h: sp.csr_matrix, basis: np.ndarray

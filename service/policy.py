@@ -305,7 +305,9 @@ def _choose(fast: Outcome, w: Outcome) -> Outcome:
     j = (f" (J = {diag.objective:.4g} <= {diag.chi2_threshold:.4g})" if diag is not None else "")
     passed = f"WLS from P2N2's estimate converged{iters} and passed the chi-square test{j}"
     if not have_sigmas:
-        w.reason = f"observable: {passed}; P2N2 has no calibrated sigmas, WLS answered"
+        lacking = ("P2N2 has no calibrated sigmas" if fast.sigma_vm_pu is None
+                   or fast.sigma_va_deg is None else "WLS gives no node sigmas on this feeder")
+        w.reason = f"observable: {passed}; {lacking}, WLS answered"
         return w
     z = _disagreement(fast, w)
     if z > DISAGREE_Z:

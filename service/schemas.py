@@ -232,13 +232,14 @@ class WarningOut(BaseModel):
     model_config = ConfigDict(extra="allow")
 
     code: Literal["input_out_of_range", "wls_chi2_failed", "estimates_disagree",
-                  "uncalibrated"] = Field(
+                  "uncalibrated", "no_sigmas"] = Field(
         description="input_out_of_range: an input outside the model's training range (with "
         "input, feature, value, range [lo, hi], excess_sigmas: training standard deviations "
         "beyond it), the sigmas widened; wls_chi2_failed: WLS's chi-square test failed (with "
         "objective, threshold); estimates_disagree: auto's P2N2 and WLS differ by more than "
         "4 combined sigmas (median over nodes; with median_z), WLS answered; uncalibrated: "
-        "the model has no calibration, no sigmas.")
+        "the model has no calibration, no sigmas; no_sigmas: WLS computes no node standard "
+        "deviations on a feeder this large (the message says why).")
     message: str
 
 

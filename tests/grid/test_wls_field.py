@@ -152,11 +152,18 @@ def test_the_sparse_formulation_gives_sigmas_where_its_basis_fits(field, monkeyp
 
     _v, ms = solved(field, {})
     est = estimator_for(field, ms)
-    assert est.estimate(ms).sigma_vm_pu is not None
+    e = est.estimate(ms)
+    assert e.sigma_vm_pu is not None and e.warnings == []
     monkeypatch.setattr(wls, "_SPARSE_BASIS_MAX_ENTRIES", 10)
     est = wls.make_estimator(field, ms, state=est.state)
     e = est.estimate(ms)
     assert e.sigma_vm_pu is None and e.wls.chi2_passed  # the test stays, the sigmas go
+    # ... and the answer says so, with the basis's size
+    (w,) = e.warnings
+    entries = 4 * (est.net.n + est.net.ne) * (est.net.n - len(est.cons_nodes) + est.net.ne)
+    assert w["code"] == "no_sigmas"
+    assert f"{entries / 1e6:.1f} million numbers" in w["message"]
+    assert "1e-05 million are formed" in w["message"]
 
 
 def test_kirchhoff_holds_beside_stiff_switches_on_noisy_snapshots(field):

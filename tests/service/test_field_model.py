@@ -125,3 +125,37 @@ def test_plan_models_answer_their_own_scenarios(served: TestClient, field_year: 
         body = _snapshot(field_year, 250, sc)
         doc = served.post(URL, params={"method": "p2n2"}, json=body).json()
         assert doc["model"]["scenario"] == name, doc["reason"]
+
+
+def test_a_wls_answer_without_node_sigmas_says_why(make_client: Callable[..., TestClient],
+                                                   field_year: Path, tmp_path: Path,
+                                                   monkeypatch: pytest.MonkeyPatch) -> None:
+    """A feeder too large for the sparse formulation's Kirchhoff basis (here: the limit
+    lowered) gets WLS answers without node sigmas, never silently: a ``no_sigmas`` warning
+    says why, and the metrics count it."""
+    from grid import wls
+
+    monkeypatch.setattr(wls, "_SPARSE_BASIS_MAX_ENTRIES", 10)
+    (tmp_path / "ieee123-field").mkdir()
+    shutil.copy(FIELD_DIR / "feeder.json", tmp_path / "ieee123-field" / "feeder.json")
+    client = make_client(models_dir=tmp_path)  # no model: WLS answers every method but p2n2
+    body = _snapshot(field_year, 300)
+    for method in ("wls", "auto"):
+        doc = client.post(URL, params={"method": method}, json=body)
+        assert doc.status_code == 200, doc.text
+        doc = doc.json()
+        assert doc["method_used"] == "wls"
+        assert all(v["sigma_vm_pu"] is None and v["sigma_va_deg"] is None
+                   for v in doc["voltages"])
+        (w,) = doc["warnings"]
+        assert w["code"] == "no_sigmas" and "million numbers" in w["message"], w
+        assert _max_error(doc, body) < 0.02
+    text = client.get("/metrics").text
+    assert 'dsse_warned_answers_total{code="no_sigmas",feeder="ieee123-field"} 2.0' in text
+    # with the field networks beside it, auto still answers by WLS and says what lacks
+    shutil.rmtree(tmp_path / "ieee123-field")
+    shutil.copytree(FIELD_DIR, tmp_path / "ieee123-field")
+    doc = make_client(models_dir=tmp_path).post(URL, json=body).json()
+    assert doc["method_used"] == "wls", doc["reason"]
+    assert "WLS gives no node sigmas on this feeder, WLS answered" in doc["reason"]
+    assert "no_sigmas" in [w["code"] for w in doc["warnings"]]
