@@ -8,9 +8,9 @@ feeder-table --only ckt5 --only ieee8500``; a feeder not found there is listed i
 power flow at the feeder's imported point, as the service parses it, estimated through
 :func:`grid.wls.estimate_wls` with BLAS on one thread, once untimed (the estimator is
 built and cached) and then ``REPEATS`` times (``REPEATS_LARGE`` above 1,500 nodes): the
-median with the default options (sigmas, chi-square and bad-data test; the sparse
-formulation gives no node sigmas where its Kirchhoff basis would exceed 4 million
-numbers) and without covariance.
+median with the default options (sigmas, chi-square and bad-data test; where its
+Kirchhoff basis would exceed 4 million numbers the sparse formulation's sigmas come from
+the selected inverse of its exact-constraint augmented matrix) and without covariance.
 ``nodes_loglog_slope`` is the least-squares slope of log ms against log nodes over the
 rows (1: linear, 3: cubic). The small feeders' default is the dense reduced formulation,
 an order of magnitude faster there than the sparse one the large feeders need, so each row

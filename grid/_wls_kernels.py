@@ -1272,3 +1272,207 @@ def _split_rows(u: np.ndarray, w: np.ndarray, off: int, split_a: np.ndarray,
             fs = pq[0, e, q] * gx[1, e, q] - pq[1, e, q] * gx[0, e, q]
             res[off + 2 * e + q] = -(fs * (w[2 * e + q] / sigma))
     return p
+
+
+# --- the covariance's diagonal blocks from a sparse LU (selected inversion) -----------------
+
+
+@njit(cache=True, nogil=True)
+def symbolic_lu(b_ptr: np.ndarray, b_idx: np.ndarray
+                ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """The patterns of ``L`` (strictly lower) and ``U`` (upper) of ``B = L U``, no pivoting.
+
+    From ``B``'s pattern alone (CSC): column ``j``'s entries are the reach of ``B[:, j]``
+    through the earlier columns of ``L`` (Gilbert and Peierls). Numerical zeros stay in
+    it, which SuperLU's ``L`` and ``U`` leave out; :func:`selected_inverse` needs them.
+    Returns ``(l_ptr, l_idx, u_ptr, u_idx)``, both CSC with sorted rows.
+    """
+    n = b_ptr.shape[0] - 1
+    l_ptr = np.zeros(n + 1, np.int64)
+    u_ptr = np.zeros(n + 1, np.int64)
+    l_idx = np.empty(2 * b_idx.shape[0] + n, np.int64)
+    u_idx = np.empty(2 * b_idx.shape[0] + n, np.int64)
+    nl = 0
+    nu = 0
+    mark = np.full(n, -1, np.int64)
+    work = np.empty(n, np.int64)
+    found = np.empty(n, np.int64)
+    for j in range(n):
+        top = 0
+        nf = 0
+        for p in range(b_ptr[j], b_ptr[j + 1]):
+            i = b_idx[p]
+            if mark[i] != j:
+                mark[i] = j
+                work[top] = i
+                top += 1
+        while top > 0:
+            top -= 1
+            k = work[top]
+            found[nf] = k
+            nf += 1
+            if k < j:
+                for p in range(l_ptr[k], l_ptr[k + 1]):
+                    r = l_idx[p]
+                    if mark[r] != j:
+                        mark[r] = j
+                        work[top] = r
+                        top += 1
+        col = found[:nf]
+        col.sort()
+        for q in range(nf):
+            r = col[q]
+            if r <= j:
+                if nu == u_idx.shape[0]:
+                    u_idx = np.concatenate((u_idx, np.empty(u_idx.shape[0], np.int64)))
+                u_idx[nu] = r
+                nu += 1
+            else:
+                if nl == l_idx.shape[0]:
+                    l_idx = np.concatenate((l_idx, np.empty(l_idx.shape[0], np.int64)))
+                l_idx[nl] = r
+                nl += 1
+        l_ptr[j + 1] = nl
+        u_ptr[j + 1] = nu
+    return l_ptr, l_idx[:nl].copy(), u_ptr, u_idx[:nu].copy()
+
+
+@njit(cache=True, nogil=True)
+def on_pattern(ptr: np.ndarray, idx: np.ndarray, f_ptr: np.ndarray, f_idx: np.ndarray,
+               f_val: np.ndarray, lower: bool) -> tuple[np.ndarray, bool]:
+    """A factor's values placed on its whole pattern (both CSC, rows sorted).
+
+    Takes the factor's strictly lower entries (``lower``) or its upper ones. Returns the
+    values, zero where the factor has no entry, and False if an entry lies outside the
+    pattern.
+    """
+    out = np.zeros(idx.shape[0])
+    for j in range(ptr.shape[0] - 1):
+        q = ptr[j]
+        for p in range(f_ptr[j], f_ptr[j + 1]):
+            r = f_idx[p]
+            if (r > j) != lower:
+                continue
+            while q < ptr[j + 1] and idx[q] < r:
+                q += 1
+            if q == ptr[j + 1] or idx[q] != r:
+                return out, False
+            out[q] = f_val[p]
+    return out, True
+
+
+@njit(cache=True, nogil=True)
+def _find(ptr: np.ndarray, idx: np.ndarray, r: int, c: int) -> int:
+    """The position of ``(r, c)`` in a CSR pattern with sorted columns, or -1."""
+    lo = ptr[r]
+    hi = ptr[r + 1] - 1
+    while lo <= hi:
+        mid = (lo + hi) // 2
+        x = idx[mid]
+        if x == c:
+            return mid
+        if x < c:
+            lo = mid + 1
+        else:
+            hi = mid - 1
+    return -1
+
+
+@njit(cache=True, nogil=True)
+def _after(ptr: np.ndarray, idx: np.ndarray, r: int, c: int) -> int:
+    """The first position in row ``r`` of a CSR pattern (sorted columns) past column ``c``."""
+    lo = ptr[r]
+    hi = ptr[r + 1]
+    while lo < hi:
+        mid = (lo + hi) // 2
+        if idx[mid] <= c:
+            lo = mid + 1
+        else:
+            hi = mid
+    return lo
+
+
+@njit(cache=True, nogil=True)
+def selected_inverse(l_ptr: np.ndarray, l_idx: np.ndarray, l_val: np.ndarray,
+                     u_ptr: np.ndarray, u_idx: np.ndarray, u_val: np.ndarray,
+                     s_ptr: np.ndarray, s_idx: np.ndarray) -> tuple[np.ndarray, int]:
+    """``Z = (L U)^-1`` on the pattern ``S`` of ``(L + U)^T`` (Erisman and Tinney).
+
+    With ``U = D U'`` (``U'`` unit upper), ``Z = D^-1 L^-1 + (I - U') Z`` gives each
+    ``Z_ij`` with ``i <= j`` from ``Z``'s entries below and right of it, and
+    ``Z = U^-1 + Z (I - L)`` each ``Z_ij`` with ``i > j``; on a factor's whole pattern
+    (:func:`symbolic_lu`) those entries lie in ``S`` again, so the recurrences, run from
+    the last index back, need nothing outside it. Each sum walks the rows of ``S`` it
+    reads against a scatter of the factor's row or column (no search).
+
+    Args:
+        l_ptr: ``L``'s column pointers (unit lower, CSC: the strictly lower entries).
+        l_idx: its rows.
+        l_val: its values.
+        u_ptr: ``U``'s row pointers (CSR, the diagonal in each row).
+        u_idx: its columns.
+        u_val: its values.
+        s_ptr: ``S``'s row pointers (CSR, sorted columns, the diagonal included).
+        s_idx: its columns.
+
+    Returns:
+        ``Z``'s values on ``S``, and how many entries of ``S``'s row ``i`` the
+        recurrences could not place (0 on a whole pattern).
+    """
+    n = s_ptr.shape[0] - 1
+    z = np.zeros(s_idx.shape[0])
+    slot = np.full(n, -1, np.int64)
+    lval = np.zeros(n)
+    acc = np.zeros(n)
+    zcol = np.zeros(n)
+    missing = 0
+    for i in range(n - 1, -1, -1):
+        d = 0.0
+        for p in range(u_ptr[i], u_ptr[i + 1]):
+            if u_idx[p] == i:
+                d = u_val[p]
+        # S's row i: U's column i (columns <= i), then L's column i (> i), in order
+        n_up = s_ptr[i + 1] - s_ptr[i] - (l_ptr[i + 1] - l_ptr[i])
+        for q in range(l_ptr[i], l_ptr[i + 1]):
+            j = l_idx[q]
+            slot[j] = q - l_ptr[i]
+            lval[j] = l_val[q]
+            acc[q - l_ptr[i]] = 0.0
+        # one walk of each row k of S with U_ik != 0 (k > i), right of column i, gives
+        # column i below the diagonal, Z_ki = -sum_c Z_kc L_ci, and its share of row i
+        # right of the diagonal, Z_ij = -sum_k U_ik Z_kj / d (j with L_ji != 0)
+        diag = 0.0
+        for p in range(u_ptr[i], u_ptr[i + 1]):
+            k = u_idx[p]
+            if k <= i:
+                continue
+            uk = u_val[p]
+            t = 0.0
+            for e in range(_after(s_ptr, s_idx, k, i), s_ptr[k + 1]):
+                c = s_idx[e]
+                sl = slot[c]
+                if sl >= 0:
+                    t += z[e] * lval[c]
+                    acc[sl] += uk * z[e]
+            zcol[k] = -t
+            diag += uk * zcol[k]
+        base = s_ptr[i] + n_up
+        for q in range(l_ptr[i], l_ptr[i + 1]):
+            z[base + q - l_ptr[i]] = -acc[q - l_ptr[i]] / d
+            slot[l_idx[q]] = -1
+        # place column i's entries in their rows of S, and the diagonal
+        for p in range(u_ptr[i], u_ptr[i + 1]):
+            r = u_idx[p]
+            if r <= i:
+                continue
+            pos = _find(s_ptr, s_idx, r, i)
+            if pos < 0:
+                missing += 1
+            else:
+                z[pos] = zcol[r]
+        pos = _find(s_ptr, s_idx, i, i)
+        if pos < 0:
+            missing += 1
+        else:
+            z[pos] = (1.0 - diag) / d
+    return z, missing

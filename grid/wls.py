@@ -168,9 +168,9 @@ _STIFF_PU = 1e4  # "auto": a series element above this admittance (p.u.) asks fo
 # stiff) admittances: see SparseWlsEstimator._stiff_rotation
 _KIRCHHOFF_SIGMA = 1e-8
 # the sparse formulation's node standard deviations come from a dense basis of Kirchhoff's
-# law, (nodes + elements) x (free coordinates) real entries: beyond this many (32 MB) they
-# are left out (the normalized residuals and chi-square test stay). The European LV
-# feeder's basis has 0.64 million, EPRI ckt5's 27 million, IEEE 8500's 103 million.
+# law, (nodes + elements) x (free coordinates) real entries, up to this many (32 MB);
+# beyond, from the selected inverse of the exact-constraint augmented matrix. The European
+# LV feeder's basis has 0.64 million, EPRI ckt5's 27 million, IEEE 8500's 103 million.
 _SPARSE_BASIS_MAX_ENTRIES = 4_000_000
 # without a sparse LU of the constrained nodes' admittance the basis is an SVD of the
 # constraints, cubic: only up to this many nodes
@@ -1409,14 +1409,10 @@ class WlsEstimator:
         yh = sol.factor.covariance_rows(sol.h.astype(np.float32))
         yv = sol.factor.covariance_rows(self.tv_real32)
         yr, yi = yv[0::2], yv[1::2]
-        crr = np.einsum("ij,ij->i", yr, yr, dtype=np.float64)
-        cii = np.einsum("ij,ij->i", yi, yi, dtype=np.float64)
-        cri = np.einsum("ij,ij->i", yr, yi, dtype=np.float64)
-        vabs = np.maximum(np.abs(v), 1e-12)
-        c, s = v.real / vabs, v.imag / vabs
-        out["svm"] = np.sqrt(np.maximum(c * c * crr + 2 * c * s * cri + s * s * cii, 0.0))
-        out["sva"] = np.degrees(np.sqrt(np.maximum(s * s * crr - 2 * c * s * cri + c * c * cii,
-                                                   0.0)) / vabs)
+        out["svm"], out["sva"] = polar_sigmas(
+            v, np.einsum("ij,ij->i", yr, yr, dtype=np.float64),
+            np.einsum("ij,ij->i", yi, yi, dtype=np.float64),
+            np.einsum("ij,ij->i", yr, yi, dtype=np.float64))
         omega = 1.0 - np.einsum("ij,ij->i", yh, yh, dtype=np.float64)
         ok = (omega > self.options.omega_min) & (weight > 0) & (self.row_meas >= 0)
         if ok.any():
@@ -1583,6 +1579,7 @@ class SparseWlsEstimator(WlsEstimator):
         self.n_cons = self.c_real.shape[0]
         self._h_pattern: _CooPattern | None = None  # set by the first _rows
         self._kkt_pattern: _AugmentedPattern | None = None
+        self._exact_pattern: _AugmentedPattern | None = None
         # reduced-formulation bookkeeping the shared code reads
         self.n_state = self.n_state_full - self.n_cons
         self.ns = len(net.src)
@@ -1843,7 +1840,12 @@ class SparseWlsEstimator(WlsEstimator):
             reduced = self._reduced_covariance(sol.h, basis)
             out["svm"], out["sva"] = self._node_sigmas(reduced, basis, v)
         else:
-            out["no_sigmas"] = self._no_basis_reason()
+            sigmas = self._selected_sigmas(sol.h, v)
+            if sigmas is None:
+                out["no_sigmas"] = ("the constrained augmented matrix they come from is "
+                                    "singular: a Kirchhoff constraint depends on the others")
+            else:
+                out["svm"], out["sva"] = sigmas
         ok_rows = np.flatnonzero((weight > 0) & (self.row_meas >= 0))
         if len(ok_rows):
             top = ok_rows[np.argsort(-np.abs(sol.r[ok_rows]))[:self._LNR_ROWS]]
@@ -1880,7 +1882,7 @@ class SparseWlsEstimator(WlsEstimator):
         n, ne = net.n, net.ne
         cons = self.cons_nodes
         other = np.setdiff1d(np.arange(n), cons)
-        if self._basis_entries() > _SPARSE_BASIS_MAX_ENTRIES:
+        if 4 * (n + ne) * (len(other) + ne) > _SPARSE_BASIS_MAX_ENTRIES:
             return None
         y_c = net.y[cons]
         try:
@@ -1907,21 +1909,44 @@ class SparseWlsEstimator(WlsEstimator):
         real[1::2, 1::2] = basis.real
         return real / np.linalg.norm(real, axis=0)
 
-    def _no_basis_reason(self) -> str:
-        """Why :attr:`_kirchhoff_null` is None, in words."""
-        net = self.net
-        entries = self._basis_entries()
-        if entries > _SPARSE_BASIS_MAX_ENTRIES:
-            return (f"the basis of Kirchhoff's law they come from would hold "
-                    f"{entries / 1e6:.1f} million numbers (at most "
-                    f"{_SPARSE_BASIS_MAX_ENTRIES / 1e6:g} million are formed)")
-        return (f"the constrained nodes' admittance is singular, and the constraints' SVD "
-                f"is formed only up to {_SPARSE_SVD_MAX_NODES} nodes ({net.n} here)")
+    def _selected_sigmas(self, h: sp.csr_matrix, v: np.ndarray
+                         ) -> tuple[np.ndarray, np.ndarray] | None:
+        """Every node's sigmas from the augmented matrix with exact constraints.
 
-    def _basis_entries(self) -> int:
-        """The real entries of the dense Kirchhoff basis: (nodes + elements) x free."""
-        net = self.net
-        return 4 * (net.n + net.ne) * (net.n - len(self.cons_nodes) + net.ne)
+        ``Cov(x)`` is minus the state block of ``M0^-1``, ``M0 = [[I, H, 0], [H^T, 0,
+        C^T], [0, C, 0]]``: exact constraints, so nothing of the order of the Kirchhoff
+        rows' weight cancels (as it does with ``-d^2 I``, see :meth:`_reduced_covariance`),
+        and the conditioning is ``H``'s, not its square's. Only each node's 2 x 2 block of
+        that inverse is needed, which the selected inversion of ``M0``'s sparse LU gives
+        (:func:`grid._wls_kernels.selected_inverse`) where the dense basis of
+        :attr:`_kirchhoff_null` would not fit in memory. On the IEEE 13-123 test feeders
+        both agree to 1e-3 relative. None where ``M0`` is singular.
+        """
+        n, m = self.net.n, h.shape[0]
+        pattern = self._exact_pattern
+        if pattern is None or not pattern.fits(h):
+            pattern = self._exact_pattern = _AugmentedPattern.of(h, self.c_real, exact_nodes=n)
+        kkt = pattern.matrix(h)
+        d, data = _wls_kernels.ruiz_equilibrated(kkt.indptr, kkt.indices, kkt.data, 4)
+        a = sp.csc_matrix((data, kkt.indices, kkt.indptr), shape=kkt.shape)
+        try:
+            with _c_stdout_to_stderr():
+                lu = spla.splu(a)
+        except RuntimeError:
+            return None
+        elim = _Elimination.of(lu, a)  # the pivots differ from snapshot to snapshot
+        z = elim.inverse(lu)
+        re = m + 2 * np.arange(n)
+        im = re + 1
+        p, q = np.concatenate([re, im, re]), np.concatenate([re, im, im])
+        inv = elim.entries(z, p, q) if z is not None else None
+        if inv is None:
+            return None
+        cov = -inv * d[p] * d[q]
+        crr, cii, cri = cov[:n], cov[n:2 * n], cov[2 * n:]
+        if not (np.isfinite(cov).all() and crr.min() > 0.0 and cii.min() > 0.0):
+            return None
+        return polar_sigmas(v, crr, cii, cri)
 
     @staticmethod
     def _reduced_covariance(h: sp.csr_matrix, basis: np.ndarray
@@ -1944,15 +1969,8 @@ class SparseWlsEstimator(WlsEstimator):
         nv = basis[:2 * n]
         y = sla.solve_triangular(chol, nv.T, lower=True, check_finite=False)
         yr, yi = y[:, 0::2], y[:, 1::2]
-        crr = np.einsum("ij,ij->j", yr, yr)
-        cii = np.einsum("ij,ij->j", yi, yi)
-        cri = np.einsum("ij,ij->j", yr, yi)
-        vabs = np.maximum(np.abs(v), 1e-12)
-        c, s = v.real / vabs, v.imag / vabs
-        svm = np.sqrt(np.maximum(c * c * crr + 2 * c * s * cri + s * s * cii, 0.0))
-        sva = np.degrees(np.sqrt(np.maximum(s * s * crr - 2 * c * s * cri + c * c * cii,
-                                            0.0)) / vabs)
-        return svm, sva
+        return polar_sigmas(v, np.einsum("ij,ij->j", yr, yr), np.einsum("ij,ij->j", yi, yi),
+                            np.einsum("ij,ij->j", yr, yi))
 
     def _structural_verdict(self, snap: _Snapshot, x0: np.ndarray, weight: np.ndarray
                             ) -> list[str]:
@@ -2017,8 +2035,14 @@ class _AugmentedPattern:
     size: int
 
     @classmethod
-    def of(cls, h: sp.csr_matrix, c: sp.csr_matrix) -> _AugmentedPattern:
-        """The pattern for ``h``'s pattern and the constraint rows ``c``."""
+    def of(cls, h: sp.csr_matrix, c: sp.csr_matrix, exact_nodes: int = 0) -> _AugmentedPattern:
+        """The pattern for ``h``'s pattern and the constraint rows ``c``.
+
+        With ``exact_nodes``, the matrix with exact constraints (a zero block for
+        ``-d^2 I``) whose pattern also holds, as zeros, the 2 x 2 state blocks of the
+        first ``exact_nodes`` nodes' voltages: where :meth:`SparseWlsEstimator.
+        _selected_sigmas` reads the inverse.
+        """
         m, nx = h.shape
         nc = c.shape[0]
         nh, ncc = h.indices.size, c.indices.size
@@ -2027,11 +2051,16 @@ class _AugmentedPattern:
         cr = np.repeat(np.arange(nc), np.diff(c.indptr))
         cc = c.indices.astype(np.int64)
         e, lam = np.arange(m), m + nx + np.arange(nc)
-        rows = np.concatenate([e, hr, m + hc, m + cc, m + nx + cr, lam])
-        cols = np.concatenate([e, m + hc, hr, m + nx + cr, m + cc, lam])
+        re = m + 2 * np.arange(exact_nodes)
+        im = re + 1
+        rows = np.concatenate([e, hr, m + hc, m + cc, m + nx + cr, lam, re, im, re, im])
+        cols = np.concatenate([e, m + hc, hr, m + nx + cr, m + cc, lam, re, im, im, re])
+        zero = nh + m + ncc + nc  # the constant 0
         src = np.concatenate([nh + e, np.arange(nh), np.arange(nh), nh + m + np.arange(ncc),
-                              nh + m + np.arange(ncc), nh + m + ncc + np.arange(nc)])
-        constants = np.concatenate([np.ones(m), c.data, np.full(nc, -_KIRCHHOFF_SIGMA ** 2)])
+                              nh + m + np.arange(ncc), nh + m + ncc + np.arange(nc),
+                              np.full(4 * exact_nodes, zero)])
+        lam_value = 0.0 if exact_nodes else -_KIRCHHOFF_SIGMA ** 2
+        constants = np.concatenate([np.ones(m), c.data, np.full(nc, lam_value), [0.0]])
         size = m + nx + nc
         order = np.lexsort((rows, cols))
         indptr = np.concatenate([[0], np.cumsum(np.bincount(cols, minlength=size))])
@@ -2048,6 +2077,74 @@ class _AugmentedPattern:
         """The augmented matrix of ``h``."""
         data = np.concatenate([h.data, self.constants])[self.src]
         return sp.csc_matrix((data, self.indices, self.indptr), shape=(self.size, self.size))
+
+
+@dataclass(frozen=True, eq=False)
+class _Elimination:
+    """The whole pattern of SuperLU's ``L`` and ``U`` for one pivot order, and ``S``.
+
+    ``Pr A Pc = L U``; the pattern is the elimination's (:func:`grid._wls_kernels.
+    symbolic_lu`), zeros included, which SuperLU's factors leave out and the selected
+    inverse reads. ``S`` is the pattern of ``(L + U)^T`` (CSR), on which :meth:`inverse`
+    gives ``Z = (L U)^-1``.
+    """
+
+    perm_r: np.ndarray
+    perm_c: np.ndarray
+    l_ptr: np.ndarray
+    l_idx: np.ndarray
+    u_ptr: np.ndarray
+    u_idx: np.ndarray
+    s_key: np.ndarray  # row * size + column, ascending
+    s_ptr: np.ndarray
+    s_idx: np.ndarray
+    size: int
+
+    @classmethod
+    def of(cls, lu: Any, a: sp.csc_matrix) -> _Elimination:
+        """The pattern of ``lu = splu(a)``."""
+        size = a.shape[0]
+        coo = a.tocoo()
+        b = sp.csc_matrix((np.ones(coo.nnz), (lu.perm_r[coo.row], lu.perm_c[coo.col])),
+                          shape=a.shape)
+        b.sort_indices()
+        l_ptr, l_idx, u_ptr, u_idx = _wls_kernels.symbolic_lu(b.indptr.astype(np.int64),
+                                                              b.indices.astype(np.int64))
+        # S's row i is U's column i (rows <= i), then L's (rows > i)
+        s_key = np.sort(np.concatenate([
+            np.repeat(np.arange(size, dtype=np.int64), np.diff(ptr)) * size + idx
+            for ptr, idx in ((u_ptr, u_idx), (l_ptr, l_idx))]))
+        s_ptr = np.concatenate([[0], np.cumsum(np.bincount(s_key // size, minlength=size))])
+        return cls(lu.perm_r.copy(), lu.perm_c.copy(), l_ptr, l_idx, u_ptr, u_idx, s_key,
+                   s_ptr.astype(np.int64), s_key % size, size)
+
+    def inverse(self, lu: Any) -> np.ndarray | None:
+        """``Z`` on ``S`` (``(A^-1)_pq = Z[perm_c[p], perm_r[q]]``); None if not closed."""
+        placed = []
+        for ptr, idx, factor, lower in ((self.l_ptr, self.l_idx, lu.L, True),
+                                        (self.u_ptr, self.u_idx, lu.U, False)):
+            f = sp.csc_matrix(factor)
+            f.sort_indices()
+            vals, ok = _wls_kernels.on_pattern(ptr, idx, f.indptr.astype(np.int64),
+                                               f.indices.astype(np.int64), f.data, lower)
+            if not ok:  # an entry outside the elimination's pattern: not in exact arithmetic
+                return None
+            placed.append(vals)
+        l_val, u_val = placed
+        u = sp.csc_matrix((u_val, self.u_idx, self.u_ptr), shape=(self.size, self.size)).tocsr()
+        u.sort_indices()
+        z, missing = _wls_kernels.selected_inverse(
+            self.l_ptr, self.l_idx, l_val, u.indptr.astype(np.int64),
+            u.indices.astype(np.int64), u.data, self.s_ptr, self.s_idx)
+        return None if missing else z
+
+    def entries(self, z: np.ndarray, p: np.ndarray, q: np.ndarray) -> np.ndarray | None:
+        """``(A^-1)_pq`` for each pair, from :meth:`inverse`'s ``Z``; None off ``S``."""
+        want = self.perm_c[p].astype(np.int64) * self.size + self.perm_r[q]
+        pos = np.minimum(np.searchsorted(self.s_key, want), self.s_key.size - 1)
+        if not np.array_equal(self.s_key[pos], want):
+            return None
+        return z[pos]
 
 
 class _ScaledLU:
@@ -2175,6 +2272,24 @@ def make_estimator(feeder: Feeder, layout: Sequence[MeasurementLike],
                                         or _has_stiff_branch(feeder)))
     cls = SparseWlsEstimator if sparse else WlsEstimator
     return cls(feeder, layout, opts, state)
+
+
+def polar_sigmas(v: np.ndarray, crr: np.ndarray, cii: np.ndarray, cri: np.ndarray
+                 ) -> tuple[np.ndarray, np.ndarray]:
+    """Each node's magnitude (p.u.) and angle (degrees) standard deviation.
+
+    Args:
+        v: the node voltages (complex, p.u.).
+        crr: the variances of their real parts.
+        cii: ... of their imaginary parts.
+        cri: the covariances of the two.
+    """
+    vabs = np.maximum(np.abs(v), 1e-12)
+    c, s = v.real / vabs, v.imag / vabs
+    svm = np.sqrt(np.maximum(c * c * crr + 2 * c * s * cri + s * s * cii, 0.0))
+    sva = np.degrees(np.sqrt(np.maximum(s * s * crr - 2 * c * s * cri + c * c * cii, 0.0))
+                     / vabs)
+    return svm, sva
 
 
 def _diverged(it: int, step: float) -> ConvergenceError:

@@ -306,7 +306,7 @@ def _choose(fast: Outcome, w: Outcome) -> Outcome:
     passed = f"WLS from P2N2's estimate converged{iters} and passed the chi-square test{j}"
     if not have_sigmas:
         lacking = ("P2N2 has no calibrated sigmas" if fast.sigma_vm_pu is None
-                   or fast.sigma_va_deg is None else "WLS gives no node sigmas on this feeder")
+                   or fast.sigma_va_deg is None else "WLS gives no node sigmas for it")
         w.reason = f"observable: {passed}; {lacking}, WLS answered"
         return w
     z = _disagreement(fast, w)

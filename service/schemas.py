@@ -238,8 +238,8 @@ class WarningOut(BaseModel):
         "beyond it), the sigmas widened; wls_chi2_failed: WLS's chi-square test failed (with "
         "objective, threshold); estimates_disagree: auto's P2N2 and WLS differ by more than "
         "4 combined sigmas (median over nodes; with median_z), WLS answered; uncalibrated: "
-        "the model has no calibration, no sigmas; no_sigmas: WLS computes no node standard "
-        "deviations on a feeder this large (the message says why).")
+        "the model has no calibration, no sigmas; no_sigmas: WLS could not compute node "
+        "standard deviations for this snapshot (the message says why).")
     message: str
 
 

@@ -147,7 +147,9 @@ def test_discrete_measurements_are_checked(field):
                                "closed": False}
 
 
-def test_the_sparse_formulation_gives_sigmas_where_its_basis_fits(field, monkeypatch):
+def test_sigmas_beyond_the_basis_come_from_the_selected_inverse(field, monkeypatch):
+    """Where the dense Kirchhoff basis would not fit, the sigmas come from the selected
+    inverse of the exact-constraint augmented matrix: the same sigmas."""
     from grid import wls
 
     _v, ms = solved(field, {})
@@ -155,15 +157,26 @@ def test_the_sparse_formulation_gives_sigmas_where_its_basis_fits(field, monkeyp
     e = est.estimate(ms)
     assert e.sigma_vm_pu is not None and e.warnings == []
     monkeypatch.setattr(wls, "_SPARSE_BASIS_MAX_ENTRIES", 10)
-    est = wls.make_estimator(field, ms, state=est.state)
+    big = wls.make_estimator(field, ms, state=est.state)
+    assert big._kirchhoff_null is None
+    e2 = big.estimate(ms)
+    assert e2.warnings == [] and e2.wls.chi2_passed
+    np.testing.assert_allclose(e2.sigma_vm_pu, e.sigma_vm_pu, rtol=1e-3)
+    np.testing.assert_allclose(e2.sigma_va_deg, e.sigma_va_deg, rtol=1e-3)
+    np.testing.assert_array_equal(e2.v_pu, e.v_pu)  # the estimate itself is untouched
+
+
+def test_an_answer_without_sigmas_says_why(field, monkeypatch):
+    from grid import wls
+
+    _v, ms = solved(field, {})
+    monkeypatch.setattr(wls, "_SPARSE_BASIS_MAX_ENTRIES", 10)
+    monkeypatch.setattr(wls.SparseWlsEstimator, "_selected_sigmas", lambda self, h, v: None)
+    est = wls.make_estimator(field, ms, state=estimator_for(field, ms).state)
     e = est.estimate(ms)
     assert e.sigma_vm_pu is None and e.wls.chi2_passed  # the test stays, the sigmas go
-    # ... and the answer says so, with the basis's size
     (w,) = e.warnings
-    entries = 4 * (est.net.n + est.net.ne) * (est.net.n - len(est.cons_nodes) + est.net.ne)
-    assert w["code"] == "no_sigmas"
-    assert f"{entries / 1e6:.1f} million numbers" in w["message"]
-    assert "1e-05 million are formed" in w["message"]
+    assert w["code"] == "no_sigmas" and "singular" in w["message"]
 
 
 def test_kirchhoff_holds_beside_stiff_switches_on_noisy_snapshots(field):

@@ -269,3 +269,72 @@ def test_the_augmented_solve_refines_only_a_solve_that_is_not_backward_stable() 
     once = np.abs(a @ near.solve(b, refine=0) - b).max()
     twice = np.abs(a @ near.solve(b, refine=2) - b).max()
     assert once > 1e-6 and twice < 1e-3 * once
+
+
+def _saddle(seed: int, n: int = 120, density: float = 0.03):
+    """A sparse symmetric indefinite matrix with a zero diagonal block, as the augmented
+    system has: SuperLU must pivot off the diagonal."""
+    import scipy.sparse as sp
+
+    rng = np.random.default_rng(seed)
+    h = sp.random(n, n // 2, density=4 * density, random_state=seed, format="csr")
+    top = sp.diags(rng.uniform(0.5, 2.0, n))
+    a = sp.bmat([[top, h], [h.T, None]], format="csc")
+    # the state block's diagonal as explicit zeros: the inverse is read there
+    k = np.arange(n, n + n // 2)
+    a = (a + sp.csc_matrix((np.zeros(k.size), (k, k)), shape=a.shape)).tocsc()
+    return a
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2, 3])
+def test_the_elimination_pattern_holds_superlus_factors(seed: int) -> None:
+    import scipy.sparse as sp
+    import scipy.sparse.linalg as spla
+
+    from grid.wls import _Elimination
+
+    a = _saddle(seed)
+    lu = spla.splu(a)
+    el = _Elimination.of(lu, a)
+    whole_l = sp.csc_matrix((np.ones(el.l_idx.size), el.l_idx, el.l_ptr), shape=a.shape)
+    whole_u = sp.csc_matrix((np.ones(el.u_idx.size), el.u_idx, el.u_ptr), shape=a.shape)
+    lower = sp.tril(lu.L, -1).tocoo()
+    assert np.all(whole_l.toarray()[lower.row, lower.col] == 1)  # every entry of L in it
+    upper = sp.triu(lu.U).tocoo()
+    assert np.all(whole_u.toarray()[upper.row, upper.col] == 1)
+    # and nothing beyond the elimination of B's pattern, done densely with booleans
+    b = np.zeros(a.shape, dtype=bool)
+    coo = a.tocoo()
+    b[lu.perm_r[coo.row], lu.perm_c[coo.col]] = True
+    for i in range(b.shape[0]):
+        below, right = np.flatnonzero(b[i + 1:, i]) + i + 1, np.flatnonzero(b[i, i + 1:]) + i + 1
+        b[np.ix_(below, right)] = True
+    assert np.array_equal(np.tril(b, -1), whole_l.toarray() == 1)
+    assert np.array_equal(np.triu(b), whole_u.toarray() == 1)
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2, 3])
+def test_the_selected_inverse_is_the_inverse_on_its_pattern(seed: int) -> None:
+    import scipy.sparse.linalg as spla
+
+    from grid.wls import _Elimination
+
+    a = _saddle(seed)
+    lu = spla.splu(a)
+    el = _Elimination.of(lu, a)
+    z = el.inverse(lu)
+    assert z is not None
+    inv = np.linalg.inv(a.toarray())
+    n = a.shape[0]
+    # every entry where A has one (the transposed positions of S), the diagonal included
+    coo = a.tocoo()
+    got = el.entries(z, coo.col, coo.row)
+    assert got is not None
+    np.testing.assert_allclose(got, inv[coo.col, coo.row], rtol=1e-9,
+                               atol=1e-12 * np.abs(inv).max())
+    assert np.count_nonzero(inv[np.arange(n), np.arange(n)]) > 0
+    # a position off the pattern is refused, not guessed
+    dense = np.abs(inv) > 0
+    off = [(p, q) for p in range(n) for q in range(n)
+           if dense[p, q] and el.entries(z, np.array([p]), np.array([q])) is None]
+    assert off, "the test matrix's inverse is dense: some positions lie off the pattern"

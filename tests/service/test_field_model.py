@@ -130,12 +130,13 @@ def test_plan_models_answer_their_own_scenarios(served: TestClient, field_year: 
 def test_a_wls_answer_without_node_sigmas_says_why(make_client: Callable[..., TestClient],
                                                    field_year: Path, tmp_path: Path,
                                                    monkeypatch: pytest.MonkeyPatch) -> None:
-    """A feeder too large for the sparse formulation's Kirchhoff basis (here: the limit
-    lowered) gets WLS answers without node sigmas, never silently: a ``no_sigmas`` warning
-    says why, and the metrics count it."""
+    """A WLS answer that cannot give node sigmas (here: neither the Kirchhoff basis nor
+    the selected inverse) is never silent: a ``no_sigmas`` warning says why, and the
+    metrics count it."""
     from grid import wls
 
     monkeypatch.setattr(wls, "_SPARSE_BASIS_MAX_ENTRIES", 10)
+    monkeypatch.setattr(wls.SparseWlsEstimator, "_selected_sigmas", lambda self, h, v: None)
     (tmp_path / "ieee123-field").mkdir()
     shutil.copy(FIELD_DIR / "feeder.json", tmp_path / "ieee123-field" / "feeder.json")
     client = make_client(models_dir=tmp_path)  # no model: WLS answers every method but p2n2
@@ -148,7 +149,7 @@ def test_a_wls_answer_without_node_sigmas_says_why(make_client: Callable[..., Te
         assert all(v["sigma_vm_pu"] is None and v["sigma_va_deg"] is None
                    for v in doc["voltages"])
         (w,) = doc["warnings"]
-        assert w["code"] == "no_sigmas" and "million numbers" in w["message"], w
+        assert w["code"] == "no_sigmas" and "singular" in w["message"], w
         assert _max_error(doc, body) < 0.02
     text = client.get("/metrics").text
     assert 'dsse_warned_answers_total{code="no_sigmas",feeder="ieee123-field"} 2.0' in text
@@ -157,5 +158,5 @@ def test_a_wls_answer_without_node_sigmas_says_why(make_client: Callable[..., Te
     shutil.copytree(FIELD_DIR, tmp_path / "ieee123-field")
     doc = make_client(models_dir=tmp_path).post(URL, json=body).json()
     assert doc["method_used"] == "wls", doc["reason"]
-    assert "WLS gives no node sigmas on this feeder, WLS answered" in doc["reason"]
+    assert "WLS gives no node sigmas for it, WLS answered" in doc["reason"]
     assert "no_sigmas" in [w["code"] for w in doc["warnings"]]
