@@ -1839,17 +1839,21 @@ class SparseWlsEstimator(WlsEstimator):
         if basis is not None:
             reduced = self._reduced_covariance(sol.h, basis)
             out["svm"], out["sva"] = self._node_sigmas(reduced, basis, v)
-        else:
-            sigmas = self._selected_sigmas(sol.h, v)
-            if sigmas is None:
+        omega_all = None
+        if basis is None:
+            selected = self._selected_covariance(sol.h, v)
+            if selected is None:
                 out["no_sigmas"] = ("the constrained augmented matrix they come from is "
                                     "singular: a Kirchhoff constraint depends on the others")
             else:
-                out["svm"], out["sva"] = sigmas
+                out["svm"], out["sva"], omega_all = selected
         ok_rows = np.flatnonzero((weight > 0) & (self.row_meas >= 0))
         if len(ok_rows):
             top = ok_rows[np.argsort(-np.abs(sol.r[ok_rows]))[:self._LNR_ROWS]]
-            if reduced is not None:
+            if omega_all is not None:  # every row's, not only the largest residuals'
+                top = ok_rows
+                omega = omega_all[top]
+            elif reduced is not None:
                 hn, chol = reduced
                 y = sla.solve_triangular(chol, hn[top].T, lower=True, check_finite=False)
                 omega = 1.0 - np.einsum("ij,ij->j", y, y)
@@ -1909,18 +1913,22 @@ class SparseWlsEstimator(WlsEstimator):
         real[1::2, 1::2] = basis.real
         return real / np.linalg.norm(real, axis=0)
 
-    def _selected_sigmas(self, h: sp.csr_matrix, v: np.ndarray
-                         ) -> tuple[np.ndarray, np.ndarray] | None:
-        """Every node's sigmas from the augmented matrix with exact constraints.
+    def _selected_covariance(self, h: sp.csr_matrix, v: np.ndarray
+                             ) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
+        """Node sigmas and row residual variances from the exact-constraint matrix.
 
         ``Cov(x)`` is minus the state block of ``M0^-1``, ``M0 = [[I, H, 0], [H^T, 0,
-        C^T], [0, C, 0]]``: exact constraints, so nothing of the order of the Kirchhoff
-        rows' weight cancels (as it does with ``-d^2 I``, see :meth:`_reduced_covariance`),
-        and the conditioning is ``H``'s, not its square's. Only each node's 2 x 2 block of
-        that inverse is needed, which the selected inversion of ``M0``'s sparse LU gives
-        (:func:`grid._wls_kernels.selected_inverse`) where the dense basis of
-        :attr:`_kirchhoff_null` would not fit in memory. On the IEEE 13-123 test feeders
-        both agree to 1e-3 relative. None where ``M0`` is singular.
+        C^T], [0, C, 0]]``, and its residual block is ``Omega = I - H Cov(x) H^T``:
+        exact constraints, so nothing of the order of the Kirchhoff rows' weight cancels
+        (as it does with ``-d^2 I``, see :meth:`_reduced_covariance`). Only each node's
+        2 x 2 block and the residual diagonal are needed, which the selected inversion of
+        ``M0``'s sparse LU gives (:func:`grid._wls_kernels.selected_inverse`) where the
+        dense basis of :attr:`_kirchhoff_null` would not fit in memory. At the same
+        solution both agree to 1e-3 relative or better on the IEEE 13-123 and European LV
+        feeders. None where ``M0`` is singular.
+
+        Returns:
+            ``(sigma_vm_pu, sigma_va_deg, omega)``, ``omega`` per measurement row.
         """
         n, m = self.net.n, h.shape[0]
         pattern = self._exact_pattern
@@ -1938,15 +1946,16 @@ class SparseWlsEstimator(WlsEstimator):
         z = elim.inverse(lu)
         re = m + 2 * np.arange(n)
         im = re + 1
-        p, q = np.concatenate([re, im, re]), np.concatenate([re, im, im])
+        rows = np.arange(m)
+        p, q = np.concatenate([re, im, re, rows]), np.concatenate([re, im, im, rows])
         inv = elim.entries(z, p, q) if z is not None else None
         if inv is None:
             return None
-        cov = -inv * d[p] * d[q]
-        crr, cii, cri = cov[:n], cov[n:2 * n], cov[2 * n:]
-        if not (np.isfinite(cov).all() and crr.min() > 0.0 and cii.min() > 0.0):
+        inv = inv * d[p] * d[q]
+        crr, cii, cri = -inv[:n], -inv[n:2 * n], -inv[2 * n:3 * n]
+        if not (np.isfinite(inv).all() and crr.min() > 0.0 and cii.min() > 0.0):
             return None
-        return polar_sigmas(v, crr, cii, cri)
+        return (*polar_sigmas(v, crr, cii, cri), inv[3 * n:])
 
     @staticmethod
     def _reduced_covariance(h: sp.csr_matrix, basis: np.ndarray
@@ -2041,7 +2050,7 @@ class _AugmentedPattern:
         With ``exact_nodes``, the matrix with exact constraints (a zero block for
         ``-d^2 I``) whose pattern also holds, as zeros, the 2 x 2 state blocks of the
         first ``exact_nodes`` nodes' voltages: where :meth:`SparseWlsEstimator.
-        _selected_sigmas` reads the inverse.
+        _selected_covariance` reads the inverse.
         """
         m, nx = h.shape
         nc = c.shape[0]

@@ -164,6 +164,11 @@ def test_sigmas_beyond_the_basis_come_from_the_selected_inverse(field, monkeypat
     np.testing.assert_allclose(e2.sigma_vm_pu, e.sigma_vm_pu, rtol=1e-3)
     np.testing.assert_allclose(e2.sigma_va_deg, e.sigma_va_deg, rtol=1e-3)
     np.testing.assert_array_equal(e2.v_pu, e.v_pu)  # the estimate itself is untouched
+    # the normalized residuals: every row's there, the largest residuals' here
+    assert e2.wls.largest_normalized_residual >= e.wls.largest_normalized_residual * (1 - 1e-3)
+    if e2.wls.largest_residual_id == e.wls.largest_residual_id:
+        assert e2.wls.largest_normalized_residual == pytest.approx(
+            e.wls.largest_normalized_residual, rel=1e-3)
 
 
 def test_an_answer_without_sigmas_says_why(field, monkeypatch):
@@ -171,7 +176,8 @@ def test_an_answer_without_sigmas_says_why(field, monkeypatch):
 
     _v, ms = solved(field, {})
     monkeypatch.setattr(wls, "_SPARSE_BASIS_MAX_ENTRIES", 10)
-    monkeypatch.setattr(wls.SparseWlsEstimator, "_selected_sigmas", lambda self, h, v: None)
+    monkeypatch.setattr(wls.SparseWlsEstimator, "_selected_covariance",
+                        lambda self, h, v: None)
     est = wls.make_estimator(field, ms, state=estimator_for(field, ms).state)
     e = est.estimate(ms)
     assert e.sigma_vm_pu is None and e.wls.chi2_passed  # the test stays, the sigmas go

@@ -136,7 +136,8 @@ def test_a_wls_answer_without_node_sigmas_says_why(make_client: Callable[..., Te
     from grid import wls
 
     monkeypatch.setattr(wls, "_SPARSE_BASIS_MAX_ENTRIES", 10)
-    monkeypatch.setattr(wls.SparseWlsEstimator, "_selected_sigmas", lambda self, h, v: None)
+    monkeypatch.setattr(wls.SparseWlsEstimator, "_selected_covariance",
+                        lambda self, h, v: None)
     (tmp_path / "ieee123-field").mkdir()
     shutil.copy(FIELD_DIR / "feeder.json", tmp_path / "ieee123-field" / "feeder.json")
     client = make_client(models_dir=tmp_path)  # no model: WLS answers every method but p2n2
