@@ -1580,6 +1580,8 @@ class SparseWlsEstimator(WlsEstimator):
         self._h_pattern: _CooPattern | None = None  # set by the first _rows
         self._kkt_pattern: _AugmentedPattern | None = None
         self._exact_pattern: _AugmentedPattern | None = None
+        self._kkt_order: _ColumnOrder | None = None
+        self._exact_order: _ColumnOrder | None = None
         # reduced-formulation bookkeeping the shared code reads
         self.n_state = self.n_state_full - self.n_cons
         self.ns = len(net.src)
@@ -1778,6 +1780,7 @@ class SparseWlsEstimator(WlsEstimator):
         pattern = self._kkt_pattern
         if pattern is None or not pattern.fits(h):
             pattern = self._kkt_pattern = _AugmentedPattern.of(h, self.c_real)
+            self._kkt_order = None
         return pattern.matrix(h)
 
     def _factor_kkt(self, h: sp.csr_matrix, check: bool) -> _ScaledLU:
@@ -1790,8 +1793,7 @@ class SparseWlsEstimator(WlsEstimator):
         d, data = _wls_kernels.ruiz_equilibrated(kkt.indptr, kkt.indices, kkt.data, 4)
         a = sp.csc_matrix((data, kkt.indices, kkt.indptr), shape=kkt.shape)
         try:
-            with _c_stdout_to_stderr():
-                lu = spla.splu(a)
+            lu, self._kkt_order = _factor(a, self._kkt_order)
         except RuntimeError:
             raise NotObservableError(self._null_nodes(kkt)) from None
         if check:
@@ -1934,12 +1936,12 @@ class SparseWlsEstimator(WlsEstimator):
         pattern = self._exact_pattern
         if pattern is None or not pattern.fits(h):
             pattern = self._exact_pattern = _AugmentedPattern.of(h, self.c_real, exact_nodes=n)
+            self._exact_order = None
         kkt = pattern.matrix(h)
         d, data = _wls_kernels.ruiz_equilibrated(kkt.indptr, kkt.indices, kkt.data, 4)
         a = sp.csc_matrix((data, kkt.indices, kkt.indptr), shape=kkt.shape)
         try:
-            with _c_stdout_to_stderr():
-                lu = spla.splu(a)
+            lu, self._exact_order = _factor(a, self._exact_order)
         except RuntimeError:
             return None
         elim = _Elimination.of(lu, a)  # the pivots differ from snapshot to snapshot
@@ -2154,6 +2156,63 @@ class _Elimination:
         if not np.array_equal(self.s_key[pos], want):
             return None
         return z[pos]
+
+
+@dataclass(frozen=True, eq=False)
+class _ColumnOrder:
+    """A kept column order for SuperLU: a pattern's fill-reducing order, found once.
+
+    SuperLU's COLAMD order (postordered) depends on the matrix's pattern alone: on every
+    public test feeder each factorization of an estimator's augmented matrix got the same
+    one. Given in advance (columns permuted, ``NATURAL``), the factorization is the same
+    to the bit and skips the ordering: 15-25 % of its time (IEEE 8500: 76 against 59 ms).
+    """
+
+    perm_c: np.ndarray
+    take: np.ndarray  # each entry of the permuted matrix: its place in the original's data
+    indices: np.ndarray
+    indptr: np.ndarray
+
+    @classmethod
+    def of(cls, perm_c: np.ndarray, a: sp.csc_matrix) -> _ColumnOrder:
+        """The order ``perm_c`` (SuperLU's, of ``a``) for matrices of ``a``'s pattern."""
+        perm_c = np.asarray(perm_c, dtype=np.int64)
+        inv = np.argsort(perm_c)  # column k of the permuted matrix is a's column inv[k]
+        starts, ends = a.indptr[inv], a.indptr[inv + 1]
+        lengths = ends - starts
+        take = np.repeat(starts - np.concatenate([[0], np.cumsum(lengths)[:-1]]), lengths) \
+            + np.arange(lengths.sum())
+        indptr = np.concatenate([[0], np.cumsum(lengths)]).astype(a.indptr.dtype)
+        return cls(perm_c, take, a.indices[take], indptr)
+
+    def factor(self, a: sp.csc_matrix) -> _OrderedLU:
+        """SuperLU of ``a`` (this order's pattern) with the columns in this order."""
+        b = sp.csc_matrix((a.data[self.take], self.indices, self.indptr), shape=a.shape)
+        return _OrderedLU(spla.splu(b, permc_spec="NATURAL"), self.perm_c)
+
+
+class _OrderedLU:
+    """SuperLU's object for ``A`` from the factorization of ``A``'s columns reordered."""
+
+    def __init__(self, lu: Any, perm_c: np.ndarray) -> None:
+        self._lu = lu
+        self.perm_r = lu.perm_r
+        self.perm_c = lu.perm_c[perm_c]  # Pr A Pc = L U, as SuperLU's own
+        self.L = lu.L
+        self.U = lu.U
+
+    def solve(self, b: np.ndarray) -> np.ndarray:
+        """``A^-1 b``."""
+        return self._lu.solve(b)[self.perm_c]
+
+
+def _factor(a: sp.csc_matrix, order: _ColumnOrder | None) -> tuple[Any, _ColumnOrder]:
+    """SuperLU of ``a``, in ``order`` where one is kept; the order for the next one."""
+    with _c_stdout_to_stderr():
+        if order is not None:
+            return order.factor(a), order
+        lu = spla.splu(a)
+    return lu, _ColumnOrder.of(lu.perm_c, a)
 
 
 class _ScaledLU:

@@ -171,6 +171,24 @@ def test_sigmas_beyond_the_basis_come_from_the_selected_inverse(field, monkeypat
             e.wls.largest_normalized_residual, rel=1e-3)
 
 
+def test_the_kept_column_order_changes_no_answer(field, monkeypatch):
+    """The second estimate of a snapshot factors in the first's kept column order: the
+    same answer to the bit as factoring with the ordering each time."""
+    from grid import wls
+
+    monkeypatch.setattr(wls, "_SPARSE_BASIS_MAX_ENTRIES", 10)  # the exact system too
+    _v, ms = solved(field, {})
+    est = wls.make_estimator(field, ms, state=estimator_for(field, ms).state)
+    first = est.estimate(ms)
+    assert est._kkt_order is not None and est._exact_order is not None
+    kept = est.estimate(ms)
+    monkeypatch.setattr(wls, "_factor", lambda a, order: (wls.spla.splu(a), None))
+    fresh = est.estimate(ms)
+    for e in (kept, fresh):
+        np.testing.assert_array_equal(e.v_pu, first.v_pu)
+        np.testing.assert_array_equal(e.sigma_vm_pu, first.sigma_vm_pu)
+
+
 def test_an_answer_without_sigmas_says_why(field, monkeypatch):
     from grid import wls
 

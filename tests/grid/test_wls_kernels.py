@@ -338,3 +338,27 @@ def test_the_selected_inverse_is_the_inverse_on_its_pattern(seed: int) -> None:
     off = [(p, q) for p in range(n) for q in range(n)
            if dense[p, q] and el.entries(z, np.array([p]), np.array([q])) is None]
     assert off, "the test matrix's inverse is dense: some positions lie off the pattern"
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_a_kept_column_order_factors_to_the_bit(seed: int) -> None:
+    """SuperLU given its own (structural) column order gives the same factorization,
+    and the adapter keeps SuperLU's ``Pr A Pc = L U``."""
+    import scipy.sparse as sp
+    import scipy.sparse.linalg as spla
+
+    from grid.wls import _ColumnOrder
+
+    a = _saddle(seed)
+    lu = spla.splu(a)
+    order = _ColumnOrder.of(lu.perm_c, a)
+    other = a.copy()
+    other.data = other.data * np.random.default_rng(seed).uniform(0.5, 2.0, other.nnz)
+    kept = order.factor(other)
+    b = np.random.default_rng(seed + 10).standard_normal((a.shape[0], 3))
+    np.testing.assert_array_equal(kept.solve(b), spla.splu(other).solve(b))
+    n = a.shape[0]
+    pr = sp.csc_matrix((np.ones(n), (kept.perm_r, np.arange(n))))
+    pc = sp.csc_matrix((np.ones(n), (np.arange(n), kept.perm_c)))
+    np.testing.assert_allclose((pr @ other @ pc).toarray(), (kept.L @ kept.U).toarray(),
+                               atol=1e-12)
