@@ -3,7 +3,8 @@
 For each feeder folder under ``DSSE_BENCH_FEEDERS`` (default ``data/feeders``, written by
 ``dsse feeder-table``; IEEE 123 reference, EPRI ckt5 and IEEE 8500 among them): the
 median time of one WLS estimate of a noisy scenario-1 snapshot (covariance included up
-to 1,000 nodes; larger feeders are timed without and with it once) beside the median of
+to 1,000 nodes, larger feeders timed without it; ``wls_with_sigmas_ms_median`` with it on
+every feeder) beside the median of
 one OpenDSS power flow of the same feeder at the same point, and WLS milliseconds
 against the node count.
 """
@@ -61,18 +62,24 @@ def _one(folder: Path) -> dict[str, Any]:
     cov = f.n_nodes <= _COV_MAX_NODES
     from grid.wls import WlsOptions
 
-    with threadpool_limits(1):
-        est = estimator_for(f, ms, WlsOptions(covariance=cov))
+    def median_ms(covariance: bool) -> tuple[Any, float]:
+        est = estimator_for(f, ms, WlsOptions(covariance=covariance))
         est.estimate(ms)
         wls = []
         for _ in range(REPEATS):
             t0 = time.perf_counter()
             est.estimate(ms)
             wls.append((time.perf_counter() - t0) * 1e3)
-    w, p = statistics.median(wls), statistics.median(pf_ms)
+        return est, statistics.median(wls)
+
+    with threadpool_limits(1):
+        est, w = median_ms(cov)
+        cov_w = w if cov else median_ms(True)[1]
+    p = statistics.median(pf_ms)
     return {"nodes": f.n_nodes, "formulation": type(est).__name__, "covariance": cov,
             "wls_ms_median": round(w, 2), "powerflow_ms_median": round(p, 3),
-            "wls_vs_powerflow_ratio": round(w / p, 1)}
+            "wls_vs_powerflow_ratio": round(w / p, 1),
+            "wls_with_sigmas_ms_median": round(cov_w, 2)}
 
 
 @bench("feeders", opt_in=True)
