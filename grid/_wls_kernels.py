@@ -1278,6 +1278,16 @@ def _split_rows(u: np.ndarray, w: np.ndarray, off: int, split_a: np.ndarray,
 
 
 @njit(cache=True, nogil=True)
+def _reach(r: int, j: int, mark: np.ndarray, work: np.ndarray, top: int) -> int:
+    """Push row ``r`` on the stack ``work`` unless column ``j``'s search has seen it."""
+    if mark[r] != j:
+        mark[r] = j
+        work[top] = r
+        top += 1
+    return top
+
+
+@njit(cache=True, nogil=True)
 def symbolic_lu(b_ptr: np.ndarray, b_idx: np.ndarray
                 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """The patterns of ``L`` (strictly lower) and ``U`` (upper) of ``B = L U``, no pivoting.
@@ -1301,11 +1311,7 @@ def symbolic_lu(b_ptr: np.ndarray, b_idx: np.ndarray
         top = 0
         nf = 0
         for p in range(b_ptr[j], b_ptr[j + 1]):
-            i = b_idx[p]
-            if mark[i] != j:
-                mark[i] = j
-                work[top] = i
-                top += 1
+            top = _reach(b_idx[p], j, mark, work, top)
         while top > 0:
             top -= 1
             k = work[top]
@@ -1313,11 +1319,7 @@ def symbolic_lu(b_ptr: np.ndarray, b_idx: np.ndarray
             nf += 1
             if k < j:
                 for p in range(l_ptr[k], l_ptr[k + 1]):
-                    r = l_idx[p]
-                    if mark[r] != j:
-                        mark[r] = j
-                        work[top] = r
-                        top += 1
+                    top = _reach(l_idx[p], j, mark, work, top)
         col = found[:nf]
         col.sort()
         for q in range(nf):

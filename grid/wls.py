@@ -1790,8 +1790,7 @@ class SparseWlsEstimator(WlsEstimator):
         pivots meaningful and leaves the solution the same.
         """
         kkt = self._augmented(h)
-        d, data = _wls_kernels.ruiz_equilibrated(kkt.indptr, kkt.indices, kkt.data, 4)
-        a = sp.csc_matrix((data, kkt.indices, kkt.indptr), shape=kkt.shape)
+        d, a = _equilibrated(kkt)
         try:
             lu, self._kkt_order = _factor(a, self._kkt_order)
         except RuntimeError:
@@ -1937,9 +1936,7 @@ class SparseWlsEstimator(WlsEstimator):
         if pattern is None or not pattern.fits(h):
             pattern = self._exact_pattern = _AugmentedPattern.of(h, self.c_real, exact_nodes=n)
             self._exact_order = None
-        kkt = pattern.matrix(h)
-        d, data = _wls_kernels.ruiz_equilibrated(kkt.indptr, kkt.indices, kkt.data, 4)
-        a = sp.csc_matrix((data, kkt.indices, kkt.indptr), shape=kkt.shape)
+        d, a = _equilibrated(pattern.matrix(h))
         try:
             lu, self._exact_order = _factor(a, self._exact_order)
         except RuntimeError:
@@ -2204,6 +2201,12 @@ class _OrderedLU:
     def solve(self, b: np.ndarray) -> np.ndarray:
         """``A^-1 b``."""
         return self._lu.solve(b)[self.perm_c]
+
+
+def _equilibrated(m: sp.csc_matrix) -> tuple[np.ndarray, sp.csc_matrix]:
+    """``d`` and ``D M D``: a symmetric matrix's rows and columns scaled alike (Ruiz)."""
+    d, data = _wls_kernels.ruiz_equilibrated(m.indptr, m.indices, m.data, 4)
+    return d, sp.csc_matrix((data, m.indices, m.indptr), shape=m.shape)
 
 
 def _factor(a: sp.csc_matrix, order: _ColumnOrder | None) -> tuple[Any, _ColumnOrder]:
