@@ -1850,16 +1850,17 @@ class SparseWlsEstimator(WlsEstimator):
                 out["svm"], out["sva"], omega_all = selected
         ok_rows = np.flatnonzero((weight > 0) & (self.row_meas >= 0))
         if len(ok_rows):
-            top = ok_rows[np.argsort(-np.abs(sol.r[ok_rows]))[:self._LNR_ROWS]]
             if omega_all is not None:  # every row's, not only the largest residuals'
                 top = ok_rows
                 omega = omega_all[top]
-            elif reduced is not None:
-                hn, chol = reduced
-                y = sla.solve_triangular(chol, hn[top].T, lower=True, check_finite=False)
-                omega = 1.0 - np.einsum("ij,ij->j", y, y)
             else:
-                omega = lu.residual_variance(top)
+                top = ok_rows[np.argsort(-np.abs(sol.r[ok_rows]))[:self._LNR_ROWS]]
+                if reduced is not None:
+                    hn, chol = reduced
+                    y = sla.solve_triangular(chol, hn[top].T, lower=True, check_finite=False)
+                    omega = 1.0 - np.einsum("ij,ij->j", y, y)
+                else:
+                    omega = lu.residual_variance(top)
             good = omega > self.options.omega_min
             if good.any():
                 rn = np.where(good, np.abs(sol.r[top]) / np.sqrt(np.where(good, omega, 1.0)),
@@ -2191,16 +2192,17 @@ class _ColumnOrder:
 class _OrderedLU:
     """SuperLU's object for ``A`` from the factorization of ``A``'s columns reordered."""
 
-    def __init__(self, lu: Any, perm_c: np.ndarray) -> None:
+    def __init__(self, lu: Any, order: np.ndarray) -> None:
         self._lu = lu
+        self._order = order  # A's column j is the factored matrix's column order[j]
         self.perm_r = lu.perm_r
-        self.perm_c = lu.perm_c[perm_c]  # Pr A Pc = L U, as SuperLU's own
+        self.perm_c = lu.perm_c[order]  # Pr A Pc = L U, as SuperLU's own
         self.L = lu.L
         self.U = lu.U
 
     def solve(self, b: np.ndarray) -> np.ndarray:
         """``A^-1 b``."""
-        return self._lu.solve(b)[self.perm_c]
+        return self._lu.solve(b)[self._order]
 
 
 def _equilibrated(m: sp.csc_matrix) -> tuple[np.ndarray, sp.csc_matrix]:
