@@ -1578,10 +1578,8 @@ class SparseWlsEstimator(WlsEstimator):
         self.c_real = _real_sparse(c_cplx)
         self.n_cons = self.c_real.shape[0]
         self._h_pattern: _CooPattern | None = None  # set by the first _rows
-        self._kkt_pattern: _AugmentedPattern | None = None
-        self._exact_pattern: _AugmentedPattern | None = None
-        self._kkt_order: _ColumnOrder | None = None
-        self._exact_order: _ColumnOrder | None = None
+        # the augmented patterns kept: Gauss-Newton's (False) and the exact-constraint one
+        self._patterns: dict[bool, _AugmentedPattern] = {}
         # reduced-formulation bookkeeping the shared code reads
         self.n_state = self.n_state_full - self.n_cons
         self.ns = len(net.src)
@@ -1765,8 +1763,12 @@ class SparseWlsEstimator(WlsEstimator):
         return _Solution(u=x, iterations=it, objective=float(r @ r), dof=dof,
                          factor=lu, h=h, r=r)  # type: ignore[arg-type]
 
-    def _augmented(self, h: sp.csr_matrix) -> sp.csc_matrix:
-        """Hachtel's augmented matrix ``[[I, H, 0], [H^T, 0, C^T], [0, C, -d^2 I]]``.
+    def _pattern(self, h: sp.csr_matrix, exact: bool) -> _AugmentedPattern:
+        """The kept pattern of Hachtel's augmented matrix for ``h`` (anew where ``h``'s differs).
+
+        Gauss-Newton's is ``[[I, H, 0], [H^T, 0, C^T], [0, C, -d^2 I]]``; ``exact`` gives
+        the one with exact constraints the covariance is read from
+        (:meth:`_selected_covariance`).
 
         The normal equations ``H^T H`` square the conditioning: a PMU reading the current
         of a switch of a tenth of a milliohm puts ``(y / sigma)^2`` of 1e15 beside entries
@@ -1777,11 +1779,11 @@ class SparseWlsEstimator(WlsEstimator):
         own solution meets it to about 1e-9); exact, the stiffest directions would be
         resolved from round-off instead of from the measurements.
         """
-        pattern = self._kkt_pattern
+        pattern = self._patterns.get(exact)
         if pattern is None or not pattern.fits(h):
-            pattern = self._kkt_pattern = _AugmentedPattern.of(h, self.c_real)
-            self._kkt_order = None
-        return pattern.matrix(h)
+            pattern = self._patterns[exact] = _AugmentedPattern.of(
+                h, self.c_real, exact_nodes=self.net.n if exact else 0)
+        return pattern
 
     def _factor_kkt(self, h: sp.csr_matrix, check: bool) -> _ScaledLU:
         """SuperLU of the augmented matrix, symmetrically equilibrated (Ruiz).
@@ -1789,10 +1791,11 @@ class SparseWlsEstimator(WlsEstimator):
         Rows and columns are scaled alike to unit size (a few sweeps), which makes the
         pivots meaningful and leaves the solution the same.
         """
-        kkt = self._augmented(h)
+        pattern = self._pattern(h, exact=False)
+        kkt = pattern.matrix(h)
         d, a = _equilibrated(kkt)
         try:
-            lu, self._kkt_order = _factor(a, self._kkt_order)
+            lu = pattern.factor(a)
         except RuntimeError:
             raise NotObservableError(self._null_nodes(kkt)) from None
         if check:
@@ -1933,13 +1936,10 @@ class SparseWlsEstimator(WlsEstimator):
             ``(sigma_vm_pu, sigma_va_deg, omega)``, ``omega`` per measurement row.
         """
         n, m = self.net.n, h.shape[0]
-        pattern = self._exact_pattern
-        if pattern is None or not pattern.fits(h):
-            pattern = self._exact_pattern = _AugmentedPattern.of(h, self.c_real, exact_nodes=n)
-            self._exact_order = None
+        pattern = self._pattern(h, exact=True)
         d, a = _equilibrated(pattern.matrix(h))
         try:
-            lu, self._exact_order = _factor(a, self._exact_order)
+            lu = pattern.factor(a)
         except RuntimeError:
             return None
         elim = _Elimination.of(lu, a)  # the pivots differ from snapshot to snapshot
@@ -2026,7 +2026,7 @@ class _CooPattern:
         return sp.csr_matrix((data, self.indices, self.indptr), shape=self.shape)
 
 
-@dataclass(frozen=True, eq=False)
+@dataclass(eq=False)
 class _AugmentedPattern:
     """The CSC pattern of ``[[I, H, 0], [H^T, 0, C^T], [0, C, -d^2 I]]`` for one ``H`` pattern.
 
@@ -2042,6 +2042,7 @@ class _AugmentedPattern:
     indices: np.ndarray
     indptr: np.ndarray
     size: int
+    order: _ColumnOrder | None = None  # SuperLU's column order, from the first factorization
 
     @classmethod
     def of(cls, h: sp.csr_matrix, c: sp.csr_matrix, exact_nodes: int = 0) -> _AugmentedPattern:
@@ -2086,6 +2087,22 @@ class _AugmentedPattern:
         """The augmented matrix of ``h``."""
         data = np.concatenate([h.data, self.constants])[self.src]
         return sp.csc_matrix((data, self.indices, self.indptr), shape=(self.size, self.size))
+
+    def factor(self, a: sp.csc_matrix) -> Any:
+        """SuperLU of ``a`` (of this pattern, scaled or not), in the kept column order.
+
+        The first factorization finds the order (:class:`_ColumnOrder`), the later ones
+        are given it.
+
+        Raises:
+            RuntimeError: ``a`` is singular.
+        """
+        with _c_stdout_to_stderr():
+            if self.order is not None:
+                return self.order.factor(a)
+            lu = spla.splu(a)
+        self.order = _ColumnOrder.of(lu.perm_c, a)
+        return lu
 
 
 @dataclass(frozen=True, eq=False)
@@ -2209,15 +2226,6 @@ def _equilibrated(m: sp.csc_matrix) -> tuple[np.ndarray, sp.csc_matrix]:
     """``d`` and ``D M D``: a symmetric matrix's rows and columns scaled alike (Ruiz)."""
     d, data = _wls_kernels.ruiz_equilibrated(m.indptr, m.indices, m.data, 4)
     return d, sp.csc_matrix((data, m.indices, m.indptr), shape=m.shape)
-
-
-def _factor(a: sp.csc_matrix, order: _ColumnOrder | None) -> tuple[Any, _ColumnOrder]:
-    """SuperLU of ``a``, in ``order`` where one is kept; the order for the next one."""
-    with _c_stdout_to_stderr():
-        if order is not None:
-            return order.factor(a), order
-        lu = spla.splu(a)
-    return lu, _ColumnOrder.of(lu.perm_c, a)
 
 
 class _ScaledLU:

@@ -180,9 +180,10 @@ def test_the_kept_column_order_changes_no_answer(field, monkeypatch):
     _v, ms = solved(field, {})
     est = wls.make_estimator(field, ms, state=estimator_for(field, ms).state)
     first = est.estimate(ms)
-    assert est._kkt_order is not None and est._exact_order is not None
+    assert all(pattern.order is not None for pattern in est._patterns.values())
+    assert len(est._patterns) == 2
     kept = est.estimate(ms)
-    monkeypatch.setattr(wls, "_factor", lambda a, order: (wls.spla.splu(a), None))
+    monkeypatch.setattr(wls._AugmentedPattern, "factor", lambda self, a: wls.spla.splu(a))
     fresh = est.estimate(ms)
     for e in (kept, fresh):
         np.testing.assert_array_equal(e.v_pu, first.v_pu)
