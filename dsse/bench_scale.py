@@ -3,7 +3,8 @@
 Group ``load``: ``auto`` under concurrent load, a second worker, liveness under load.
 Group ``many_feeders`` (opt-in, minutes): 100 feeders in one server (:func:`bench_feeders`).
 
-Real servers (``dsse serve`` in subprocesses: one with one worker, one with two) driven
+Real servers (``dsse serve`` in subprocesses: one with one worker, one with two, and the
+two again with the other choice of estimation processes) driven
 by wrk (required for this group) with the scenario-1 snapshot, ``method=auto``. Rounds
 alternate between the loads so that each sees the same share of a noisy machine; each
 figure is the median over rounds.
@@ -22,6 +23,7 @@ Figures::
                                                those rounds (both serve)
     http_healthz_p99_under_load_ms             /healthz (and /readyz) from a second client
     http_readyz_p99_under_load_ms              while wrk runs auto at 16 connections
+    http_probes_p99_under_load_ms_workers2     the same on the two-worker server
     load_auto_non2xx_c16                       non-2xx answers (503: queue full) in those
                                                runs; load_auto_socket_errors_c16 wrk's
                                                socket errors (timeouts, 2 s)
@@ -30,7 +32,14 @@ Figures::
                                                server with its estimation process, wrk,
                                                and the machine's busy share (/proc/stat);
                                                its workers2_ceiling (cores over the
-                                               server's) bounds load_workers2_vs_1
+                                               server's) bounds what a second worker
+                                               of the same kind could add
+    load_estimate_processes                    DSSE_ESTIMATE_PROCESSES that dsse serve
+                                               chose for one worker and for two
+                                               (:func:`dsse.cmd_serve.estimate_processes`)
+    load_auto_rps_c16_other_choice             auto at 16 connections with the other
+                                               choice, one worker and two (rounds of half
+                                               the time)
     load_cpus, load_loadavg_start              what the machine had
 """
 
@@ -62,6 +71,7 @@ from dsse.bench_http import (
     serve,
     worker_pids,
 )
+from dsse.cmd_serve import estimate_processes
 
 ROUNDS = 3
 ROUND_S = 5.0
@@ -123,13 +133,19 @@ def bench_load(model_dir: Path) -> dict[str, Any]:
         path = f"/v1/feeders/{FEEDER}/estimate?method=auto"
         out: dict[str, Any] = {"load_model": which, "load_cpus": os.cpu_count(),
                                "load_loadavg_start": round(os.getloadavg()[0], 2)}
+        # the defaults of dsse serve, and the other choice of each (estimation processes)
+        chosen = {"workers1": estimate_processes(1), "workers2": estimate_processes(2)}
         with serve(models, tmp / "one.log") as (one, one_pid), \
-                serve(models, tmp / "two.log", workers=2) as (two, two_pid):
+                serve(models, tmp / "two.log", workers=2) as (two, two_pid), \
+                serve(models, tmp / "one-other.log", estimate_processes=str(
+                    1 - chosen["workers1"])) as (one_other, _), \
+                serve(models, tmp / "two-other.log", workers=2, estimate_processes=str(
+                    1 - chosen["workers2"])) as (two_other, _):
             reason = httpx.post(one + path, content=body.read_bytes(),
                                 headers={"content-type": "application/json"}).json()["reason"]
-            for base in (one, two):  # warm-up
+            for base in (one, two, one_other, two_other):  # warm-up
                 load_wrk(base + path, body, 2, connections=16)
-            c1, c16, w2, p1, p2 = [], [], [], [], []
+            c1, c16, w2, p1, p2, k1, k2 = [], [], [], [], [], [], []
             p2n2 = path.replace("method=auto", "method=p2n2")
             workers = worker_pids(two_pid)
             cpu = dict.fromkeys(workers, 0.0)
@@ -144,11 +160,15 @@ def bench_load(model_dir: Path) -> dict[str, Any]:
                     cpu[p] += cpu_s(p, children=True) - before[p]
                 p1.append(load_wrk(one + p2n2, body, ROUND_S / 2, connections=16))
                 p2.append(load_wrk(two + p2n2, body, ROUND_S / 2, connections=16))
+                k1.append(load_wrk(one_other + path, body, ROUND_S / 2, connections=16))
+                k2.append(load_wrk(two_other + path, body, ROUND_S / 2, connections=16))
             lat, under = probes_under_load(one, one + path, body, 2 * ROUND_S)
+            lat2, under2 = probes_under_load(two, two + path, body, 2 * ROUND_S)
         rps1 = statistics.median(r.rps for r in c1)
         rps16 = statistics.median(r.rps for r in c16)
         rps_w2 = statistics.median(r.rps for r in w2)
-        p2n2_1, p2n2_2 = (statistics.median(r.rps for r in runs) for runs in (p1, p2))
+        p2n2_1, p2n2_2, core_1, core_2 = (statistics.median(r.rps for r in runs)
+                                          for runs in (p1, p2, k1, k2))
         total_cpu = sum(cpu.values()) or 1.0
         out.update({
             "load_auto_reason": reason,
@@ -164,6 +184,9 @@ def bench_load(model_dir: Path) -> dict[str, Any]:
             "load_p2n2_rps_c16": round(p2n2_1, 1),
             "load_p2n2_rps_c16_workers2": round(p2n2_2, 1),
             "load_p2n2_workers2_vs_1": round(p2n2_2 / p2n2_1, 3),
+            "load_estimate_processes": chosen,
+            "load_auto_rps_c16_other_choice": {"workers1": round(core_1, 1),
+                                               "workers2": round(core_2, 1)},
             "load_workers2_cpu_share": [round(c / total_cpu, 3) for c in cpu.values()],
             "load_auto_cores_c16": {
                 "server": round(cores["server"] / cores["wall"], 2),
@@ -172,21 +195,25 @@ def bench_load(model_dir: Path) -> dict[str, Any]:
                 # what a second worker could add at most: the cores one does not use
                 "workers2_ceiling": round((os.cpu_count() or 1) * cores["wall"]
                                           / (cores["server"] or 1.0), 2)},
-            "load_auto_non2xx_c16": sum(r.non2xx for r in c16 + w2) + under.non2xx,
-            "load_auto_socket_errors_c16": sum(r.errors - r.non2xx for r in c16 + w2 + [under]),
+            "load_auto_non2xx_c16": sum(r.non2xx for r in c16 + w2 + k1 + k2 + [under, under2]),
+            "load_auto_socket_errors_c16": sum(r.errors - r.non2xx
+                                               for r in c16 + w2 + k1 + k2 + [under, under2]),
             "load_p2n2_errors_c16": sum(r.errors for r in p1 + p2),
             "load_auto_rps_under_probes": round(under.rps, 1),
             "http_healthz_p99_under_load_ms": round(_p99(lat["healthz"]), 2),
             "http_healthz_p50_under_load_ms": round(statistics.median(lat["healthz"]), 2),
             "http_readyz_p99_under_load_ms": round(_p99(lat["readyz"]), 2),
-            "http_probes_under_load": sum(len(v) for v in lat.values()),
+            "http_probes_p99_under_load_ms_workers2": {
+                k: round(_p99(v), 2) for k, v in lat2.items()},
+            "http_probes_under_load": sum(len(v) for v in [*lat.values(), *lat2.values()]),
             "load_loadavg_end": round(os.getloadavg()[0], 2),
         })
         out["load_goals_met"] = {
             "auto_c16_at_least_0.9_of_c1": out["load_auto_c16_vs_c1"] >= 0.9,
             "workers2_at_least_1.6": out["load_workers2_vs_1"] >= 1.6,
             "probes_p99_50ms": max(out["http_healthz_p99_under_load_ms"],
-                                   out["http_readyz_p99_under_load_ms"]) <= 50,
+                                   out["http_readyz_p99_under_load_ms"],
+                                   *out["http_probes_p99_under_load_ms_workers2"].values()) <= 50,
         }
         return out
     finally:

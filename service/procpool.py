@@ -5,7 +5,8 @@ most of its ~5 ms. Run on a thread of the server process it holds the lock again
 event loop: every probe, P2N2 request and body the loop reads waits for the lock, up to
 the interpreter's switch interval each time, and every hand-over slows the estimate in
 turn (a flood of ``/healthz`` cut ``auto``'s rate by two thirds). With
-``DSSE_ESTIMATE_PROCESSES`` (default 1 under ``dsse serve``) those estimates run in that
+``DSSE_ESTIMATE_PROCESSES`` (under ``dsse serve`` 1 by default where each worker has
+two cores) those estimates run in that
 many worker processes of their own, each holding its own copy of the registry (feeders
 and models, loaded once at start-up): the event loop keeps the server's lock to itself.
 
