@@ -19,9 +19,15 @@ instead: up to ``FOLDER_SNAPSHOTS`` of its stored steps (spread over the simulat
 ``FOLDER_SNAPSHOTS_LARGE`` above 1,500 nodes), each a noisy scenario-1 snapshot in the
 step's own taps, capacitors and switches as the service parses it, estimated once
 untimed (its estimator built and cached, as the service does) and then timed once in
-each of ``ROUNDS`` rounds; ``wls_ms_median`` is the median over snapshots of each
-snapshot's median, the ratio's power flow sets the step's load powers, solves and reads
-the voltages.
+each of ``ROUNDS`` rounds right after an untimed one (so that its state's estimator is
+in the cache, which keeps the latest 64); ``wls_ms_median`` is the median over
+snapshots of each snapshot's median, the ratio's power flow sets the step's load powers,
+solves and reads the voltages. ``wls_new_state_ms_median``: each snapshot once more with
+the feeder's estimators dropped before it, as a state the service has not seen.
+``wls_stream_ms_median`` and ``_mean``: as many consecutive steps from the middle of the
+simulation, in order, after the as many steps before them (untimed, from an empty
+cache): what a SCADA posting every step costs, state changes included
+(``wls_stream_states`` states among them).
 """
 
 from __future__ import annotations
@@ -131,8 +137,8 @@ def bench_wls_folder(folder: Path) -> dict[str, Any]:
     from dsse.bench import parsed
     from dsse.cmd_estimate import one_blas_thread
     from grid.feeder import Feeder
-    from grid.measurements import MeasurementLayout, load_scenario, make_plan
-    from grid.wls import estimate_wls, estimator_for
+    from grid.measurements import MeasurementLayout, feeder_state, load_scenario, make_plan
+    from grid.wls import estimate_wls, estimator_for, forget_estimators
     from training.opendss import PowerFlow
     from training.simulate import TOLERANCE, Truth
     from training.snapshots import noise_rng, truth_states
@@ -145,16 +151,24 @@ def bench_wls_folder(folder: Path) -> dict[str, Any]:
     cap = FOLDER_SNAPSHOTS_LARGE if f.n_nodes > _LARGE_NODES else FOLDER_SNAPSHOTS
     rows = np.unique(np.linspace(0, truth.steps - 1, min(cap, truth.steps)).astype(int))
     plan = make_plan(f, load_scenario("1"))
-    snapshots = []
-    layout = None
-    for k in rows:
-        sl = slice(int(k), int(k) + 1)
+    layout: MeasurementLayout | None = None
+
+    def snapshot(k: int) -> Any:
+        nonlocal layout
+        sl = slice(k, k + 1)
         vals, sig = plan.sample(truth.voltages_pu[sl], truth.pmu_currents_a[sl],
                                 truth.load_p_kw[sl], truth.load_q_kvar[sl],
-                                noise_rng(0, int(k)), states=truth_states(truth, sl))
+                                noise_rng(0, k), states=truth_states(truth, sl))
         ms = plan.to_measurements(vals[0], sig[0])
         layout = layout or MeasurementLayout(ms)  # one layout, as the service interns it
-        snapshots.append(parsed(ms, layout))
+        return parsed(ms, layout)
+
+    snapshots = [snapshot(int(k)) for k in rows]
+    # a stretch of consecutive steps from the middle, after the stretch before it
+    n_stream = min(cap, truth.steps // 2)
+    first = truth.steps // 2
+    before = [snapshot(k) for k in range(first - n_stream, first)]
+    consecutive = [snapshot(k) for k in range(first, first + n_stream)]
     pf = PowerFlow(f)
     dss.Text.Command(f"Set Tolerance={TOLERANCE}")
     p_kw = np.asarray(truth.load_p_kw[rows])
@@ -167,16 +181,30 @@ def bench_wls_folder(folder: Path) -> dict[str, Any]:
         pf.voltages_v()
         return (time.perf_counter() - t0) * 1e3
 
+    def timed(ms: Any) -> float:
+        t0 = time.perf_counter()
+        estimate_wls(f, ms)
+        return (time.perf_counter() - t0) * 1e3
+
     with one_blas_thread():
-        iterations = [estimate_wls(f, ms).wls for ms in snapshots]  # builds the estimators
+        iterations = [estimate_wls(f, ms).wls for ms in snapshots]
         wls = np.zeros((ROUNDS, len(snapshots)))
         flows = np.zeros((ROUNDS, len(snapshots)))
         for r in range(ROUNDS):
             for j, ms in enumerate(snapshots):
-                t0 = time.perf_counter()
+                # its state's estimator in the cache (which keeps the latest 64 of them)
                 estimate_wls(f, ms)
-                wls[r, j] = (time.perf_counter() - t0) * 1e3
+                wls[r, j] = timed(ms)
                 flows[r, j] = power_flow(j)
+        new_state = []
+        for ms in snapshots:
+            forget_estimators(f)
+            new_state.append(timed(ms))
+        forget_estimators(f)
+        for ms in before:  # the cache as the stretch before leaves it
+            estimate_wls(f, ms)
+        stream = [timed(ms) for ms in consecutive]
+        stream_states = len({feeder_state(f, ms) for ms in consecutive})
     per_snapshot = np.median(wls, axis=0)
     per_flow = np.median(flows, axis=0)
     est = estimator_for(f, snapshots[0])
@@ -188,6 +216,11 @@ def bench_wls_folder(folder: Path) -> dict[str, Any]:
         "wls_ms_median": round(float(np.median(per_snapshot)), 3),
         "wls_vs_powerflow_ratio": round(float(np.median(per_snapshot / per_flow)), 3),
         "wls_powerflow_ms_median": round(float(np.median(per_flow)), 3),
+        "wls_new_state_ms_median": round(float(np.median(new_state)), 3),
+        "wls_stream_ms_median": round(float(np.median(stream)), 3),
+        "wls_stream_ms_mean": round(float(np.mean(stream)), 3),
+        "wls_stream_steps": len(stream),
+        "wls_stream_states": stream_states,
         "wls_iterations": int(np.median([d.iterations for d in iterations if d])),
         "wls_state_size": est.n_state,
         "wls_measurement_rows": est.n_rows,

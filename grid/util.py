@@ -67,3 +67,8 @@ class OwnerCache:
             while len(kept) > self.size:
                 kept.popitem(last=False)
         return value
+
+    def forget(self, owner: Any) -> None:
+        """Drop every value kept for ``owner``."""
+        with self._lock:
+            self._owners.pop(owner, None)

@@ -2416,6 +2416,11 @@ def estimator_for(feeder: Feeder, measurements: Sequence[Any],
                            lambda: make_estimator(feeder, measurements, opts, state))
 
 
+def forget_estimators(feeder: Feeder) -> None:
+    """Drop the feeder's cached estimators: its next snapshot builds one, as in a new state."""
+    _ESTIMATORS.forget(feeder)
+
+
 def estimate_wls(feeder: Feeder, measurements: Sequence[Any], start: np.ndarray | None = None,
                  **options: Any) -> Estimate:
     """Estimate every node's voltage phasor of one snapshot by WLS.

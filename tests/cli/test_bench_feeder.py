@@ -36,6 +36,11 @@ def test_wls_on_a_feeder_folder(small_folder):
     assert out["wls_vs_powerflow_ratio"] == pytest.approx(
         out["wls_ms_median"] / out["wls_powerflow_ms_median"], rel=0.5)
     assert out["wls_iterations"] >= 1
+    # a new state (no estimator kept) costs its estimator's build on top
+    assert out["wls_new_state_ms_median"] > out["wls_ms_median"]
+    # the stream: the second half of the 12 steps in order, after the first half
+    assert out["wls_stream_steps"] == 6 and out["wls_stream_states"] == 1
+    assert out["wls_stream_ms_median"] > 0 and out["wls_stream_ms_mean"] > 0
 
 
 def test_feeder_refused_for_a_group_that_takes_none(small_folder):

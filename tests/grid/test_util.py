@@ -55,6 +55,11 @@ def test_owner_cache_keeps_the_latest_keys_per_owner():
     with pytest.raises(RuntimeError):
         cache.get(b, 5, fail)
     assert cache.get(b, 5, lambda: make(5)) == 50  # a failed make keeps nothing
-    del a
+    c = Owner()
+    cache.get(c, 1, lambda: make(4))
+    cache.forget(c)
+    assert cache.get(c, 1, lambda: make(6)) == 60  # forgotten: made anew
+    assert cache.get(b, 5, lambda: make(-5)) == 50  # the other owner's entries stay
+    del a, c
     gc.collect()
     assert len(cache._owners) == 1  # an owner's entries go with it

@@ -10,7 +10,7 @@ import pytest
 from grid.errors import InvalidMeasurement
 from grid.feeder import Feeder
 from grid.measurements import feeder_state, load_scenario, make_plan, parse_snapshot
-from grid.wls import SparseWlsEstimator, estimate_wls, estimator_for
+from grid.wls import SparseWlsEstimator, estimate_wls, estimator_for, forget_estimators
 from tests.feeders import write_field_feeder
 from training.opendss import PowerFlow, import_feeder
 
@@ -80,6 +80,9 @@ def test_estimators_are_cached_by_state(field):
     assert estimator_for(field, a) is estimator_for(field, a)
     assert estimator_for(field, a) is not estimator_for(field, b)
     assert isinstance(estimator_for(field, a), SparseWlsEstimator)  # regulators: sparse
+    kept = estimator_for(field, a)
+    forget_estimators(field)
+    assert estimator_for(field, a) is not kept
 
 
 def test_sparse_and_reduced_agree_on_a_feeder_both_take(field):
