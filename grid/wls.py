@@ -2310,7 +2310,12 @@ def _has_stiff_branch(feeder: Feeder) -> bool:
     """Whether a series element's admittance exceeds ``_STIFF_PU`` p.u.
 
     A switch of a milliohm or a regulator of 0.001 % reactance: the reduced state's
-    dense inverse loses its drop to round-off, the sparse augmented system does not.
+    dense inverse loses its drop to round-off, the sparse augmented system does not. On
+    the IEEE 123 reference feeder (milliohm switches; the admittance matrix's condition
+    number 1.6e8) PMU 60 reads 1.8 mA on line L60, which feeds no load, and its angle
+    sigma of 0.19 degrees asks for that line's voltage drop to some 1e-10 p.u.: from the
+    dense inverse the noiseless estimate missed the truth by 6e-5 p.u., from the sparse
+    system by 2e-7.
     """
     return bool(_stiff_branches(feeder))
 
