@@ -164,8 +164,9 @@ _DENSE_MAX = 4000  # "auto": reduced states up to this size are factorized dense
 # inverse of the admittance matrix, cubic in the node count
 _DENSE_NODES = 1500
 _STIFF_PU = 1e4  # "auto": a series element above this admittance (p.u.) asks for "sparse"
-# sigma of a Kirchhoff row in the augmented system, relative to the row's ordinary (not
-# stiff) admittances: see SparseWlsEstimator._stiff_rotation
+# sigma of a Kirchhoff row that a stiff element enters, in the augmented system, relative
+# to the row's ordinary (not stiff) admittances: see SparseWlsEstimator._stiff_rotation
+# (the other rows hold exactly: SparseWlsEstimator._pattern)
 _KIRCHHOFF_SIGMA = 1e-8
 # the sparse formulation's node standard deviations come from a dense basis of Kirchhoff's
 # law, (nodes + elements) x (free coordinates) real entries, up to this many (32 MB);
@@ -1566,8 +1567,8 @@ class SparseWlsEstimator(WlsEstimator):
         # constraints, complex rows over u = [V, I], rotated apart from stiff elements'
         # admittances (see _stiff_rotation), each scaled to unit ordinary admittance (the
         # largest entry below _STIFF_PU; a row of stiff entries alone, to its largest)
-        c_cplx = (self._stiff_rotation(cons) @ sp.hstack([net.y[cons], -net.inc[cons]])
-                  ).tocsr()
+        rotation, stiff_rows = self._stiff_rotation(cons)
+        c_cplx = (rotation @ sp.hstack([net.y[cons], -net.inc[cons]])).tocsr()
         c_cplx.eliminate_zeros()
         mag = abs(c_cplx)
         full = mag.max(axis=1).toarray().ravel()
@@ -1577,6 +1578,9 @@ class SparseWlsEstimator(WlsEstimator):
         c_cplx = sp.diags(scale) @ c_cplx
         self.c_real = _real_sparse(c_cplx)
         self.n_cons = self.c_real.shape[0]
+        # Gauss-Newton holds Kirchhoff's law exactly, but to _KIRCHHOFF_SIGMA in the rows
+        # that stiff elements enter (see _factor_kkt)
+        self.c_d2 = np.repeat(np.where(stiff_rows, _KIRCHHOFF_SIGMA ** 2, 0.0), 2)
         self._h_pattern: _CooPattern | None = None  # set by the first _rows
         # the augmented patterns kept: Gauss-Newton's (False) and the exact-constraint one
         self._patterns: dict[bool, _AugmentedPattern] = {}
@@ -1618,8 +1622,10 @@ class SparseWlsEstimator(WlsEstimator):
         self._rows_capacity = (4 * len(self.lin_i) + 12 * len(self.pw_el)
                                + 2 * len(self.vm_node) + 24 * len(split_a))
 
-    def _stiff_rotation(self, cons: np.ndarray) -> sp.csr_matrix:
+    def _stiff_rotation(self, cons: np.ndarray) -> tuple[sp.csr_matrix, np.ndarray]:
         """A unitary recombination of the Kirchhoff rows that isolates stiff admittances.
+
+        Returns the recombination and which rows it recombined.
 
         A closed switch of a milliohm puts 1e6 p.u. into the Kirchhoff rows of both its
         ends, beside line admittances of some 10 p.u. Scaled to unit size, such a row
@@ -1646,7 +1652,7 @@ class SparseWlsEstimator(WlsEstimator):
                 jj.append(np.tile(nodes, len(nodes)))
                 vv.append(y.ravel())
         if not vv:
-            return sp.identity(len(cons), format="csr", dtype=complex)
+            return sp.identity(len(cons), format="csr", dtype=complex), np.zeros(len(cons), bool)
         ys = sp.csr_matrix((np.concatenate(vv), (np.concatenate(ii), np.concatenate(jj))),
                            shape=(net.n, net.n))
         _n, label = connected_components(abs(ys) > 0, directed=False)
@@ -1670,7 +1676,7 @@ class SparseWlsEstimator(WlsEstimator):
         eye = np.flatnonzero(keep)
         return sp.csr_matrix((np.concatenate([np.ones(len(eye), dtype=complex), *tv]),
                               (np.concatenate([eye, *ti]), np.concatenate([eye, *tj]))),
-                             shape=(len(cons), len(cons)))
+                             shape=(len(cons), len(cons))), ~keep
 
     # --- rows -------------------------------------------------------------------------------
 
@@ -1766,7 +1772,7 @@ class SparseWlsEstimator(WlsEstimator):
     def _pattern(self, h: sp.csr_matrix, exact: bool) -> _AugmentedPattern:
         """The kept pattern of Hachtel's augmented matrix for ``h`` (anew where ``h``'s differs).
 
-        Gauss-Newton's is ``[[I, H, 0], [H^T, 0, C^T], [0, C, -d^2 I]]``; ``exact`` gives
+        Gauss-Newton's is ``[[I, H, 0], [H^T, 0, C^T], [0, C, -D^2]]``; ``exact`` gives
         the one with exact constraints the covariance is read from
         (:meth:`_selected_covariance`).
 
@@ -1774,15 +1780,22 @@ class SparseWlsEstimator(WlsEstimator):
         of a switch of a tenth of a milliohm puts ``(y / sigma)^2`` of 1e15 beside entries
         of 1e4, and no factorization of that is accurate. The augmented system holds
         ``H`` itself, so its conditioning is that of the measurements. The constraint
-        block ``-d^2 I`` (``d`` = ``_KIRCHHOFF_SIGMA`` of each unit-scaled Kirchhoff row)
-        holds Kirchhoff's law to the precision the admittances are known to (OpenDSS's
-        own solution meets it to about 1e-9); exact, the stiffest directions would be
-        resolved from round-off instead of from the measurements.
+        block ``-D^2`` is diagonal: ``d`` = ``_KIRCHHOFF_SIGMA`` in the unit-scaled rows
+        that :meth:`_stiff_rotation` recombined, where it holds Kirchhoff's law to the
+        precision the admittances are known to (OpenDSS's own solution meets it to about
+        1e-9; exact, the stiffest directions would be resolved from round-off instead of
+        from the measurements), and 0 in every other row, which holds exactly. Held
+        only to 1e-8 of their admittances, those rows left free a direction that only a
+        shunt restores: the zero-sequence voltage of IEEE 37's three-wire system, which
+        its lines' charging sets, fitted the PMUs' noise (2.9e-3 p.u. against 1.2e-4 in
+        the truth), and the estimate's mean squared magnitude error was 2.4 times the
+        reduced formulation's on the same snapshots (1.8 times on the European LV feeder,
+        1.1 on IEEE 13).
         """
         pattern = self._patterns.get(exact)
         if pattern is None or not pattern.fits(h):
             pattern = self._patterns[exact] = _AugmentedPattern.of(
-                h, self.c_real, exact_nodes=self.net.n if exact else 0)
+                h, self.c_real, exact_nodes=self.net.n if exact else 0, d2=self.c_d2)
         return pattern
 
     def _factor_kkt(self, h: sp.csr_matrix, check: bool) -> _ScaledLU:
@@ -2045,13 +2058,15 @@ class _AugmentedPattern:
     order: _ColumnOrder | None = None  # SuperLU's column order, from the first factorization
 
     @classmethod
-    def of(cls, h: sp.csr_matrix, c: sp.csr_matrix, exact_nodes: int = 0) -> _AugmentedPattern:
+    def of(cls, h: sp.csr_matrix, c: sp.csr_matrix, exact_nodes: int = 0,
+           d2: np.ndarray | None = None) -> _AugmentedPattern:
         """The pattern for ``h``'s pattern and the constraint rows ``c``.
 
-        With ``exact_nodes``, the matrix with exact constraints (a zero block for
-        ``-d^2 I``) whose pattern also holds, as zeros, the 2 x 2 state blocks of the
-        first ``exact_nodes`` nodes' voltages: where :meth:`SparseWlsEstimator.
-        _selected_covariance` reads the inverse.
+        ``d2`` is each constraint row's ``d^2`` (the block ``-diag(d2)``; default
+        ``_KIRCHHOFF_SIGMA ** 2`` for every row). With ``exact_nodes``, the matrix with
+        exact constraints (a zero block) whose pattern also holds, as zeros, the 2 x 2
+        state blocks of the first ``exact_nodes`` nodes' voltages: where
+        :meth:`SparseWlsEstimator._selected_covariance` reads the inverse.
         """
         m, nx = h.shape
         nc = c.shape[0]
@@ -2069,8 +2084,11 @@ class _AugmentedPattern:
         src = np.concatenate([nh + e, np.arange(nh), np.arange(nh), nh + m + np.arange(ncc),
                               nh + m + np.arange(ncc), nh + m + ncc + np.arange(nc),
                               np.full(4 * exact_nodes, zero)])
-        lam_value = 0.0 if exact_nodes else -_KIRCHHOFF_SIGMA ** 2
-        constants = np.concatenate([np.ones(m), c.data, np.full(nc, lam_value), [0.0]])
+        if exact_nodes:
+            lam = np.zeros(nc)
+        else:
+            lam = -(np.full(nc, _KIRCHHOFF_SIGMA ** 2) if d2 is None else d2)
+        constants = np.concatenate([np.ones(m), c.data, lam, [0.0]])
         size = m + nx + nc
         order = np.lexsort((rows, cols))
         indptr = np.concatenate([[0], np.cumsum(np.bincount(cols, minlength=size))])

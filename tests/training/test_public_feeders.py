@@ -69,6 +69,30 @@ def test_wls_is_the_power_flow_truth(public):
     assert_wls_is_the_power_flow_truth(f)
 
 
+# feeders both formulations take (IEEE 123's PMU on a line that feeds no load asks the
+# reduced one for more than its dense inverse holds: grid.wls._has_stiff_branch)
+BOTH = {"ieee13", "ieee34", "ieee37"}
+
+
+@pytest.mark.parametrize("seed", [7, 8])
+def test_both_formulations_reach_one_estimate(public, seed):
+    name, f = public
+    if name not in BOTH:
+        pytest.skip(f"{name}: the formulations are compared on {', '.join(sorted(BOTH))}")
+    pf = PowerFlow(f)
+    pf.solve()
+    plan = make_plan(f, load_scenario("1"))
+    _v, vals, sig = pf.sample(plan, np.random.default_rng(seed))
+    ms = plan.to_measurements(vals, sig)
+    sparse = estimate_wls(f, ms, formulation="sparse", covariance=False)
+    reduced = estimate_wls(f, ms, formulation="reduced", covariance=False)
+    # one model, one minimum: within the sparse system's round-off, far below the noise
+    # (a Kirchhoff row held only to 1e-8 of its admittances let IEEE 37's zero-sequence
+    # voltage fit the noise: 3.6e-3 p.u. apart, the objective 2 lower)
+    assert np.abs(sparse.v_pu - reduced.v_pu).max() < 1e-5
+    assert sparse.wls.objective == pytest.approx(reduced.wls.objective, rel=1e-3)
+
+
 @pytest.mark.parametrize("seed", [7, 8])
 def test_wls_converges_on_noisy_snapshots(public, seed):
     _name, f = public
