@@ -22,17 +22,20 @@ SHARED = ROOT.parent / "shared" / "feeders"
 EXACT = {"ieee13", "ieee34", "ieee37", "ieee123", "lv", "ckt5", "ieee8500"}
 
 
-@pytest.fixture(scope="module", params=[k for k in KNOWN_FEEDERS if k[0] != "ckt24"],
-                ids=lambda k: k[0])
-def public(request):
-    name, entry, mid = request.param
+def _imported(name: str, entry: str, mid: str | None) -> Feeder:
     path = SHARED / entry
     if not path.is_file():
         pytest.skip(f"{path} not found (../shared is absent)")
     doc = import_feeder(path, ["sourcebus"], name=name)
     if mid is None:
         mid = middle_bus(Feeder(doc))
-    return name, Feeder(import_feeder(path, ["sourcebus", mid], name=name))
+    return Feeder(import_feeder(path, ["sourcebus", mid], name=name))
+
+
+@pytest.fixture(scope="module", params=[k for k in KNOWN_FEEDERS if k[0] != "ckt24"],
+                ids=lambda k: k[0])
+def public(request):
+    return request.param[0], _imported(*request.param)
 
 
 def test_nodes_and_ybus_are_opendss_own(public):
@@ -71,14 +74,17 @@ def test_wls_is_the_power_flow_truth(public):
 
 # feeders both formulations take (IEEE 123's PMU on a line that feeds no load asks the
 # reduced one for more than its dense inverse holds: grid.wls._has_stiff_branch)
-BOTH = {"ieee13", "ieee34", "ieee37"}
+BOTH = [k for k in KNOWN_FEEDERS if k[0] in ("ieee13", "ieee34", "ieee37")]
+
+
+@pytest.fixture(scope="module", params=BOTH, ids=lambda k: k[0])
+def small(request):
+    return _imported(*request.param)
 
 
 @pytest.mark.parametrize("seed", [7, 8])
-def test_both_formulations_reach_one_estimate(public, seed):
-    name, f = public
-    if name not in BOTH:
-        pytest.skip(f"{name}: the formulations are compared on {', '.join(sorted(BOTH))}")
+def test_both_formulations_reach_one_estimate(small, seed):
+    f = small
     pf = PowerFlow(f)
     pf.solve()
     plan = make_plan(f, load_scenario("1"))
