@@ -1579,7 +1579,8 @@ class SparseWlsEstimator(WlsEstimator):
         self.c_real = _real_sparse(c_cplx)
         self.n_cons = self.c_real.shape[0]
         # Gauss-Newton holds Kirchhoff's law exactly, but to _KIRCHHOFF_SIGMA in the rows
-        # that stiff elements enter (see _factor_kkt)
+        # that stiff elements enter or the rotation recombined (see _pattern)
+        stiff_rows |= full >= _STIFF_PU
         self.c_d2 = np.repeat(np.where(stiff_rows, _KIRCHHOFF_SIGMA ** 2, 0.0), 2)
         self._h_pattern: _CooPattern | None = None  # set by the first _rows
         # the augmented patterns kept: Gauss-Newton's (False) and the exact-constraint one
@@ -1781,16 +1782,16 @@ class SparseWlsEstimator(WlsEstimator):
         of 1e4, and no factorization of that is accurate. The augmented system holds
         ``H`` itself, so its conditioning is that of the measurements. The constraint
         block ``-D^2`` is diagonal: ``d`` = ``_KIRCHHOFF_SIGMA`` in the unit-scaled rows
-        that :meth:`_stiff_rotation` recombined, where it holds Kirchhoff's law to the
-        precision the admittances are known to (OpenDSS's own solution meets it to about
-        1e-9; exact, the stiffest directions would be resolved from round-off instead of
-        from the measurements), and 0 in every other row, which holds exactly. Held
-        only to 1e-8 of their admittances, those rows left free a direction that only a
-        shunt restores: the zero-sequence voltage of IEEE 37's three-wire system, which
-        its lines' charging sets, fitted the PMUs' noise (2.9e-3 p.u. against 1.2e-4 in
-        the truth), and the estimate's mean squared magnitude error was 2.4 times the
-        reduced formulation's on the same snapshots (1.8 times on the European LV feeder,
-        1.1 on IEEE 13).
+        that a stiff element enters or :meth:`_stiff_rotation` recombined, where it holds
+        Kirchhoff's law to the precision the admittances are known to (OpenDSS's own
+        solution meets it to about 1e-9; exact, the stiffest directions would be resolved
+        from round-off instead of from the measurements), and 0 in every other row, which
+        holds exactly. Held only to 1e-8 of their admittances, those rows left free a
+        direction that only a shunt restores: the zero-sequence voltage of IEEE 37's
+        three-wire system, which its lines' charging sets, fitted the PMUs' noise
+        (2.9e-3 p.u. against 1.2e-4 in the truth), and the estimate's mean squared
+        magnitude error was 2.4 times the reduced formulation's on the same snapshots
+        (1.8 times on the European LV feeder, 1.1 on IEEE 13).
         """
         pattern = self._patterns.get(exact)
         if pattern is None or not pattern.fits(h):
