@@ -101,8 +101,9 @@ def test_sparse_and_reduced_agree_on_a_feeder_both_take(field):
     ms = plan.to_measurements(vals, sig)
     red = estimate_wls(f, ms, formulation="reduced")
     spa = estimate_wls(f, ms, formulation="sparse")
-    # the sparse system holds Kirchhoff's law to a relative 1e-8 (not exactly): against
-    # noisy measurements that leaves a few 1e-6 p.u., far below the noise (~1e-3)
+    # the sparse system holds Kirchhoff's law to a relative 1e-8 (not exactly) in the rows
+    # its stiff elements enter: against noisy measurements that leaves a few 1e-6 p.u.,
+    # far below the noise (~1e-3)
     np.testing.assert_allclose(spa.v_pu, red.v_pu, atol=1e-5)
     np.testing.assert_allclose(spa.sigma_vm_pu, red.sigma_vm_pu, rtol=1e-3)
     assert spa.wls.objective == pytest.approx(red.wls.objective, rel=2e-2)
