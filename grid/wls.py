@@ -193,7 +193,10 @@ _CHORD_STEP_PU = 1e-4
 # then 1.2e-5 on the kept factor, 1.2e-5 again on a new one), so a new factor seldom buys
 # a step. 0.05 cost the field feeder 19.5 ms a known-state snapshot, 0.25 14.3 ms
 # (European LV: 422 and 295 ms); the answer is the same (chord steps take the current
-# gradient).
+# gradient). Below _STALL_TOLERANCES tolerances the factor is kept however slowly the steps
+# shrink: with Kirchhoff's law exact a fresh factor's step is good only to the augmented
+# solve's round-off (IEEE 37: some 3e-6 p.u. along its zero-sequence direction), and a
+# snapshot there wandered for 30 iterations on new factors where the kept one converged.
 _SPARSE_CHORD_CONTRACTION = 0.25
 # the structured gain is kept once the update is below this (its rate is its own: what it
 # leaves out, not how far its point is from the answer)
@@ -1746,7 +1749,8 @@ class SparseWlsEstimator(WlsEstimator):
         for it in range(1, opts.max_iterations + 1):
             h, r = self._rows(x.view(complex), snap, weight)
             if (lu is None or n_fac < 2 or step > _CHORD_STEP_PU
-                    or step > _SPARSE_CHORD_CONTRACTION * prev_step):
+                    or (step > _SPARSE_CHORD_CONTRACTION * prev_step
+                        and step > _STALL_TOLERANCES * opts.tolerance_pu)):
                 lu = self._factor_kkt(h, check=it == 1)
                 n_fac += 1
                 dx = lu.step(r, -(self.c_real @ x))

@@ -82,7 +82,7 @@ def small(request):
     return _imported(*request.param)
 
 
-@pytest.mark.parametrize("seed", [7, 8])
+@pytest.mark.parametrize("seed", [7, 8, 1093])
 def test_both_formulations_reach_one_estimate(small, seed):
     f = small
     pf = PowerFlow(f)
@@ -97,6 +97,10 @@ def test_both_formulations_reach_one_estimate(small, seed):
     # voltage fit the noise: 3.6e-3 p.u. apart, the objective 2 lower)
     assert np.abs(sparse.v_pu - reduced.v_pu).max() < 1e-5
     assert sparse.wls.objective == pytest.approx(reduced.wls.objective, rel=1e-3)
+    # with Kirchhoff's law exact, a fresh factor's step on IEEE 37 is only good to some
+    # 3e-6 p.u. (its zero-sequence direction): seed 1093 wandered there for 30 iterations
+    # until the kept factor was kept below that floor
+    assert sparse.wls.iterations <= 10
 
 
 @pytest.mark.parametrize("seed", [7, 8])
