@@ -145,7 +145,7 @@ def bench_load(model_dir: Path) -> dict[str, Any]:
                                 headers={"content-type": "application/json"}).json()["reason"]
             for base in (one, two, one_other, two_other):  # warm-up
                 load_wrk(base + path, body, 2, connections=16)
-            c1, c16, w2, p1, p2, k1, k2 = [], [], [], [], [], [], []
+            c1, c16, w2, p1, p2, o1, o2 = [], [], [], [], [], [], []
             p2n2 = path.replace("method=auto", "method=p2n2")
             workers = worker_pids(two_pid)
             cpu = dict.fromkeys(workers, 0.0)
@@ -160,15 +160,15 @@ def bench_load(model_dir: Path) -> dict[str, Any]:
                     cpu[p] += cpu_s(p, children=True) - before[p]
                 p1.append(load_wrk(one + p2n2, body, ROUND_S / 2, connections=16))
                 p2.append(load_wrk(two + p2n2, body, ROUND_S / 2, connections=16))
-                k1.append(load_wrk(one_other + path, body, ROUND_S / 2, connections=16))
-                k2.append(load_wrk(two_other + path, body, ROUND_S / 2, connections=16))
+                o1.append(load_wrk(one_other + path, body, ROUND_S / 2, connections=16))
+                o2.append(load_wrk(two_other + path, body, ROUND_S / 2, connections=16))
             lat, under = probes_under_load(one, one + path, body, 2 * ROUND_S)
             lat2, under2 = probes_under_load(two, two + path, body, 2 * ROUND_S)
         rps1 = statistics.median(r.rps for r in c1)
         rps16 = statistics.median(r.rps for r in c16)
         rps_w2 = statistics.median(r.rps for r in w2)
-        p2n2_1, p2n2_2, core_1, core_2 = (statistics.median(r.rps for r in runs)
-                                          for runs in (p1, p2, k1, k2))
+        p2n2_1, p2n2_2, other_1, other_2 = (statistics.median(r.rps for r in runs)
+                                            for runs in (p1, p2, o1, o2))
         total_cpu = sum(cpu.values()) or 1.0
         out.update({
             "load_auto_reason": reason,
@@ -185,8 +185,8 @@ def bench_load(model_dir: Path) -> dict[str, Any]:
             "load_p2n2_rps_c16_workers2": round(p2n2_2, 1),
             "load_p2n2_workers2_vs_1": round(p2n2_2 / p2n2_1, 3),
             "load_estimate_processes": chosen,
-            "load_auto_rps_c16_other_choice": {"workers1": round(core_1, 1),
-                                               "workers2": round(core_2, 1)},
+            "load_auto_rps_c16_other_choice": {"workers1": round(other_1, 1),
+                                               "workers2": round(other_2, 1)},
             "load_workers2_cpu_share": [round(c / total_cpu, 3) for c in cpu.values()],
             "load_auto_cores_c16": {
                 "server": round(cores["server"] / cores["wall"], 2),
@@ -195,9 +195,9 @@ def bench_load(model_dir: Path) -> dict[str, Any]:
                 # what a second worker could add at most: the cores one does not use
                 "workers2_ceiling": round((os.cpu_count() or 1) * cores["wall"]
                                           / (cores["server"] or 1.0), 2)},
-            "load_auto_non2xx_c16": sum(r.non2xx for r in c16 + w2 + k1 + k2 + [under, under2]),
+            "load_auto_non2xx_c16": sum(r.non2xx for r in c16 + w2 + o1 + o2 + [under, under2]),
             "load_auto_socket_errors_c16": sum(r.errors - r.non2xx
-                                               for r in c16 + w2 + k1 + k2 + [under, under2]),
+                                               for r in c16 + w2 + o1 + o2 + [under, under2]),
             "load_p2n2_errors_c16": sum(r.errors for r in p1 + p2),
             "load_auto_rps_under_probes": round(under.rps, 1),
             "http_healthz_p99_under_load_ms": round(_p99(lat["healthz"]), 2),

@@ -1800,7 +1800,7 @@ class SparseWlsEstimator(WlsEstimator):
         pattern = self._patterns.get(exact)
         if pattern is None or not pattern.fits(h):
             pattern = self._patterns[exact] = _AugmentedPattern.of(
-                h, self.c_real, exact_nodes=self.net.n if exact else 0, d2=self.c_d2)
+                h, self.c_real, self.c_d2, exact_nodes=self.net.n if exact else 0)
         return pattern
 
     def _factor_kkt(self, h: sp.csr_matrix, check: bool) -> _ScaledLU:
@@ -2063,14 +2063,14 @@ class _AugmentedPattern:
     order: _ColumnOrder | None = None  # SuperLU's column order, from the first factorization
 
     @classmethod
-    def of(cls, h: sp.csr_matrix, c: sp.csr_matrix, exact_nodes: int = 0,
-           d2: np.ndarray | None = None) -> _AugmentedPattern:
+    def of(cls, h: sp.csr_matrix, c: sp.csr_matrix, d2: np.ndarray, exact_nodes: int = 0
+           ) -> _AugmentedPattern:
         """The pattern for ``h``'s pattern and the constraint rows ``c``.
 
-        ``d2`` is each constraint row's ``d^2`` (the block ``-diag(d2)``; default
-        ``_KIRCHHOFF_SIGMA ** 2`` for every row). With ``exact_nodes``, the matrix with
-        exact constraints (a zero block) whose pattern also holds, as zeros, the 2 x 2
-        state blocks of the first ``exact_nodes`` nodes' voltages: where
+        ``d2`` is each constraint row's ``d^2`` (the block ``-diag(d2)``). With
+        ``exact_nodes``, the matrix with exact constraints (a zero block, whatever
+        ``d2``) whose pattern also holds, as zeros, the 2 x 2 state blocks of the first
+        ``exact_nodes`` nodes' voltages: where
         :meth:`SparseWlsEstimator._selected_covariance` reads the inverse.
         """
         m, nx = h.shape
@@ -2089,10 +2089,7 @@ class _AugmentedPattern:
         src = np.concatenate([nh + e, np.arange(nh), np.arange(nh), nh + m + np.arange(ncc),
                               nh + m + np.arange(ncc), nh + m + ncc + np.arange(nc),
                               np.full(4 * exact_nodes, zero)])
-        if exact_nodes:
-            lam = np.zeros(nc)
-        else:
-            lam = -(np.full(nc, _KIRCHHOFF_SIGMA ** 2) if d2 is None else d2)
+        lam = np.zeros(nc) if exact_nodes else -d2
         constants = np.concatenate([np.ones(m), c.data, lam, [0.0]])
         size = m + nx + nc
         order = np.lexsort((rows, cols))

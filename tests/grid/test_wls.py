@@ -490,9 +490,11 @@ def test_the_sparse_formulations_kept_patterns_give_scipys_matrices(seed: int) -
         h = pattern.csr(vals)
         expect = sp.csr_matrix((vals, (rows, cols)), shape=(m, nx))
         np.testing.assert_allclose(h.toarray(), expect.toarray(), rtol=1e-15, atol=1e-15)
-        aug = aug or wls._AugmentedPattern.of(h, c)
+        # rows held to d (those a stiff element enters) beside exact ones
+        d2 = np.where(np.arange(nc) % 3 == 0, wls._KIRCHHOFF_SIGMA ** 2, 0.0)
+        aug = aug or wls._AugmentedPattern.of(h, c, d2)
         assert aug.fits(h)
-        reg = sp.identity(nc) * -wls._KIRCHHOFF_SIGMA ** 2
+        reg = sp.diags(-d2)
         ref = sp.bmat([[sp.identity(m), h, None], [h.T, None, c.T], [None, c, reg]])
         got = aug.matrix(h)
         assert got.has_sorted_indices
