@@ -17,13 +17,13 @@ after it, and the median over rounds. ``wls_batch_ms_per_snapshot``:
 ``dsse bench --only wls --feeder DIR`` measures an imported, simulated feeder folder
 instead: up to ``FOLDER_SNAPSHOTS`` of its stored steps (spread over the simulation;
 ``FOLDER_SNAPSHOTS_LARGE`` above 1,500 nodes), each a noisy scenario-1 snapshot in the
-step's own taps, capacitors and switches as the service parses it, estimated once
-untimed (its estimator built and cached, as the service does) and then timed once in
-each of ``ROUNDS`` rounds right after an untimed one (so that its state's estimator is
-in the cache, which keeps the latest 64); ``wls_ms_median`` is the median over
-snapshots of each snapshot's median, the ratio's power flow sets the step's load powers,
-solves and reads the voltages. ``wls_new_state_ms_median``: each snapshot once more with
-the feeder's estimators dropped before it, as a state the service has not seen.
+step's own taps, capacitors and switches as the service parses it, timed once in each
+of ``ROUNDS`` rounds right after an untimed estimate of it (which builds its state's
+estimator or finds it in the cache, which keeps the latest 64, as the service does);
+``wls_ms_median`` is the median over snapshots of each snapshot's median, the ratio's
+power flow sets the step's load powers, solves and reads the voltages.
+``wls_new_state_ms_median``: each snapshot once more with the feeder's estimators dropped
+before it, as a state the service has not seen.
 ``wls_stream_ms_median`` and ``_mean``: as many consecutive steps from the middle of the
 simulation, in order, after the as many steps before them (untimed, from an empty
 cache): what a SCADA posting every step costs, state changes included
@@ -187,13 +187,15 @@ def bench_wls_folder(folder: Path) -> dict[str, Any]:
         return (time.perf_counter() - t0) * 1e3
 
     with one_blas_thread():
-        iterations = [estimate_wls(f, ms).wls for ms in snapshots]
+        iterations = []
         wls = np.zeros((ROUNDS, len(snapshots)))
         flows = np.zeros((ROUNDS, len(snapshots)))
         for r in range(ROUNDS):
             for j, ms in enumerate(snapshots):
                 # its state's estimator in the cache (which keeps the latest 64 of them)
-                estimate_wls(f, ms)
+                untimed = estimate_wls(f, ms)
+                if r == 0:
+                    iterations.append(untimed.wls)
                 wls[r, j] = timed(ms)
                 flows[r, j] = power_flow(j)
         new_state = []
