@@ -2156,13 +2156,15 @@ class _Elimination:
         b.sort_indices()
         l_ptr, l_idx, u_ptr, u_idx = _wls_kernels.symbolic_lu(b.indptr.astype(np.int64),
                                                               b.indices.astype(np.int64))
-        # S's row i is U's column i (rows <= i), then L's (rows > i)
-        s_key = np.sort(np.concatenate([
-            np.repeat(np.arange(size, dtype=np.int64), np.diff(ptr)) * size + idx
-            for ptr, idx in ((u_ptr, u_idx), (l_ptr, l_idx))]))
-        s_ptr = np.concatenate([[0], np.cumsum(np.bincount(s_key // size, minlength=size))])
+        # S's row i is U's column i (rows <= i), then L's (rows > i): sorted as they come
+        u_len, l_len = np.diff(u_ptr), np.diff(l_ptr)
+        s_ptr = np.concatenate([[0], np.cumsum(u_len + l_len)]).astype(np.int64)
+        s_idx = np.empty(s_ptr[-1], np.int64)
+        s_idx[np.arange(u_idx.size) - np.repeat(u_ptr[:-1] - s_ptr[:-1], u_len)] = u_idx
+        s_idx[np.arange(l_idx.size) - np.repeat(l_ptr[:-1] - s_ptr[:-1] - u_len, l_len)] = l_idx
+        s_key = np.repeat(np.arange(size, dtype=np.int64), u_len + l_len) * size + s_idx
         return cls(lu.perm_r.copy(), lu.perm_c.copy(), l_ptr, l_idx, u_ptr, u_idx, s_key,
-                   s_ptr.astype(np.int64), s_key % size, size)
+                   s_ptr, s_idx, size)
 
     def inverse(self, lu: Any) -> np.ndarray | None:
         """``Z`` on ``S`` (``(A^-1)_pq = Z[perm_c[p], perm_r[q]]``); None if not closed."""
