@@ -2235,15 +2235,28 @@ class _ColumnOrder:
 
 
 class _OrderedLU:
-    """SuperLU's object for ``A`` from the factorization of ``A``'s columns reordered."""
+    """SuperLU's object for ``A`` from the factorization of ``A``'s columns reordered.
+
+    ``L`` and ``U`` are made when read, as SuperLU's own are: each is a copy of the
+    factor out of SuperLU's storage (5 ms of IEEE 8500's), which a Gauss-Newton step
+    never reads.
+    """
 
     def __init__(self, lu: Any, order: np.ndarray) -> None:
         self._lu = lu
         self._order = order  # A's column j is the factored matrix's column order[j]
         self.perm_r = lu.perm_r
         self.perm_c = lu.perm_c[order]  # Pr A Pc = L U, as SuperLU's own
-        self.L = lu.L
-        self.U = lu.U
+
+    @property
+    def L(self) -> sp.csc_matrix:  # noqa: N802 (SuperLU's name)
+        """The unit lower factor."""
+        return self._lu.L
+
+    @property
+    def U(self) -> sp.csc_matrix:  # noqa: N802
+        """The upper factor."""
+        return self._lu.U
 
     def solve(self, b: np.ndarray) -> np.ndarray:
         """``A^-1 b``."""
