@@ -1014,12 +1014,14 @@ def carried_residual(r_lin: np.ndarray, r_nl: np.ndarray, d: np.ndarray, dx: np.
 
 @njit(cache=True, nogil=True)
 def ruiz_equilibrated(indptr: np.ndarray, indices: np.ndarray, data: np.ndarray,
-                      sweeps: int) -> tuple[np.ndarray, np.ndarray]:
+                      sweeps: int) -> tuple[np.ndarray, np.ndarray, float]:
     """Symmetric Ruiz equilibration of a symmetric CSC matrix ``A``.
 
     Each sweep divides ``d`` by the square root of every row's largest ``|d_i a_ij d_j|``
-    (rows without entries keep theirs). Returns ``d`` and the data of ``D A D`` in
-    ``A``'s own pattern (used by :class:`grid.wls.SparseWlsEstimator`'s augmented system).
+    (rows without entries keep theirs). Returns ``d``, the data of ``D A D`` in ``A``'s
+    own pattern (used by :class:`grid.wls.SparseWlsEstimator`'s augmented system) and
+    ``D A D``'s infinity norm (the largest row sum of magnitudes, summed in the data's
+    order).
     """
     n = indptr.shape[0] - 1
     d = np.ones(n)
@@ -1037,10 +1039,12 @@ def ruiz_equilibrated(indptr: np.ndarray, indices: np.ndarray, data: np.ndarray,
             if mx[i] > 0.0:
                 d[i] /= np.sqrt(mx[i])
     out = np.empty(data.shape[0])
+    row_sum = np.zeros(n)
     for j in range(n):
         for p in range(indptr[j], indptr[j + 1]):
             out[p] = data[p] * d[indices[p]] * d[j]
-    return d, out
+            row_sum[indices[p]] += abs(out[p])
+    return d, out, row_sum.max() if n else 0.0
 
 
 @njit(cache=True, nogil=True)

@@ -1817,7 +1817,7 @@ class SparseWlsEstimator(WlsEstimator):
         """
         pattern = self._pattern(h, exact=False)
         kkt = pattern.matrix(h)
-        d, a = _equilibrated(kkt)
+        d, a, a_norm = _equilibrated(kkt)
         try:
             lu = pattern.factor(a)
         except RuntimeError:
@@ -1828,7 +1828,7 @@ class SparseWlsEstimator(WlsEstimator):
                 nodes = self._null_nodes(kkt)
                 if nodes:
                     raise NotObservableError(nodes)
-        return _ScaledLU(lu, d, h.shape[0], self.n_state_full, a)
+        return _ScaledLU(lu, d, h.shape[0], self.n_state_full, a, a_norm)
 
     def _null_nodes(self, kkt: sp.csc_matrix) -> list[str]:
         """Nodes a (near-)null direction of the augmented matrix moves (inverse iteration)."""
@@ -1961,7 +1961,7 @@ class SparseWlsEstimator(WlsEstimator):
         """
         n, m = self.net.n, h.shape[0]
         pattern = self._pattern(h, exact=True)
-        d, a = _equilibrated(pattern.matrix(h))
+        d, a, _norm = _equilibrated(pattern.matrix(h))
         try:
             lu = pattern.factor(a)
         except RuntimeError:
@@ -2263,10 +2263,10 @@ class _OrderedLU:
         return self._lu.solve(b)[self._order]
 
 
-def _equilibrated(m: sp.csc_matrix) -> tuple[np.ndarray, sp.csc_matrix]:
-    """``d`` and ``D M D``: a symmetric matrix's rows and columns scaled alike (Ruiz)."""
-    d, data = _wls_kernels.ruiz_equilibrated(m.indptr, m.indices, m.data, 4)
-    return d, sp.csc_matrix((data, m.indices, m.indptr), shape=m.shape)
+def _equilibrated(m: sp.csc_matrix) -> tuple[np.ndarray, sp.csc_matrix, float]:
+    """``d``, ``D M D`` and its infinity norm: rows and columns scaled alike (Ruiz)."""
+    d, data, norm = _wls_kernels.ruiz_equilibrated(m.indptr, m.indices, m.data, 4)
+    return d, sp.csc_matrix((data, m.indices, m.indptr), shape=m.shape), norm
 
 
 class _ScaledLU:
@@ -2276,14 +2276,14 @@ class _ScaledLU:
     rows, ``nx`` state entries, then the constraints.
     """
 
-    def __init__(self, lu: Any, d: np.ndarray, m: int, nx: int, a: sp.csc_matrix) -> None:
+    def __init__(self, lu: Any, d: np.ndarray, m: int, nx: int, a: sp.csc_matrix,
+                 a_norm: float) -> None:
         self.lu = lu
         self.d = d
         self.m = m
         self.nx = nx
         self.a = a
-        self.a_norm = float(np.bincount(a.indices, weights=np.abs(a.data),
-                                        minlength=a.shape[0]).max(initial=0.0))
+        self.a_norm = a_norm  # infinity norm of the equilibrated matrix
 
     def solve(self, b: np.ndarray, refine: int = 2) -> np.ndarray:
         """``M^-1 b`` (``b`` a vector or a matrix of columns), iteratively refined.

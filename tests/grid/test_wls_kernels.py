@@ -238,9 +238,10 @@ def test_ruiz_equilibration_is_the_numpy_sweeps(seed: int) -> None:
         np.maximum.at(mx, coo.row, np.abs(coo.data) * d_ref[coo.row] * d_ref[coo.col])
         mx[mx == 0] = 1.0
         d_ref /= np.sqrt(mx)
-    d, data = kern.ruiz_equilibrated(a.indptr, a.indices, a.data, 4)
+    d, data, norm = kern.ruiz_equilibrated(a.indptr, a.indices, a.data, 4)
     np.testing.assert_allclose(d, d_ref, rtol=1e-14)
     scaled = sp.csc_matrix((data, a.indices, a.indptr), shape=a.shape)
+    assert norm == pytest.approx(abs(scaled).sum(axis=1).max(), rel=1e-14)
     np.testing.assert_allclose(scaled.toarray(), d_ref[:, None] * a.toarray() * d_ref[None, :],
                                rtol=1e-14)
     # the rows' largest entries: at most one, and spread over a millionth of what they were
@@ -262,10 +263,11 @@ def test_the_augmented_solve_refines_only_a_solve_that_is_not_backward_stable() 
     n = 80
     a = (sp.random(n, n, density=0.05, random_state=3) + sp.identity(n) * 4).tocsc()
     b = rng.standard_normal(n)
-    exact = _ScaledLU(spla.splu(a), np.ones(n), 0, n, a)
+    norm = float(abs(a).sum(axis=1).max())
+    exact = _ScaledLU(spla.splu(a), np.ones(n), 0, n, a, norm)
     np.testing.assert_array_equal(exact.solve(b), exact.lu.solve(b))  # nothing to refine
     # the factors of a nearby matrix: the first solve is off, refinement recovers it
-    near = _ScaledLU(spla.splu((a + sp.identity(n) * 1e-3).tocsc()), np.ones(n), 0, n, a)
+    near = _ScaledLU(spla.splu((a + sp.identity(n) * 1e-3).tocsc()), np.ones(n), 0, n, a, norm)
     once = np.abs(a @ near.solve(b, refine=0) - b).max()
     twice = np.abs(a @ near.solve(b, refine=2) - b).max()
     assert once > 1e-6 and twice < 1e-3 * once
