@@ -186,7 +186,8 @@ _AUG_PIVOT_TOL = 1e-18  # a smaller pivot of the equilibrated augmented LU: exam
 # supernodes are a few columns wide (residual rows, three-phase node blocks), and
 # SuperLU's defaults spend more on panels and relaxed supernodes than they save:
 # one column a panel, no relaxing, factors IEEE 8500's in 41 ms against 59 (the
-# European LV feeder's 12 against 16, EPRI ckt5's 12 against 20), the same fill.
+# European LV feeder's 12 against 16, EPRI ckt5's 12 against 20), with the same fill
+# to 0.1 %.
 _AUG_SUPERLU = {"panel_size": 1, "relax": 1}
 # Once the update is this small the gain is kept (chord steps). The gradient is still
 # recomputed every iteration, so the fixed point is the same; near the solution Gauss-
@@ -2238,8 +2239,8 @@ class _OrderedLU:
     """SuperLU's object for ``A`` from the factorization of ``A``'s columns reordered.
 
     ``L`` and ``U`` are made when read, as SuperLU's own are: each is a copy of the
-    factor out of SuperLU's storage (5 ms of IEEE 8500's), which a Gauss-Newton step
-    never reads.
+    factor out of SuperLU's storage (5 ms of IEEE 8500's), and only the start's pivot
+    check and the selected inverse read them, not the Gauss-Newton steps' solves.
     """
 
     def __init__(self, lu: Any, order: np.ndarray) -> None:
