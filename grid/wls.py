@@ -163,6 +163,10 @@ _DENSE_MAX = 4000  # "auto": reduced states up to this size are factorized dense
 # sparse constrained formulation (SparseWlsEstimator): the reduction needs the dense
 # inverse of the admittance matrix, cubic in the node count
 _DENSE_NODES = 1500
+# the anti-float admittance to ground at every node, relative to an ordinary node's
+# (Network._y_oo): 1e-9 left the European LV feeder's flat start 2e-4 p.u. from its
+# no-load profile, this 1e-6
+_ANTI_FLOAT = 1e-12
 _STIFF_PU = 1e4  # "auto": a series element above this admittance (p.u.) asks for "sparse"
 # sigma of a Kirchhoff row that a stiff element enters, in the augmented system, relative
 # to the row's ordinary (not stiff) admittances: see SparseWlsEstimator._stiff_rotation
@@ -387,12 +391,17 @@ class _Network:
         """The admittance matrix without the source nodes.
 
         A tiny anti-float admittance to ground sits on its diagonal, as OpenDSS keeps a
-        floating part at zero.
+        floating part at zero: ``_ANTI_FLOAT`` of an ordinary node's admittance (the
+        median diagonal) at every node. Not of each node's own: a stiff element's nodes
+        (a switch of 1e10 p.u.) would get a shunt the size of a load, summed over EPRI
+        ckt24 a third of its peak, and the no-load profile (the flat start) was 0.48
+        p.u. from OpenDSS's.
         """
         o = self.other
         y_oo = self.y[o][:, o].tocsc()
         d = np.abs(y_oo.diagonal())
-        return (y_oo + sp.diags(1e-9 * np.maximum(d, d.max() * 1e-6))).tocsc()
+        ordinary = float(np.median(d[d > 0])) if (d > 0).any() else 1.0
+        return (y_oo + sp.identity(len(o), format="csc") * (_ANTI_FLOAT * ordinary)).tocsc()
 
     @cached_property
     def y_oo_lu(self) -> Any:

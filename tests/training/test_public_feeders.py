@@ -52,6 +52,26 @@ def test_nodes_and_ybus_are_opendss_own(public):
         assert any(r.tap != 0 for r in f.regulators)  # a point with taps off neutral
 
 
+def test_the_no_load_profile_is_opendss_own(public):
+    """The source's voltages through the admittance LU the flat start and the start's
+    sweeps solve with give OpenDSS's no-load power flow: the anti-float admittance on
+    its diagonal is no load (one proportional to each node's own admittance put a shunt
+    the size of a load on a switch's nodes: EPRI ckt5 0.62 p.u. off, IEEE 123 5e-3)."""
+    from grid.wls import _network
+
+    _name, f = public
+    pf = PowerFlow(f)
+    pf.set_loads(np.zeros(len(f.loads)), np.zeros(len(f.loads)))
+    dss.Text.Command("Set ControlMode=Off")  # the taps as imported
+    dss.Text.Command("Set Tolerance=1e-10")
+    pf.solve()
+    v = pf.voltages_v() / f.v_base_v
+    net = _network(f)
+    o, s = net.other, net.src
+    no_load = net.y_oo_lu.solve(-(net.y[o][:, s] @ v[s]))
+    assert np.abs(no_load - v[o]).max() < 1e-6
+
+
 def assert_wls_is_the_power_flow_truth(f: Feeder) -> None:
     """A noiseless scenario-1 snapshot of OpenDSS's solution is estimated at it."""
     pf = PowerFlow(f)
