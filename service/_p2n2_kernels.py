@@ -86,3 +86,24 @@ def decode_rows(vm: np.ndarray, va: np.ndarray) -> tuple[np.ndarray, np.ndarray,
             if not (np.isfinite(a) and np.isfinite(b)):
                 finite[r] = False
     return vm64, va64, finite
+
+
+@njit(cache=True, nogil=True)
+def sigma_ratio(values: np.ndarray, sigmas: np.ndarray, value_position: np.ndarray,
+                sigma_position: np.ndarray, plan_rel_sigma: np.ndarray) -> float:
+    """The median of ``sigma / |value| / plan_rel_sigma`` over the power inputs.
+
+    Inputs with ``|value|`` at most 1e-3 are left out; 1.0 where none is left (see
+    :meth:`service.registry.PlanModels.pick`).
+    """
+    ratios = np.empty(value_position.shape[0])
+    n = 0
+    for i in range(value_position.shape[0]):
+        v = abs(values[value_position[i]])
+        if v > 1e-3:
+            ratios[n] = sigmas[sigma_position[i]] / v / plan_rel_sigma[i]
+            n += 1
+    if n == 0:
+        return 1.0
+    srt = np.sort(ratios[:n])
+    return 0.5 * (srt[(n - 1) // 2] + srt[n // 2])

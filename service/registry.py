@@ -43,6 +43,7 @@ from grid.measurements import (
     load_scenario,
     make_plan,
 )
+from service import _p2n2_kernels
 from service.p2n2 import MANIFEST, ONNX_FILE, P2N2Model
 from service.snapshot import SnapshotParser
 from service.templates import SnapshotTemplates
@@ -51,13 +52,6 @@ SIGMA_MATCH = 1.25
 """A snapshot's pseudo-measurement sigmas match a plan's when their median ratio (relative
 sigma of the snapshot's power measurements over the plan's) lies within 1/1.25..1.25."""
 _NO_CALIBRATION = 1e9  # expected error of a model without calibration: chosen last
-
-
-def _median(a: np.ndarray) -> float:
-    """The median of a small array (``np.median`` costs some 20 µs more on a few dozen)."""
-    srt = np.sort(a)
-    n = srt.size
-    return float(0.5 * (srt[(n - 1) // 2] + srt[n // 2]))
 
 
 log = logging.getLogger("dsse.service")
@@ -228,6 +222,8 @@ class PlanModels:
                           if m.calibration is not None else _NO_CALIBRATION
                           for m in self.models]
         self._last_pick: tuple[Sequence[Measurement], tuple[int, str]] | None = None
+        none = np.zeros(0, dtype=np.intp)  # the kernel loaded now, not by the first request
+        _p2n2_kernels.sigma_ratio(np.zeros(1), np.ones(1), none, none, np.zeros(0))
 
     # what the service reads of its model: the default's
     @property
@@ -310,12 +306,9 @@ class PlanModels:
         best: tuple[bool, float] | None = None
         choice, how = 0, (True, 1.0, 0.0)
         for k, (model, fit) in enumerate(zip(self.models, fits, strict=True)):
-            ratio = 1.0
-            if fit.power_value.size:
-                v = np.abs(vals[fit.power_value])
-                ok = v > 1e-3
-                if ok.any():
-                    ratio = _median(sigs[fit.power_sigma][ok] / v[ok] / fit.plan_rel_sigma[ok])
+            # compiled: as NumPy calls the three plans' ratios made a pick 19 µs, now 8
+            ratio = _p2n2_kernels.sigma_ratio(vals, sigs, fit.power_value, fit.power_sigma,
+                                              fit.plan_rel_sigma)
             matched = 1 / SIGMA_MATCH <= ratio <= SIGMA_MATCH
             expected = self._expected[k]
             if fit.imputed and model.calibration is not None:

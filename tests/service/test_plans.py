@@ -73,14 +73,25 @@ def test_a_pick_is_kept_for_its_snapshot_only(two_plans: Path,
     assert plans.pick(one) == first  # type: ignore[union-attr]
 
 
-@pytest.mark.parametrize("values", [[3.0], [2.0, 1.0], [5.0, 1.0, 3.0], [4.0, 1.0, 3.0, 2.0],
-                                    list(range(61, 0, -1))])
-def test_the_pick_median_is_numpys(values: list[float]) -> None:
+@pytest.mark.parametrize("n", [0, 1, 2, 3, 4, 61])
+def test_the_pick_ratio_is_numpys_median(n: int) -> None:
+    """The compiled sigma ratio is NumPy's median of sigma / |value| / plan's over the
+    inputs whose |value| exceeds 1e-3, and 1.0 where there are none."""
     import numpy as np
 
-    from service.registry import _median
+    from service._p2n2_kernels import sigma_ratio
 
-    assert _median(np.asarray(values, dtype=float)) == float(np.median(values))
+    rng = np.random.default_rng(n)
+    values = rng.standard_normal(2 * n + 5) * 50
+    values[::3] = 1e-4  # too small to tell a relative sigma: left out
+    sigmas = rng.uniform(0.1, 3.0, 2 * n + 5)
+    at = rng.permutation(2 * n + 5)[:n].astype(np.intp)
+    sig_at = rng.permutation(2 * n + 5)[:n].astype(np.intp)
+    rel = rng.uniform(0.05, 0.5, n)
+    v = np.abs(values[at])
+    ok = v > 1e-3
+    want = float(np.median(sigmas[sig_at][ok] / v[ok] / rel[ok])) if ok.any() else 1.0
+    assert sigma_ratio(values, sigmas, at, sig_at, rel) == want
 
 
 def test_the_answer_names_the_model(make_client: Callable[..., TestClient], two_plans: Path,
