@@ -54,7 +54,6 @@ class _Template:
 
     literal: np.ndarray  # the body's bytes without its numbers (uint8)
     bounds: np.ndarray  # where each stretch of ``literal`` between two numbers ends
-    n_runs: int  # runs of number characters in the body (in strings too)
     value_index: np.ndarray  # the block's values, in layout order
     sigma_index: np.ndarray  # its sigmas
     magnitude_index: np.ndarray  # numbers that must not be negative
@@ -77,6 +76,8 @@ class SnapshotTemplates:
         self._order: list[_Template] = []
         self._last_miss_runs = -1
         self._last_learn_s = -1e9
+        one = np.frombuffer(b"{", dtype=np.uint8)  # read-only, as a body's bytes are
+        _numbers_of(one, one, np.array([0, 1]), _IS_NUMBER, np.zeros(3, np.uint8))  # loaded now
 
     def __len__(self) -> int:
         return len(self._order)
@@ -202,7 +203,6 @@ def _build(raw: bytes, body: Any, method: str | None, block: MeasurementBlock,
     parts.append(raw[end:])
     bounds = np.cumsum([0] + [len(p) for p in parts], dtype=np.int64)
     return _Template(literal=np.frombuffer(b"".join(parts), dtype=np.uint8), bounds=bounds,
-                     n_runs=n_runs,
                      value_index=value_index, sigma_index=sigma_index,
                      magnitude_index=np.asarray(magnitudes, dtype=np.intp),
                      integer_index=np.asarray(integers, dtype=np.intp), layout=lay,
