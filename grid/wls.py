@@ -392,10 +392,10 @@ class _Network:
 
         A tiny anti-float admittance to ground sits on its diagonal, as OpenDSS keeps a
         floating part at zero: ``_ANTI_FLOAT`` of an ordinary node's admittance (the
-        median diagonal) at every node. Not of each node's own: a stiff element's nodes
-        (a switch of 1e10 p.u.) would get a shunt the size of a load, summed over EPRI
-        ckt24 a third of its peak, and the no-load profile (the flat start) was 0.48
-        p.u. from OpenDSS's.
+        median diagonal) at every node. Not of each node's own: 1e-9 of that gave a
+        stiff element's nodes (a switch of 3e10 p.u. on EPRI ckt24) a shunt of tens of
+        p.u. (210 p.u. in all on ckt24), and the no-load profile (the flat start) was 0.50
+        p.u. from OpenDSS's there (ckt5 0.62).
         """
         o = self.other
         y_oo = self.y[o][:, o].tocsc()
