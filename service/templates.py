@@ -40,7 +40,7 @@ from grid.measurements import CHANNELS, SIGMA_KEYS, Measurement, MeasurementBloc
 _NUMBER_CHARS = b"0123456789.eE+-"
 _RUNS = bytes(c if c in _NUMBER_CHARS else 0x20 for c in range(256))  # the rest: spaces
 _IS_NUMBER = np.array([c in _NUMBER_CHARS for c in range(256)])
-_RUN = re.compile(rb"[0-9.eE+\-]+")
+_RUN = re.compile(b"[" + re.escape(_NUMBER_CHARS) + b"]+")  # a run of them
 _QUOTE = re.compile(rb'"')
 _MAGNITUDE_FIRST = frozenset({"voltage_phasor", "voltage_magnitude", "current_phasor"})
 
