@@ -186,13 +186,11 @@ _SPARSE_SVD_MAX_NODES = 1000
 _STALL_TOLERANCES = 100.0
 _REFINE_BACKWARD = 1e-15  # normwise backward error (about 4.5 eps) that ends refinement
 _AUG_PIVOT_TOL = 1e-18  # a smaller pivot of the equilibrated augmented LU: examine it
-# SuperLU's panel size and supernode relaxation for the augmented matrices. Their
-# supernodes are a few columns wide (residual rows, three-phase node blocks), and
-# SuperLU's defaults spend more on panels and relaxed supernodes than they save:
-# one column a panel, no relaxing, factors IEEE 8500's in 41 ms against 59 (the
-# European LV feeder's 12 against 16, EPRI ckt5's 12 against 20), with the same fill
-# to 0.1 %.
-_AUG_SUPERLU = {"panel_size": 1, "relax": 1}
+# The augmented matrices are factored with SuperLU's own panel size and supernode
+# relaxation. One column a panel without relaxed supernodes was faster (IEEE 8500: 41
+# against 59 ms a factorization) but once crashed the process on an exactly singular
+# matrix (an unobservable switch state, in a fresh-clone test run): a known SuperLU
+# fault, an uninitialised column structure read while pivoting (xiaoyeli/superlu#33).
 # Once the update is this small the gain is kept (chord steps). The gradient is still
 # recomputed every iteration, so the fixed point is the same; near the solution Gauss-
 # Newton's steps shrink about quadratically, so the kept gain (used for the covariances
@@ -2136,7 +2134,7 @@ class _AugmentedPattern:
         with _c_stdout_to_stderr():
             if self.order is not None:
                 return self.order.factor(a)
-            lu = spla.splu(a, **_AUG_SUPERLU)
+            lu = spla.splu(a)
         self.order = _ColumnOrder.of(lu.perm_c, a)
         return lu
 
@@ -2241,7 +2239,7 @@ class _ColumnOrder:
     def factor(self, a: sp.csc_matrix) -> _OrderedLU:
         """SuperLU of ``a`` (this order's pattern) with the columns in this order."""
         b = sp.csc_matrix((a.data[self.take], self.indices, self.indptr), shape=a.shape)
-        return _OrderedLU(spla.splu(b, permc_spec="NATURAL", **_AUG_SUPERLU), self.perm_c)
+        return _OrderedLU(spla.splu(b, permc_spec="NATURAL"), self.perm_c)
 
 
 class _OrderedLU:

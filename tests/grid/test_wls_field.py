@@ -187,8 +187,7 @@ def test_the_kept_column_order_changes_no_answer(field, monkeypatch):
     assert all(pattern.order is not None for pattern in est._patterns.values())
     assert len(est._patterns) == 2
     kept = est.estimate(ms)
-    monkeypatch.setattr(wls._AugmentedPattern, "factor",
-                        lambda self, a: wls.spla.splu(a, **wls._AUG_SUPERLU))
+    monkeypatch.setattr(wls._AugmentedPattern, "factor", lambda self, a: wls.spla.splu(a))
     fresh = est.estimate(ms)
     for e in (kept, fresh):
         np.testing.assert_array_equal(e.v_pu, first.v_pu)

@@ -349,16 +349,16 @@ def test_a_kept_column_order_factors_to_the_bit(seed: int) -> None:
     import scipy.sparse as sp
     import scipy.sparse.linalg as spla
 
-    from grid.wls import _AUG_SUPERLU, _ColumnOrder
+    from grid.wls import _ColumnOrder
 
     a = _saddle(seed)
-    lu = spla.splu(a, **_AUG_SUPERLU)
+    lu = spla.splu(a)
     order = _ColumnOrder.of(lu.perm_c, a)
     other = a.copy()
     other.data = other.data * np.random.default_rng(seed).uniform(0.5, 2.0, other.nnz)
     kept = order.factor(other)
     b = np.random.default_rng(seed + 10).standard_normal((a.shape[0], 3))
-    np.testing.assert_array_equal(kept.solve(b), spla.splu(other, **_AUG_SUPERLU).solve(b))
+    np.testing.assert_array_equal(kept.solve(b), spla.splu(other).solve(b))
     n = a.shape[0]
     pr = sp.csc_matrix((np.ones(n), (kept.perm_r, np.arange(n))))
     pc = sp.csc_matrix((np.ones(n), (np.arange(n), kept.perm_c)))
