@@ -40,6 +40,7 @@ from typing import Any
 import numpy as np
 import orjson
 
+from grid import _json_kernels
 from grid.feeder import Feeder
 
 
@@ -154,20 +155,16 @@ class Estimate:
     def to_json_bytes(self) -> bytes:
         """``orjson.dumps(self.to_json())``, byte for byte, without building the node dicts.
 
-        The service answers with this: the numbers are rounded as arrays, written by
-        orjson as arrays, and filled into the feeder's text of the node list (its buses
-        and phases, fixed).
+        The service answers with this. The node list is written in one compiled pass
+        (:mod:`grid._json_kernels`) into the feeder's text of it (its buses and phases,
+        fixed), with each distinct set of sigmas written once while it recurs (a
+        network's calibrated ones); a number beyond what that pass writes (below 1e-13
+        or from 1e10 on) sends the answer the general way, orjson's text of the
+        rounded numbers.
         """
         f = self.feeder
-        sig = [self.sigma_vm_pu, self.sigma_va_deg]
         tpl = _templates(f)
-        if sig[0] is None and sig[1] is None:
-            nodes = tpl.plain % _texts(self.vm_pu, self.va_deg)
-        else:
-            svm, sva = (np.full(f.n_nodes, np.nan) if s is None else s for s in sig)
-            filled = tpl.with_these_sigmas(svm, sva)
-            nodes = (filled % _texts(self.vm_pu, self.va_deg) if filled is not None
-                     else tpl.with_sigmas % _texts(self.vm_pu, self.va_deg, svm, sva))
+        nodes = tpl.node_list(self.vm_pu, self.va_deg, self.sigma_vm_pu, self.sigma_va_deg)
         head = orjson.dumps({"feeder": f.name, "method_used": self.method,
                              "observable": self.observable, "reason": self.reason})
         tail = orjson.dumps({
@@ -207,52 +204,80 @@ def _texts(*columns: np.ndarray) -> tuple[bytes, ...]:
     return tuple(orjson.dumps(numbers, option=orjson.OPT_SERIALIZE_NUMPY)[1:-1].split(b","))
 
 
+_NO_SIGMAS = b',"sigma_vm_pu":null,"sigma_va_deg":null}'
+
+
 @dataclass(frozen=True)
 class _Templates:
-    """A feeder's node list in the estimate JSON with ``%s`` for each number.
+    """A feeder's node list in the estimate JSON, the text around its numbers.
 
-    ``plain`` has the magnitude and angle of each node (standard deviations null),
-    ``with_sigmas`` also both standard deviations. ``heads`` is each node's text up to
-    its magnitude (``%`` escaped).
+    ``heads`` holds each node's text up to its magnitude (``{"bus":…,"phase":…,"vm_pu":``,
+    a comma before all but the first), one after another, node ``i``'s ending at
+    ``head_end[i]``; ``none_tails`` the text after each angle without sigmas. ``general``
+    is the whole list with ``%s`` for each of the four numbers of every node, for an
+    answer with a number the compiled pass does not write.
 
-    A network's calibrated sigmas are the same in most of its answers: the node list
-    with those written in, ``%s`` left for the magnitudes and angles only, halves the
-    numbers an answer formats (:meth:`with_these_sigmas`).
+    A network's calibrated sigmas are the same in most of its answers: their text, kept
+    once they recur, halves the numbers an answer writes (:meth:`tails`).
     """
 
-    plain: bytes
-    with_sigmas: bytes
-    heads: tuple[bytes, ...]
-    _filled: dict[bytes, bytes] = field(default_factory=dict)
+    heads: np.ndarray
+    head_end: np.ndarray
+    none_tails: tuple[np.ndarray, np.ndarray]
+    general: bytes
+    _kept: dict[bytes, tuple[np.ndarray, np.ndarray]] = field(default_factory=dict)
     _seen: dict[bytes, int] = field(default_factory=dict)
 
-    _FILLED_KEPT = 8  # distinct sigma columns kept written in
+    _KEPT = 8  # distinct sigma columns kept written
     _SEEN_KEPT = 256
 
-    def with_these_sigmas(self, sigma_vm: np.ndarray, sigma_va: np.ndarray) -> bytes | None:
-        """The node list with these sigmas written in, once they recur; else None.
+    def node_list(self, vm: np.ndarray, va: np.ndarray, sigma_vm: np.ndarray | None,
+                  sigma_va: np.ndarray | None) -> bytes:
+        """The node list's text (without its brackets) for these columns."""
+        vm = np.ascontiguousarray(vm, dtype=float)
+        va = np.ascontiguousarray(va, dtype=float)
+        tails = self.tails(sigma_vm, sigma_va)
+        if tails is not None:
+            out = _json_kernels.write_node_list(self.heads, self.head_end, vm, va, *tails)
+            if out.size:
+                return out.tobytes()
+        n = len(self.head_end)
+        svm, sva = (np.full(n, np.nan) if s is None else s for s in (sigma_vm, sigma_va))
+        return self.general % _texts(vm, va, svm, sva)
 
-        Keyed by the sigmas' bytes, so an answer with other sigmas never gets these.
+    def tails(self, sigma_vm: np.ndarray | None, sigma_va: np.ndarray | None
+              ) -> tuple[np.ndarray, np.ndarray] | None:
+        """Each node's text after its angle, and where each ends; None if not writable.
+
+        Kept by the sigmas' bytes once they recur, so an answer with other sigmas never
+        gets these.
         """
-        key = sigma_vm.tobytes() + sigma_va.tobytes()
-        filled = self._filled.get(key)
-        if filled is not None:
-            return filled
+        if sigma_vm is None and sigma_va is None:
+            return self.none_tails
+        n = len(self.head_end)
+        svm, sva = (np.full(n, np.nan) if s is None else np.ascontiguousarray(s, dtype=float)
+                    for s in (sigma_vm, sigma_va))
+        key = svm.tobytes() + sva.tobytes()
+        kept = self._kept.get(key)
+        if kept is not None:
+            return kept
+        out = np.empty(n * (2 * _json_kernels.NUMBER_MAX_BYTES + 32), dtype=np.uint8)
+        tail_end = np.empty(n, dtype=np.int64)
+        size = _json_kernels.write_sigma_tails(svm, sva, out, tail_end)
+        if size < 0:
+            return None
+        tails = (out[:size], tail_end)
         seen = self._seen.get(key, 0) + 1
-        if seen < 2:  # sigmas of one answer only (WLS's, widened ones): not worth it
+        if seen < 2:  # sigmas of one answer only (WLS's, widened ones): not worth keeping
             if len(self._seen) >= self._SEEN_KEPT:
                 self._seen.clear()
             self._seen[key] = seen
-            return None
-        texts = _texts(sigma_vm, sigma_va)
-        filled = b"".join(head + b',"va_deg":%s,"sigma_vm_pu":' + texts[2 * i]
-                          + b',"sigma_va_deg":' + texts[2 * i + 1] + b"}"
-                          for i, head in enumerate(self.heads))
-        if len(self._filled) >= self._FILLED_KEPT:
-            self._filled.clear()
-        self._filled[key] = filled
+            return tails
+        if len(self._kept) >= self._KEPT:
+            self._kept.clear()
+        self._kept[key] = tails
         self._seen.pop(key, None)
-        return filled
+        return tails
 
 
 _TEMPLATES: weakref.WeakKeyDictionary[Feeder, _Templates] = weakref.WeakKeyDictionary()
@@ -261,15 +286,18 @@ _TEMPLATES: weakref.WeakKeyDictionary[Feeder, _Templates] = weakref.WeakKeyDicti
 def _templates(feeder: Feeder) -> _Templates:
     tpl = _TEMPLATES.get(feeder)
     if tpl is None:
-        heads = tuple((b"," if i else b"") + b'{"bus":' + orjson.dumps(b).replace(b"%", b"%%")
-                      + b',"phase":' + orjson.dumps(p).replace(b"%", b"%%") + b',"vm_pu":%s'
-                      for i, (b, p) in enumerate(zip(feeder.node_bus, feeder.node_phase,
-                                                     strict=True)))
-        plain = b',"va_deg":%s,"sigma_vm_pu":null,"sigma_va_deg":null}'
-        sigmas = b',"va_deg":%s,"sigma_vm_pu":%s,"sigma_va_deg":%s}'
-        tpl = _TEMPLATES.setdefault(feeder, _Templates(b"".join(h + plain for h in heads),
-                                                       b"".join(h + sigmas for h in heads),
-                                                       heads))
+        heads = [(b"," if i else b"") + b'{"bus":' + orjson.dumps(b) + b',"phase":'
+                 + orjson.dumps(p) + b',"vm_pu":'
+                 for i, (b, p) in enumerate(zip(feeder.node_bus, feeder.node_phase,
+                                                strict=True))]
+        n = len(heads)
+        general = b"".join(h.replace(b"%", b"%%") + b'%s,"va_deg":%s,"sigma_vm_pu":%s,'
+                           b'"sigma_va_deg":%s}' for h in heads)
+        none_tails = (np.frombuffer(_NO_SIGMAS * n, dtype=np.uint8),
+                      np.arange(1, n + 1, dtype=np.int64) * len(_NO_SIGMAS))
+        tpl = _TEMPLATES.setdefault(feeder, _Templates(
+            np.frombuffer(b"".join(heads), dtype=np.uint8),
+            np.cumsum([len(h) for h in heads], dtype=np.int64), none_tails, general))
     return tpl
 
 
