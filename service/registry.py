@@ -32,7 +32,7 @@ from typing import Any
 import numpy as np
 
 from grid.errors import DsseError
-from grid.estimate import Estimate
+from grid.estimate import Estimate, warm_json
 from grid.features import FEATURES
 from grid.feeder import Feeder
 from grid.measurements import (
@@ -171,6 +171,7 @@ def load_entry(folder: Path, max_measurements: int, onnx_threads: int = 1,
         entry.feeder, entry.model, entry.plan = feeder, model, plan
         entry.parser = SnapshotParser(feeder, plan, max_measurements)
         _warm_wls(feeder, plan)
+        warm_json(feeder)
     except (DsseError, OSError) as exc:
         entry.feeder = entry.model = entry.plan = entry.parser = None
         entry.reason = str(exc)

@@ -7,7 +7,8 @@ import orjson
 import pytest
 
 from grid import _json_kernels
-from grid.estimate import round_significant
+from grid.estimate import Estimate, round_significant, warm_json
+from grid.feeder import Feeder
 
 
 def written(values: np.ndarray) -> list[bytes]:
@@ -64,3 +65,14 @@ def test_a_number_beyond_the_written_range_is_left_to_the_general_way(value: flo
     ok = _json_kernels.write_node_list(heads, np.array([9, 19]), np.array([1.0, 2.5]),
                                        np.zeros(2), tails, ends)
     assert ok.tobytes() == b'{"vm_pu":1.0,"va_deg":0.0},{"vm_pu":2.5,"va_deg":0.0}'
+
+
+def test_warming_a_feeder_leaves_its_answers_as_they_are(ieee123: Feeder) -> None:
+    rng = np.random.default_rng(7)
+    n = ieee123.n_nodes
+    est = Estimate(feeder=ieee123, v_pu=None, method="p2n2",  # type: ignore[arg-type]
+                   polar=(1 + 0.05 * rng.standard_normal(n), rng.uniform(-150, 150, n)),
+                   sigma_vm_pu=rng.random(n) * 1e-3, sigma_va_deg=rng.random(n))
+    before = est.to_json_bytes()
+    warm_json(ieee123)
+    assert est.to_json_bytes() == before == orjson.dumps(est.to_json())
