@@ -14,16 +14,19 @@ and a ``%`` format of the node list.
 from __future__ import annotations
 
 import math
+from typing import Any
 
 import numpy as np
-from numba import njit
+from numba import njit, types
+from numba.core import cgutils
+from numba.extending import intrinsic
 
 # 10**k for k = 0..22, exact doubles: the scales round_significant multiplies by
 _POW10 = np.array([10.0 ** k for k in range(23)])
-# 10**e as doubles for e = -13..10: a magnitude's decimal exponent by comparison
+# 10**e as doubles for e = -14..10: a magnitude's decimal exponent, checked by comparison.
+# Written here: 1e-13 <= |x| < 1e10, round_significant's common case.
 _DECADES = np.array([10.0 ** e for e in range(-14, 11)])
 _LOWEST_EXP = -14  # of _DECADES
-_HIGHEST_EXP = 9  # round_significant's common case: 1e-13 <= |x| < 1e10
 
 _VA = np.frombuffer(b',"va_deg":', dtype=np.uint8).copy()
 _SVM = np.frombuffer(b',"sigma_vm_pu":', dtype=np.uint8).copy()
@@ -34,10 +37,29 @@ _PAIRS = np.frombuffer("".join(f"{k:02d}" for k in range(100)).encode(), dtype=n
 NUMBER_MAX_BYTES = 24  # "-0.00001234567891" or "-1.234567891e-13" and then some
 
 
+@intrinsic
+def _copy(typingctx: Any, dst: Any, dst_start: Any, src: Any, src_start: Any,
+          count: Any) -> Any:
+    """``dst[dst_start:dst_start + count] = src[src_start:src_start + count]`` as memcpy.
+
+    Numba's own slice copy of the short texts between numbers goes a byte at a time (14
+    of an IEEE 123 answer's 28 µs); this is one call to memcpy each (1.6 µs all told).
+    """
+    sig = types.void(dst, types.intp, src, types.intp, types.intp)
+
+    def codegen(context: Any, builder: Any, signature: Any, args: Any) -> None:
+        d, d0, s, s0, n = args
+        d_ary = context.make_array(signature.args[0])(context, builder, d)
+        s_ary = context.make_array(signature.args[2])(context, builder, s)
+        cgutils.raw_memcpy(builder, builder.gep(d_ary.data, [d0]),
+                           builder.gep(s_ary.data, [s0]), n, 1)
+
+    return sig, codegen
+
+
 @njit(cache=True, nogil=True, inline="always")
 def _put(out: np.ndarray, pos: int, text: np.ndarray) -> int:
-    for k in range(text.shape[0]):
-        out[pos + k] = text[k]
+    _copy(out, pos, text, 0, text.shape[0])
     return pos + text.shape[0]
 
 
@@ -85,8 +107,7 @@ def write_number(x: float, out: np.ndarray, pos: int, digits: np.ndarray) -> int
         pos += 1
     if e >= 0:  # ddd.ddd, or ddd000.0
         whole = min(nd, e + 1)
-        for k in range(whole):
-            out[pos + k] = digits[k]
+        _copy(out, pos, digits, 0, whole)
         pos += whole
         for k in range(e + 1 - whole):
             out[pos + k] = 48
@@ -94,8 +115,7 @@ def write_number(x: float, out: np.ndarray, pos: int, digits: np.ndarray) -> int
         out[pos] = 46
         pos += 1
         if nd > whole:
-            for k in range(nd - whole):
-                out[pos + k] = digits[whole + k]
+            _copy(out, pos, digits, whole, nd - whole)
             pos += nd - whole
         else:
             out[pos] = 48
@@ -107,8 +127,7 @@ def write_number(x: float, out: np.ndarray, pos: int, digits: np.ndarray) -> int
         for k in range(-e - 1):
             out[pos + k] = 48
         pos += -e - 1
-        for k in range(nd):
-            out[pos + k] = digits[k]
+        _copy(out, pos, digits, 0, nd)
         pos += nd
     else:  # d.ddde-N
         out[pos] = digits[0]
@@ -174,7 +193,7 @@ def write_node_list(heads: np.ndarray, head_end: np.ndarray, vm: np.ndarray,
     t0 = 0
     for i in range(n):
         h1 = head_end[i]
-        out[pos:pos + h1 - h0] = heads[h0:h1]
+        _copy(out, pos, heads, h0, h1 - h0)
         pos += h1 - h0
         h0 = h1
         pos = write_number(vm[i], out, pos, digits)
@@ -185,7 +204,7 @@ def write_node_list(heads: np.ndarray, head_end: np.ndarray, vm: np.ndarray,
         if pos < 0:
             return out[:0]
         t1 = tail_end[i]
-        out[pos:pos + t1 - t0] = tails[t0:t1]
+        _copy(out, pos, tails, t0, t1 - t0)
         pos += t1 - t0
         t0 = t1
     return out[:pos]
