@@ -11,6 +11,7 @@ import asyncio
 import gc
 import logging
 import sys
+import time
 from collections.abc import AsyncIterator, Collection
 from contextlib import asynccontextmanager
 from importlib.metadata import PackageNotFoundError, version
@@ -53,13 +54,35 @@ def _version() -> str:
         return "0"
 
 
+class LogFormatter(logging.Formatter):
+    """``logging.Formatter``, with the date and time text made once a second.
+
+    ``formatTime`` converts and formats the time for every line, a third of the
+    formatting of an access line; the text is the same.
+    """
+
+    _second: tuple[int, str] = (-1, "")
+
+    def formatTime(self, record: logging.LogRecord,  # noqa: N802 (logging's name)
+                   datefmt: str | None = None) -> str:
+        """The record's time as ``logging.Formatter`` writes it."""
+        if datefmt is not None or not self.default_msec_format:
+            return super().formatTime(record, datefmt)
+        second = int(record.created)
+        cached = self._second
+        if cached[0] != second:
+            cached = self._second = (second, time.strftime(self.default_time_format,
+                                                           self.converter(record.created)))
+        return self.default_msec_format % (cached[1], record.msecs)
+
+
 def configure_logging(level: str) -> None:
     """Send the service's logs (``dsse.*``) to stderr at ``level``."""
     logger = logging.getLogger("dsse")
     logger.setLevel(level.upper())
     if not logger.handlers:
         h = logging.StreamHandler(sys.stderr)
-        h.setFormatter(logging.Formatter("%(asctime)s %(levelname)s %(name)s %(message)s"))
+        h.setFormatter(LogFormatter("%(asctime)s %(levelname)s %(name)s %(message)s"))
         logger.addHandler(h)
 
 

@@ -4,12 +4,16 @@ A plain ASGI middleware (no per-request task or body copy): it reads or makes th
 ``X-Request-ID``, puts it in ``request.state.request_id``, adds it to the response, and
 when the response is done logs one line (never headers, so never the token) and
 records the latency.
+
+The access line's record is made the short way (:class:`AccessRecord`), a tenth of a
+P2N2 request's time less; it is an ordinary record for any handler or formatter.
 """
 
 from __future__ import annotations
 
 import logging
 import re
+import threading
 import time
 import uuid
 from typing import Any
@@ -23,6 +27,31 @@ REQUEST_ID_HEADER = b"x-request-id"
 _VALID_ID = re.compile(rb"^[A-Za-z0-9._:-]{1,128}$")
 
 
+class AccessRecord(logging.LogRecord):
+    """An access line's log record, made without LogRecord's look-ups per call.
+
+    ``Logger.info`` finds the caller by walking the stack, splits its file name and asks
+    multiprocessing for the process's name: some 10 of a P2N2 request's 270 µs
+    (measured in-process, 8 requests at a time). The caller of an access line is
+    always the middleware, the process the same: those fields are taken from one
+    record made the ordinary way (``like``); the message, time and thread are the
+    call's own.
+    """
+
+    def __init__(self, like: logging.LogRecord, msg: str, args: tuple[Any, ...]) -> None:
+        # no super().__init__: its look-ups are what this saves
+        now = time.time()
+        d = self.__dict__
+        d.update(like.__dict__)
+        d["msg"] = msg
+        d["args"] = args
+        d["created"] = now
+        d["msecs"] = int((now - int(now)) * 1000) + 0.0
+        d["relativeCreated"] = like.relativeCreated + (now - like.created) * 1000
+        d["thread"] = threading.get_ident()
+        d["threadName"] = threading.current_thread().name
+
+
 class RequestContextMiddleware:
     """Request id, access log and request latency for every HTTP request."""
 
@@ -30,6 +59,9 @@ class RequestContextMiddleware:
         self.app = app
         self.metrics = metrics
         self.known_feeders = known_feeders  # a callable giving the served feeder names
+        code = self._record.__code__
+        self._like = access_log.makeRecord(access_log.name, logging.INFO, code.co_filename,
+                                           code.co_firstlineno, "", (), None, code.co_name)
 
     async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
         """Handle one ASGI call."""
@@ -75,5 +107,5 @@ class RequestContextMiddleware:
         if code and 400 <= status < 500:
             self.metrics.rejected.labels(code).inc()
         if access_log.isEnabledFor(logging.INFO):
-            access_log.info("%s %s %s %d %.2fms", state["request_id"], scope["method"],
-                            scope["path"], status, elapsed_s * 1e3)
+            access_log.handle(AccessRecord(self._like, "%s %s %s %d %.2fms", (
+                state["request_id"], scope["method"], scope["path"], status, elapsed_s * 1e3)))

@@ -72,3 +72,36 @@ def test_request_id_is_generated_or_replaced(client: TestClient) -> None:
     bad = client.get("/healthz", headers={"x-request-id": "bad id with spaces\t"})
     assert bad.headers["x-request-id"] != "bad id with spaces\t"
     assert client.get("/nope", headers={"x-request-id": "r-1"}).headers["x-request-id"] == "r-1"
+
+
+def test_an_access_line_is_an_ordinary_record(client: TestClient,
+                                              caplog: pytest.LogCaptureFixture) -> None:
+    with caplog.at_level(logging.INFO, logger="dsse.access"):
+        client.get("/healthz", headers={"x-request-id": "req-7"})
+    (rec,) = [r for r in caplog.records if r.name == "dsse.access"]
+    assert rec.getMessage().startswith("req-7 GET /healthz 200 ")
+    ordinary = logging.getLogger("dsse.access").makeRecord(
+        "dsse.access", logging.INFO, rec.pathname, rec.lineno, rec.msg, rec.args, None,
+        rec.funcName)
+    assert rec.__dict__.keys() - {"message", "asctime"} == ordinary.__dict__.keys()  # formatted
+    timed = {"created", "msecs", "relativeCreated", "thread", "threadName"}
+    for k in ordinary.__dict__.keys() - timed:
+        assert getattr(rec, k) == getattr(ordinary, k), k
+    assert rec.funcName == "_record" and rec.filename == "middleware.py"
+    assert 0 <= rec.msecs < 1000 and abs(rec.created - ordinary.created) < 60
+    full = ("%(asctime)s %(levelname)s %(name)s %(filename)s:%(lineno)d %(funcName)s "
+            "%(process)d %(processName)s %(threadName)s %(message)s")
+    assert logging.Formatter(full).format(rec).endswith(rec.getMessage())
+
+
+@pytest.mark.parametrize("created", [0.0, 1.0005, 1_766_300_000.999, 1_766_300_001.0,
+                                     1_766_300_001.5, 2_000_000_000.123])
+def test_the_log_formatter_writes_the_time_as_logging_does(created: float) -> None:
+    from service.app import LogFormatter
+
+    fmt = "%(asctime)s %(levelname)s %(name)s %(message)s"
+    ours, std = LogFormatter(fmt), logging.Formatter(fmt)
+    rec = logging.makeLogRecord({"name": "dsse", "levelname": "INFO", "msg": "m"})
+    for t in (created, created, created + 0.25, created + 1):  # the second kept, then not
+        rec.created, rec.msecs = t, int((t - int(t)) * 1000) + 0.0
+        assert ours.format(rec) == std.format(rec)
