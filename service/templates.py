@@ -4,14 +4,16 @@ A SCADA system posts the same snapshot again and again with only its numbers cha
 Once such a body has been read the ordinary way (orjson, the header check, the
 :class:`~service.snapshot.SnapshotParser`) into a measurement block, its text is kept as
 a template: the body's text between its JSON numbers. A later body is tried against the
-templates first, in one compiled pass (:func:`_numbers_of`): the body must be the
+templates first, in one compiled pass (:func:`_values_of`): the body must be the
 template's text with a run of number characters in each gap, so that the template filled
-with those runs gives the body back byte for byte, and orjson must read every run as a
-number. The body is then the known one with other numbers: its measurements
-are the known layout with these values, checked as the parser checks a block (finite,
-magnitudes not negative, sigmas positive), and its header is the known one (``index``
-checked to be an integer). Whatever else comes (a body no template gives back, a number
-the checks refuse) is read the ordinary way, which gives every answer and every error.
+with those runs gives the body back byte for byte, and each run is read as the double
+orjson reads (where one IEEE operation gives it exactly; a run in any other form goes to
+:func:`_numbers_of` and orjson, which read them all). The body is then the known one with
+other numbers: its measurements are the known layout with these values, checked as the
+parser checks a block (finite, magnitudes not negative, sigmas positive), and its header
+is the known one (``index`` checked to be an integer). Whatever else comes (a body no
+template gives back, a number the checks refuse) is read the ordinary way, which gives
+every answer and every error.
 
 What it saves: decoding the whole body into Python objects and walking its measurement
 dicts. For the 21 kB IEEE 123 scenario-1 snapshot that is some 120 µs (orjson 52, the
@@ -19,7 +21,9 @@ parser 67) against some 50 µs here, measured on the bench machine;
 ``dsse bench --only http`` times both ways (``p2n2_request_ms``). The compiled pass
 replaced splitting the body into its 1,537 runs (a bytes object each) and formatting the
 template with the picked ones: 87 µs a body, and the server's P2N2 rate rose from 1,596
-to 1,735 requests a second.
+to 1,735 requests a second. Reading the numbers in the pass too, and comparing the text
+with memcmp, took the rest of orjson's and NumPy's part out: in-process, 8 requests at a
+time, a P2N2 request went from 248 to 205 µs.
 """
 
 from __future__ import annotations
@@ -33,7 +37,10 @@ from typing import Any
 
 import numpy as np
 import orjson
-from numba import njit
+from llvmlite import ir
+from numba import njit, types
+from numba.core import cgutils
+from numba.extending import intrinsic
 
 from grid.measurements import CHANNELS, SIGMA_KEYS, Measurement, MeasurementBlock, MeasurementLayout
 
@@ -78,6 +85,7 @@ class SnapshotTemplates:
         self._last_learn_s = -1e9
         one = np.frombuffer(b"{", dtype=np.uint8)  # read-only, as a body's bytes are
         _numbers_of(one, one, np.array([0, 1]), _IS_NUMBER, np.zeros(3, np.uint8))  # loaded now
+        _values_of(one, one, np.array([0, 1]), _IS_NUMBER, np.zeros(0))
 
     def __len__(self) -> int:
         return len(self._order)
@@ -92,14 +100,17 @@ class SnapshotTemplates:
             return None
         text = np.frombuffer(raw, dtype=np.uint8)
         for tpl in self._order:
-            out = np.empty(text.size + tpl.bounds.size + 1, dtype=np.uint8)
-            n = _numbers_of(text, tpl.literal, tpl.bounds, _IS_NUMBER, out)
-            if n < 0:
+            arr = np.empty(tpl.bounds.size - 2, dtype=float)
+            n = _values_of(text, tpl.literal, tpl.bounds, _IS_NUMBER, arr)
+            if n == -1:
                 continue
-            try:
-                arr = np.array(orjson.loads(out[:n].tobytes()), dtype=float)
-            except (orjson.JSONDecodeError, OverflowError, TypeError):
-                return None  # not a JSON number, or one beyond a double
+            if n == -2:  # a number this pass does not read exactly: orjson reads them all
+                out = np.empty(text.size + tpl.bounds.size + 1, dtype=np.uint8)
+                n = _numbers_of(text, tpl.literal, tpl.bounds, _IS_NUMBER, out)
+                try:
+                    arr = np.array(orjson.loads(out[:n].tobytes()), dtype=float)
+                except (orjson.JSONDecodeError, OverflowError, TypeError):
+                    return None  # not a JSON number, or one beyond a double
             if not (np.isfinite(arr).all() and (arr[tpl.magnitude_index] >= 0).all()):
                 return None
             sigmas = arr[tpl.sigma_index]
@@ -252,3 +263,110 @@ def _numbers_of(text: np.ndarray, literal: np.ndarray, bounds: np.ndarray,
         return -1
     out[o] = 93  # ]
     return o + 1
+
+
+@intrinsic
+def _same(typingctx: Any, a: Any, a0: Any, b: Any, b0: Any, count: Any) -> Any:
+    """``(a[a0:a0 + count] == b[b0:b0 + count]).all()`` for uint8 arrays, as memcmp.
+
+    A body's text between its numbers is most of its 21 kB: compared a byte at a time
+    that is some 8 µs of a read, with memcmp under 1.
+    """
+    sig = types.boolean(a, types.intp, b, types.intp, types.intp)
+
+    def codegen(context: Any, builder: Any, signature: Any, args: Any) -> Any:
+        x, x0, y, y0, n = args
+        x_ary = context.make_array(signature.args[0])(context, builder, x)
+        y_ary = context.make_array(signature.args[2])(context, builder, y)
+        i8p = ir.IntType(8).as_pointer()
+        fnty = ir.FunctionType(ir.IntType(32), [i8p, i8p, cgutils.intp_t])
+        memcmp = cgutils.get_or_insert_function(builder.module, fnty, "memcmp")
+        px = builder.bitcast(builder.gep(x_ary.data, [x0]), i8p)
+        py = builder.bitcast(builder.gep(y_ary.data, [y0]), i8p)
+        r = builder.call(memcmp, [px, py, n])
+        return builder.icmp_signed("==", r, ir.Constant(ir.IntType(32), 0))
+
+    return sig, codegen
+
+
+_POW10 = np.array([10.0 ** k for k in range(23)])  # exact doubles
+_EXACT_MAX = 2 ** 53  # a significand up to this is an exact double
+
+
+@njit(cache=True, nogil=True)
+def _values_of(text: np.ndarray, literal: np.ndarray, bounds: np.ndarray,
+               is_number: np.ndarray, values: np.ndarray) -> int:
+    """A template's numbers in a body, read into ``values`` (float64), as orjson reads them.
+
+    The same check as :func:`_numbers_of` (-1 where the body is something else), and
+    each run read as a JSON number where one IEEE operation gives the double exactly
+    rounded: a significand of at most 2**53 and a decimal exponent within 22 (Clinger's
+    fast path), the doubles orjson gives. -2 where a run is anything else (another
+    form, more digits, a negative zero): :func:`_numbers_of` and orjson read those.
+    Returns the count of numbers.
+    """
+    n = text.shape[0]
+    p = 0
+    last = bounds.shape[0] - 2
+    for k in range(last + 1):
+        a = bounds[k]
+        b = bounds[k + 1]
+        if p + (b - a) > n or not _same(text, p, literal, a, b - a):
+            return -1
+        p += b - a
+        if k == last:
+            break
+        start = p
+        while p < n and is_number[text[p]]:
+            p += 1
+        if p == start:
+            return -1
+        # -?(0|[1-9][0-9]*)(.[0-9]+)?([eE][+-]?[0-9]+)?
+        i = start
+        negative = text[i] == 45
+        if negative:
+            i += 1
+        if i == p or not 48 <= text[i] <= 57 or (text[i] == 48 and i + 1 < p
+                                                   and 48 <= text[i + 1] <= 57):
+            return -2
+        w = np.uint64(0)
+        digits = 0
+        while i < p and 48 <= text[i] <= 57:
+            if w or text[i] != 48:
+                digits += 1
+            w = w * np.uint64(10) + np.uint64(text[i] - 48)
+            i += 1
+        q = 0
+        if i < p and text[i] == 46:
+            i += 1
+            if i == p or not 48 <= text[i] <= 57:
+                return -2
+            while i < p and 48 <= text[i] <= 57:
+                if w or text[i] != 48:
+                    digits += 1
+                w = w * np.uint64(10) + np.uint64(text[i] - 48)
+                q -= 1
+                i += 1
+        if i < p and (text[i] == 101 or text[i] == 69):
+            i += 1
+            sign = 1
+            if i < p and (text[i] == 43 or text[i] == 45):
+                sign = -1 if text[i] == 45 else 1
+                i += 1
+            if i == p:
+                return -2
+            e = 0
+            while i < p and 48 <= text[i] <= 57:
+                if e < 10_000:
+                    e = e * 10 + (text[i] - 48)
+                i += 1
+            q += sign * e
+        if i != p or digits > 19 or w > np.uint64(_EXACT_MAX) or q < -22 or q > 22:
+            return -2
+        if w == 0 and negative:
+            return -2
+        v = float(w) / _POW10[-q] if q < 0 else float(w) * _POW10[q]
+        values[k] = -v if negative else v
+    if p != n:
+        return -1
+    return last

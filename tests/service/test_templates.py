@@ -149,3 +149,54 @@ def test_the_service_answers_alike_with_and_without_templates(
                 {k: v for k, v in jb.items() if k not in strip}
         else:
             assert a.json() == b.json()
+
+
+def _both_ways(runs: list[bytes]) -> tuple[int, np.ndarray, Any]:
+    """The runs between template text read by _values_of, and by orjson (or its error)."""
+    from service.templates import _IS_NUMBER, _values_of
+
+    literal = b"".join(b'{"a":' if k == 0 else b',"a":' for k in range(len(runs))) + b"}"
+    text = b"".join((b'{"a":' if k == 0 else b',"a":') + r for k, r in enumerate(runs)) + b"}"
+    bounds = np.array([0, *(5 * (k + 1) for k in range(len(runs))), len(literal)])
+    values = np.empty(len(runs))
+    n = _values_of(np.frombuffer(text, np.uint8), np.frombuffer(literal, np.uint8), bounds,
+                   _IS_NUMBER, values)
+    try:
+        want: Any = np.array(orjson.loads(b"[" + b",".join(runs) + b"]"), dtype=float)
+    except (orjson.JSONDecodeError, OverflowError, TypeError) as exc:
+        want = exc
+    return n, values, want
+
+
+def test_the_compiled_reading_gives_orjsons_doubles() -> None:
+    rng = np.random.default_rng(11)
+    x = np.concatenate([rng.standard_normal(3000) * 10.0 ** rng.integers(-12, 12, 3000),
+                        rng.integers(-10**6, 10**6, 200).astype(float), [0.0, 1.0, 2.0**53]])
+    forms = [lambda v: repr(v), lambda v: f"{v:.10g}", lambda v: f"{v:.15g}",
+             lambda v: f"{v:.6e}", lambda v: f"{v:.4E}", lambda v: f"{v:.9f}"]
+    for form in forms:
+        runs = [form(float(v)).replace("inf", "1").encode() for v in x]
+        runs = [r for r in runs if r.lstrip(b"-")[:1].isdigit()]
+        n, got, want = _both_ways(runs)
+        assert isinstance(want, np.ndarray)
+        if n == -2:  # some run beyond the exact fast path: each such one read alone
+            for r in runs:
+                n1, g1, w1 = _both_ways([r])
+                assert n1 == -2 or g1.tobytes() == w1.tobytes(), r
+        else:
+            assert n == len(runs) and got.tobytes() == want.tobytes()
+
+
+@pytest.mark.parametrize("run", [b"1E5", b"1e+05", b"2.5E-3", b"-7", b"0", b"0.000125",
+                                 b"9007199254740992", b"1e22", b"-1e-22", b"0.0"])
+def test_a_plain_run_is_read_in_the_compiled_pass(run: bytes) -> None:
+    n, got, want = _both_ways([b"1.5", run])
+    assert n == 2 and got.tobytes() == want.tobytes()
+
+
+@pytest.mark.parametrize("run", [b"12345678901234567", b"1e23", b"1e-23", b"-0", b"-0.0",
+                                 b"9007199254740993", b"01", b"1.", b".5", b"-", b"1e",
+                                 b"1e+", b"--1", b"+1", b"1.2.3", b"1e5e5", b"0.1e-22"])
+def test_a_run_outside_the_fast_path_is_left_to_orjson(run: bytes) -> None:
+    n, _, _ = _both_ways([b"1.5", run])
+    assert n == -2
