@@ -86,6 +86,8 @@ class SnapshotTemplates:
         one = np.frombuffer(b"{", dtype=np.uint8)  # read-only, as a body's bytes are
         _numbers_of(one, one, np.array([0, 1]), _IS_NUMBER, np.zeros(3, np.uint8))  # loaded now
         _values_of(one, one, np.array([0, 1]), _IS_NUMBER, np.zeros(0))
+        none = np.zeros(0, dtype=np.intp)
+        _checked_block(np.zeros(0), none, none, none, none)
 
     def __len__(self) -> int:
         return len(self._order)
@@ -111,13 +113,11 @@ class SnapshotTemplates:
                     arr = np.array(orjson.loads(out[:n].tobytes()), dtype=float)
                 except (orjson.JSONDecodeError, OverflowError, TypeError):
                     return None  # not a JSON number, or one beyond a double
-            if not (np.isfinite(arr).all() and (arr[tpl.magnitude_index] >= 0).all()):
+            values, sigmas, ok = _checked_block(arr, tpl.value_index, tpl.sigma_index,
+                                                tpl.magnitude_index, tpl.integer_index)
+            if not ok:
                 return None
-            sigmas = arr[tpl.sigma_index]
-            ints = arr[tpl.integer_index]
-            if not ((sigmas > 0).all() and (ints == np.floor(ints)).all()):
-                return None
-            return tpl.method, MeasurementBlock(tpl.layout, arr[tpl.value_index], sigmas)
+            return tpl.method, MeasurementBlock(tpl.layout, values, sigmas)
         return None
 
     def learn(self, raw: bytes, body: Any, method: str | None,
@@ -370,3 +370,29 @@ def _values_of(text: np.ndarray, literal: np.ndarray, bounds: np.ndarray,
     if p != n:
         return -1
     return last
+
+
+@njit(cache=True, nogil=True)
+def _checked_block(numbers: np.ndarray, value_index: np.ndarray, sigma_index: np.ndarray,
+                   magnitude_index: np.ndarray, integer_index: np.ndarray
+                   ) -> tuple[np.ndarray, np.ndarray, bool]:
+    """A block's values and sigmas from a body's numbers, and whether they pass the checks.
+
+    The parser's checks of a block: every number finite, magnitudes not negative, sigmas
+    positive, the header's index an integer. One call for a dozen NumPy ones.
+    """
+    ok = True
+    for k in range(numbers.shape[0]):
+        ok &= np.isfinite(numbers[k])
+    for k in magnitude_index:
+        ok &= numbers[k] >= 0.0
+    for k in integer_index:
+        ok &= numbers[k] == np.floor(numbers[k])
+    values = np.empty(value_index.shape[0])
+    for j in range(value_index.shape[0]):
+        values[j] = numbers[value_index[j]]
+    sigmas = np.empty(sigma_index.shape[0])
+    for j in range(sigma_index.shape[0]):
+        sigmas[j] = numbers[sigma_index[j]]
+        ok &= sigmas[j] > 0.0
+    return values, sigmas, ok
