@@ -23,3 +23,5 @@ data:
   # of queue; a fuller pod answers 503 with Retry-After and the Service sends the
   # client's retry to a pod with room.
   DSSE_MAX_QUEUE: "64"
+  # FastAPI's OpenTelemetry to the global providers (the metrics are Prometheus's at /metrics)
+  DSSE_OPENTELEMETRY: "false"

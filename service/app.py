@@ -127,7 +127,9 @@ def create_app(settings: Settings | None = None) -> FastAPI:
             app.state.procs.shutdown()
             app.state.procs = None
 
-    app = FastAPI(title="dsse", version=_version(), description=DESCRIPTION, lifespan=lifespan)
+    otel = settings.opentelemetry
+    app = FastAPI(title="dsse", version=_version(), description=DESCRIPTION, lifespan=lifespan,
+                  telemetry={"tracing": otel, "metrics": otel, "logs": otel})
     app.state.settings = settings
     app.state.metrics = Metrics()
     app.state.latest = LatestEstimates()

@@ -42,6 +42,11 @@ class Settings(BaseSettings):
         max_queue: estimates that may wait for the pool beyond those running; a request
             finding it full is answered 503 with ``Retry-After``.
         log_level: level of the service's logs.
+        opentelemetry: FastAPI's own OpenTelemetry traces, metrics and logs of each
+            request, to the process's global providers (as configured by, say,
+            ``opentelemetry-instrument``). Off by default: the service's metrics are
+            Prometheus's at ``/metrics``, and with it on FastAPI looks the three global
+            providers up on every request (some 3-6 µs) even where none is configured.
         echo_endpoint: also serve ``POST /echo`` (parses the body, answers bytes); for
             benchmarks only.
         ui_vmin_pu: the operator's page's lower voltage limit by default (ANSI C84.1
@@ -62,6 +67,7 @@ class Settings(BaseSettings):
     estimate_processes: int = Field(default=0, ge=0)
     max_queue: int = Field(default=64, ge=0)
     log_level: LogLevel = "info"
+    opentelemetry: bool = False
     echo_endpoint: bool = False
     ui_vmin_pu: float = Field(default=0.95, gt=0)
     ui_vmax_pu: float = Field(default=1.05, gt=0)

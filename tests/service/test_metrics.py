@@ -6,6 +6,7 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
+import pytest
 from fastapi.testclient import TestClient
 
 
@@ -53,3 +54,23 @@ def test_the_bench_reads_the_mean_batch_from_metrics(
         r = c.post("/v1/feeders/ieee123/estimate", params={"method": "p2n2"}, json=snapshot())
         assert r.status_code == 200
     assert _mean_batch(c.get("/metrics").text) == 1.0  # one after another: alone each time
+
+
+@pytest.mark.parametrize("on", [False, True])
+def test_fastapis_opentelemetry_runs_only_when_turned_on(
+        monkeypatch: pytest.MonkeyPatch, make_client: Callable[..., TestClient],
+        standin_models: Path, on: bool) -> None:
+    from opentelemetry import trace
+
+    asked: list[str] = []
+
+    class Recording(trace.TracerProvider):
+        def get_tracer(self, name: str, *args: Any, **kwargs: Any) -> trace.Tracer:
+            asked.append(name)
+            return trace.NoOpTracer()
+
+    provider = Recording()
+    monkeypatch.setattr(trace, "get_tracer_provider", lambda: provider)  # a configured one
+    c = make_client(models_dir=standin_models, opentelemetry=on)
+    assert c.get("/healthz").status_code == 200
+    assert asked == (["fastapi"] if on else [])
