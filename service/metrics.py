@@ -71,6 +71,28 @@ class Metrics:
         self.queue_waiting = Gauge(
             "dsse_estimate_queue_waiting", "Estimates waiting for the estimation pool.",
             registry=r)
+        # the labelled latency histograms of every request, by their labels: a dict look-up
+        # instead of labels()'s checks and lock (1.4 us each)
+        self._request_latency: dict[tuple[str, str, str, int], Any] = {}
+        self._estimate_latency: dict[tuple[str, str, str], Any] = {}
+
+    def request_latency(self, route: str, feeder: str, method: str, status: int) -> Any:
+        """``request_seconds``'s child of these labels."""
+        key = (route, feeder, method, status)
+        child = self._request_latency.get(key)
+        if child is None:
+            child = self._request_latency[key] = self.request_seconds.labels(route, feeder, method,
+                                                                     str(status))
+        return child
+
+    def estimate_latency(self, feeder: str, method: str, status: str) -> Any:
+        """``estimate_seconds``'s child of these labels."""
+        key = (feeder, method, status)
+        child = self._estimate_latency.get(key)
+        if child is None:
+            child = self._estimate_latency[key] = self.estimate_seconds.labels(feeder, method,
+                                                                               status)
+        return child
 
     def watch_pool(self, pending: Callable[[], int]) -> None:
         """Read the estimation pool's waiting jobs when scraped."""
@@ -78,7 +100,7 @@ class Metrics:
 
     def record_estimate(self, feeder: str, requested: str, est: Estimate) -> None:
         """Count one answered snapshot."""
-        self.estimate_seconds.labels(feeder, est.method, "ok").observe(est.elapsed_ms / 1e3)
+        self.estimate_latency(feeder, est.method, "ok").observe(est.elapsed_ms / 1e3)
         if requested == "auto":
             self.auto_choices.labels(feeder, est.method).inc()
             kind = fallback_kind(est)
@@ -119,7 +141,7 @@ class Metrics:
 
     def record_failure(self, feeder: str, requested: str, code: str, elapsed_s: float) -> None:
         """Count one snapshot that could not be estimated."""
-        self.estimate_seconds.labels(feeder, requested, code).observe(elapsed_s)
+        self.estimate_latency(feeder, requested, code).observe(elapsed_s)
         if code == "not_observable":
             self.unobservable.labels(feeder).inc()
 

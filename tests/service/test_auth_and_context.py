@@ -68,7 +68,7 @@ def test_logs_carry_request_id_never_the_token(secured: TestClient,
 def test_request_id_is_generated_or_replaced(client: TestClient) -> None:
     a = client.get("/healthz").headers["x-request-id"]
     b = client.get("/healthz").headers["x-request-id"]
-    assert a != b and len(a) == 32
+    assert a != b and len(a) == 32 and int(a, 16) >= 0
     bad = client.get("/healthz", headers={"x-request-id": "bad id with spaces\t"})
     assert bad.headers["x-request-id"] != "bad id with spaces\t"
     assert client.get("/nope", headers={"x-request-id": "r-1"}).headers["x-request-id"] == "r-1"
