@@ -354,19 +354,23 @@ class P2N2Model:
             InvalidMeasurement: naming every such measurement.
         """
         if isinstance(measurements, MeasurementBlock):
-            lay = measurements.layout
-            verdicts = self._checked.get(lay)
-            if verdicts is None:
-                verdicts = self._checked.setdefault(lay, {})
-            problems = verdicts.get(allow_unknown)
-            if problems is None:
-                problems = verdicts.setdefault(allow_unknown,
-                                               self._problems(lay.key, allow_unknown))
+            problems = self.layout_problems(measurements.layout, allow_unknown)
         else:
             problems = self._problems(((m.id, m.kind, m.bus, m.phase, m.element)
                                        for m in measurements), allow_unknown)
         if problems:
             raise InvalidMeasurement(problems)
+
+    def layout_problems(self, layout: MeasurementLayout, allow_unknown: bool) -> list[str]:
+        """What :meth:`check` refuses in a block of this layout (kept per layout)."""
+        verdicts = self._checked.get(layout)
+        if verdicts is None:
+            verdicts = self._checked.setdefault(layout, {})
+        problems = verdicts.get(allow_unknown)
+        if problems is None:
+            problems = verdicts.setdefault(allow_unknown,
+                                           self._problems(layout.key, allow_unknown))
+        return problems
 
     def _problems(self, places: Iterable[tuple[Any, ...]], allow_unknown: bool) -> list[str]:
         """What :meth:`check` refuses, from each measurement's (id, kind, bus, phase, element)."""

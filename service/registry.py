@@ -331,7 +331,15 @@ class PlanModels:
     # --- estimating ------------------------------------------------------------------------
 
     def check(self, measurements: Sequence[Measurement], allow_unknown: bool) -> None:
-        """The chosen model's check (see :meth:`P2N2Model.check`)."""
+        """The chosen model's check (see :meth:`P2N2Model.check`).
+
+        A block whose layout every model accepts passes without a pick (the checks are
+        kept per layout, the pick reads the numbers): a batch's rows are then picked once,
+        for their estimates, not twice.
+        """
+        if isinstance(measurements, MeasurementBlock) and not any(
+                m.layout_problems(measurements.layout, allow_unknown) for m in self.models):
+            return
         self.models[self.pick(measurements)[0]].check(measurements, allow_unknown)
 
     def _groups(self, batch: Sequence[Sequence[Measurement]]) -> tuple[

@@ -109,6 +109,31 @@ def test_the_answer_names_the_model(make_client: Callable[..., TestClient], two_
     assert plans == ["scenario-1", "scenario-2"]
 
 
+@pytest.mark.parametrize("method", ["p2n2", "auto"])
+def test_a_batchs_rows_are_picked_once_each(make_client: Callable[..., TestClient],
+                                            two_plans: Path, monkeypatch: pytest.MonkeyPatch,
+                                            snapshot: Callable[..., dict[str, Any]],
+                                            method: str) -> None:
+    """A layout both plans' models accept needs no pick for its check: one a row."""
+    from dsse.bench_http import columnar
+    from service.registry import PlanModels
+
+    picked: list[int] = []
+    pick = PlanModels.pick
+
+    def counted(self: PlanModels, ms: Any) -> tuple[int, str]:
+        picked.append(id(ms))
+        return pick(self, ms)
+
+    monkeypatch.setattr(PlanModels, "pick", counted)
+    c = make_client(models_dir=two_plans)
+    snaps = [snapshot("2", 4242, seed) for seed in range(3)] + [snapshot("1", 4242, 3)]
+    r = c.post(URL + "/batch", json=columnar(snaps, method))
+    assert r.status_code == 200, r.text
+    assert [m["scenario"] for m in r.json()["model"]] == ["scenario-2"] * 3 + ["scenario-1"]
+    assert len(picked) == len(set(picked)) == 4
+
+
 def test_shipped_plan_models_answer_their_scenarios(
         make_client: Callable[..., TestClient], real_models: Path,
         snapshot: Callable[..., dict[str, Any]]) -> None:
