@@ -7,13 +7,12 @@ a template: the body's text between its JSON numbers. A later body is tried agai
 templates first, in one compiled pass (:func:`_values_of`): the body must be the
 template's text with a run of number characters in each gap, so that the template filled
 with those runs gives the body back byte for byte, and each run is read as the double
-orjson reads (where one IEEE operation gives it exactly; a run in any other form goes to
-:func:`_numbers_of` and orjson, which read them all). The body is then the known one with
-other numbers: its measurements are the known layout with these values, checked as the
-parser checks a block (finite, magnitudes not negative, sigmas positive), and its header
-is the known one (``index`` checked to be an integer). Whatever else comes (a body no
-template gives back, a number the checks refuse) is read the ordinary way, which gives
-every answer and every error.
+orjson reads (where one IEEE operation gives it exactly; a run in any other form is read
+by orjson, alone). The body is then the known one with other numbers: its measurements
+are the known layout with these values, checked as the parser checks a block (finite,
+magnitudes not negative, sigmas positive), and its header is the known one (``index``
+checked to be an integer). Whatever else comes (a body no template gives back, a number
+the checks refuse) is read the ordinary way, which gives every answer and every error.
 
 What it saves: decoding the whole body into Python objects and walking its measurement
 dicts. For the 21 kB IEEE 123 scenario-1 snapshot that is some 120 µs (orjson 52, the
@@ -84,8 +83,7 @@ class SnapshotTemplates:
         self._last_miss_runs = -1
         self._last_learn_s = -1e9
         one = np.frombuffer(b"{", dtype=np.uint8)  # read-only, as a body's bytes are
-        _numbers_of(one, one, np.array([0, 1]), _IS_NUMBER, np.zeros(3, np.uint8))  # loaded now
-        _values_of(one, one, np.array([0, 1]), _IS_NUMBER, np.zeros(0))
+        _values_of(one, one, np.array([0, 1]), _IS_NUMBER, np.zeros(0), 0, 0)  # loaded now
         none = np.zeros(0, dtype=np.intp)
         _checked_block(np.zeros(0), none, none, none, none)
 
@@ -102,17 +100,11 @@ class SnapshotTemplates:
             return None
         text = np.frombuffer(raw, dtype=np.uint8)
         for tpl in self._order:
-            arr = np.empty(tpl.bounds.size - 2, dtype=float)
-            n = _values_of(text, tpl.literal, tpl.bounds, _IS_NUMBER, arr)
-            if n == -1:
+            arr = _read(raw, text, tpl)
+            if arr is False:
                 continue
-            if n == -2:  # a number this pass does not read exactly: orjson reads them all
-                out = np.empty(text.size + tpl.bounds.size + 1, dtype=np.uint8)
-                n = _numbers_of(text, tpl.literal, tpl.bounds, _IS_NUMBER, out)
-                try:
-                    arr = np.array(orjson.loads(out[:n].tobytes()), dtype=float)
-                except (orjson.JSONDecodeError, OverflowError, TypeError):
-                    return None  # not a JSON number, or one beyond a double
+            if arr is True:
+                return None  # not a JSON number, or one beyond a double
             values, sigmas, ok = _checked_block(arr, tpl.value_index, tpl.sigma_index,
                                                 tpl.magnitude_index, tpl.integer_index)
             if not ok:
@@ -220,51 +212,6 @@ def _build(raw: bytes, body: Any, method: str | None, block: MeasurementBlock,
                      method=method)
 
 
-@njit(cache=True, nogil=True)
-def _numbers_of(text: np.ndarray, literal: np.ndarray, bounds: np.ndarray,
-                is_number: np.ndarray, out: np.ndarray) -> int:
-    """A template's numbers in a body, written to ``out`` as a JSON array.
-
-    ``text`` (the body's bytes) must be the template's ``literal`` stretches, each
-    between two numbers followed by one run of number characters (a stretch neither
-    begins nor ends with one, so each run is a whole one, as the body it was learnt
-    from had them). Returns the array's length in ``out``, or -1 where the body is
-    something else. One pass, no Python objects: the check that the template filled
-    with the body's runs gives the body back byte for byte, and the runs joined.
-    """
-    n = text.shape[0]
-    p = 0
-    o = 1
-    out[0] = 91  # [
-    last = bounds.shape[0] - 2
-    for k in range(last + 1):
-        a = bounds[k]
-        b = bounds[k + 1]
-        if p + (b - a) > n:
-            return -1
-        for i in range(b - a):
-            if text[p + i] != literal[a + i]:
-                return -1
-        p += b - a
-        if k == last:
-            break
-        start = p
-        while p < n and is_number[text[p]]:
-            p += 1
-        if p == start:
-            return -1
-        if k:
-            out[o] = 44  # ,
-            o += 1
-        for i in range(start, p):
-            out[o] = text[i]
-            o += 1
-    if p != n:
-        return -1
-    out[o] = 93  # ]
-    return o + 1
-
-
 @intrinsic
 def _same(typingctx: Any, a: Any, a0: Any, b: Any, b0: Any, count: Any) -> Any:
     """``(a[a0:a0 + count] == b[b0:b0 + count]).all()`` for uint8 arrays, as memcmp.
@@ -295,24 +242,32 @@ _EXACT_MAX = 2 ** 53  # a significand up to this is an exact double
 
 @njit(cache=True, nogil=True)
 def _values_of(text: np.ndarray, literal: np.ndarray, bounds: np.ndarray,
-               is_number: np.ndarray, values: np.ndarray) -> int:
+               is_number: np.ndarray, values: np.ndarray, k0: int = 0, p0: int = 0
+               ) -> tuple[int, int, int, int]:
     """A template's numbers in a body, read into ``values`` (float64), as orjson reads them.
 
-    The same check as :func:`_numbers_of` (-1 where the body is something else), and
-    each run read as a JSON number where one IEEE operation gives the double exactly
-    rounded: a significand of at most 2**53 and a decimal exponent within 22 (Clinger's
-    fast path), the doubles orjson gives. -2 where a run is anything else (another
-    form, more digits, a negative zero): :func:`_numbers_of` and orjson read those.
-    Returns the count of numbers.
+    ``text`` (the body's bytes) must be the template's ``literal`` stretches, each
+    between two numbers followed by one run of number characters (a stretch neither
+    begins nor ends with one, so each run is a whole one, as the body it was learnt
+    from had them): the check that the template filled with the body's runs gives the
+    body back byte for byte. Each run is read as a JSON number where one IEEE operation
+    gives the double exactly rounded: a significand of at most 2**53 and a decimal
+    exponent within 22 (Clinger's fast path), the doubles orjson gives.
+
+    Returns ``(status, k, start, end)``: status 0 once every number is read, -1 where
+    the body is something else, 1 at a run in any other form (more digits, a negative
+    zero, no JSON number at all), number ``k`` at ``text[start:end]``, for orjson. The
+    pass starts at the text before number ``k0``, at ``p0`` (:func:`_read` goes on so
+    after such a run).
     """
     n = text.shape[0]
-    p = 0
+    p = p0
     last = bounds.shape[0] - 2
-    for k in range(last + 1):
+    for k in range(k0, last + 1):
         a = bounds[k]
         b = bounds[k + 1]
         if p + (b - a) > n or not _same(text, p, literal, a, b - a):
-            return -1
+            return -1, k, p, p
         p += b - a
         if k == last:
             break
@@ -320,7 +275,7 @@ def _values_of(text: np.ndarray, literal: np.ndarray, bounds: np.ndarray,
         while p < n and is_number[text[p]]:
             p += 1
         if p == start:
-            return -1
+            return -1, k, p, p
         # -?(0|[1-9][0-9]*)(.[0-9]+)?([eE][+-]?[0-9]+)?
         i = start
         negative = text[i] == 45
@@ -328,7 +283,7 @@ def _values_of(text: np.ndarray, literal: np.ndarray, bounds: np.ndarray,
             i += 1
         if i == p or not 48 <= text[i] <= 57 or (text[i] == 48 and i + 1 < p
                                                    and 48 <= text[i + 1] <= 57):
-            return -2
+            return 1, k, start, p
         w = np.uint64(0)
         digits = 0
         while i < p and 48 <= text[i] <= 57:
@@ -340,7 +295,7 @@ def _values_of(text: np.ndarray, literal: np.ndarray, bounds: np.ndarray,
         if i < p and text[i] == 46:
             i += 1
             if i == p or not 48 <= text[i] <= 57:
-                return -2
+                return 1, k, start, p
             while i < p and 48 <= text[i] <= 57:
                 if w or text[i] != 48:
                     digits += 1
@@ -354,7 +309,7 @@ def _values_of(text: np.ndarray, literal: np.ndarray, bounds: np.ndarray,
                 sign = -1 if text[i] == 45 else 1
                 i += 1
             if i == p:
-                return -2
+                return 1, k, start, p
             e = 0
             while i < p and 48 <= text[i] <= 57:
                 if e < 10_000:
@@ -362,14 +317,34 @@ def _values_of(text: np.ndarray, literal: np.ndarray, bounds: np.ndarray,
                 i += 1
             q += sign * e
         if i != p or digits > 19 or w > np.uint64(_EXACT_MAX) or q < -22 or q > 22:
-            return -2
+            return 1, k, start, p
         if w == 0 and negative:
-            return -2
+            return 1, k, start, p
         v = float(w) / _POW10[-q] if q < 0 else float(w) * _POW10[q]
         values[k] = -v if negative else v
     if p != n:
-        return -1
-    return last
+        return -1, last, p, p
+    return 0, last, p, p
+
+
+def _read(raw: bytes, text: np.ndarray, tpl: _Template) -> np.ndarray | bool:
+    """The body's numbers where it is ``tpl``'s text with other numbers (else False).
+
+    :func:`_values_of` reads them; a run it does not read exactly is read by orjson
+    alone, and the pass goes on after it. True where such a run is no JSON number a
+    double holds: the body is the template's, but the ordinary reading must say what is
+    wrong.
+    """
+    numbers = np.empty(tpl.bounds.size - 2, dtype=float)
+    status, k, start, end = _values_of(text, tpl.literal, tpl.bounds, _IS_NUMBER, numbers)
+    while status == 1:
+        try:
+            numbers[k] = float(orjson.loads(raw[start:end]))
+        except (orjson.JSONDecodeError, OverflowError, TypeError):
+            return True
+        status, k, start, end = _values_of(text, tpl.literal, tpl.bounds, _IS_NUMBER,
+                                           numbers, k + 1, end)
+    return numbers if status == 0 else False
 
 
 @njit(cache=True, nogil=True)

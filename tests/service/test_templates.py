@@ -10,6 +10,7 @@ from __future__ import annotations
 import json
 from collections.abc import Callable
 from pathlib import Path
+from types import SimpleNamespace
 from typing import Any
 
 import numpy as np
@@ -151,21 +152,32 @@ def test_the_service_answers_alike_with_and_without_templates(
             assert a.json() == b.json()
 
 
-def _both_ways(runs: list[bytes]) -> tuple[int, np.ndarray, Any]:
-    """The runs between template text read by _values_of, and by orjson (or its error)."""
-    from service.templates import _IS_NUMBER, _values_of
+def _both_ways(runs: list[bytes]) -> tuple[int, list[int], Any, Any]:
+    """The runs between template text read by _values_of, those it leaves, what the
+    template's reading gives (orjson read the left ones; True where it refused one), and
+    what orjson gives of them all (or its error)."""
+    from service.templates import _IS_NUMBER, _read, _values_of
 
     literal = b"".join(b'{"a":' if k == 0 else b',"a":' for k in range(len(runs))) + b"}"
     text = b"".join((b'{"a":' if k == 0 else b',"a":') + r for k, r in enumerate(runs)) + b"}"
     bounds = np.array([0, *(5 * (k + 1) for k in range(len(runs))), len(literal)])
-    values = np.empty(len(runs))
-    n = _values_of(np.frombuffer(text, np.uint8), np.frombuffer(literal, np.uint8), bounds,
-                   _IS_NUMBER, values)
+    t = np.frombuffer(text, np.uint8)
+    lit = np.frombuffer(literal, np.uint8)
+    left: list[int] = []
+    status, k, start, end = _values_of(t, lit, bounds, _IS_NUMBER, np.empty(len(runs)))
+    while status == 1:
+        assert text[start:end] == runs[k]
+        left.append(k)
+        status, k, start, end = _values_of(t, lit, bounds, _IS_NUMBER, np.empty(len(runs)),
+                                           k + 1, end)
+    assert status == 0
+    tpl = SimpleNamespace(literal=lit, bounds=bounds)
+    read = _read(text, t, tpl)  # type: ignore[arg-type]
     try:
         want: Any = np.array(orjson.loads(b"[" + b",".join(runs) + b"]"), dtype=float)
     except (orjson.JSONDecodeError, OverflowError, TypeError) as exc:
         want = exc
-    return n, values, want
+    return len(left), left, read, want
 
 
 def test_the_compiled_reading_gives_orjsons_doubles() -> None:
@@ -177,26 +189,25 @@ def test_the_compiled_reading_gives_orjsons_doubles() -> None:
     for form in forms:
         runs = [form(float(v)).replace("inf", "1").encode() for v in x]
         runs = [r for r in runs if r.lstrip(b"-")[:1].isdigit()]
-        n, got, want = _both_ways(runs)
+        n, _, got, want = _both_ways(runs)
         assert isinstance(want, np.ndarray)
-        if n == -2:  # some run beyond the exact fast path: each such one read alone
-            for r in runs:
-                n1, g1, w1 = _both_ways([r])
-                assert n1 == -2 or g1.tobytes() == w1.tobytes(), r
-        else:
-            assert n == len(runs) and got.tobytes() == want.tobytes()
+        assert 0 <= n < len(runs) and got.tobytes() == want.tobytes()
 
 
 @pytest.mark.parametrize("run", [b"1E5", b"1e+05", b"2.5E-3", b"-7", b"0", b"0.000125",
                                  b"9007199254740992", b"1e22", b"-1e-22", b"0.0"])
 def test_a_plain_run_is_read_in_the_compiled_pass(run: bytes) -> None:
-    n, got, want = _both_ways([b"1.5", run])
-    assert n == 2 and got.tobytes() == want.tobytes()
+    n, _, got, want = _both_ways([b"1.5", run])
+    assert n == 0 and got.tobytes() == want.tobytes()
 
 
 @pytest.mark.parametrize("run", [b"12345678901234567", b"1e23", b"1e-23", b"-0", b"-0.0",
                                  b"9007199254740993", b"01", b"1.", b".5", b"-", b"1e",
                                  b"1e+", b"--1", b"+1", b"1.2.3", b"1e5e5", b"0.1e-22"])
 def test_a_run_outside_the_fast_path_is_left_to_orjson(run: bytes) -> None:
-    n, _, _ = _both_ways([b"1.5", run])
-    assert n == -2
+    n, left, got, want = _both_ways([b"1.5", run])
+    assert n == 1 and left == [1]
+    if isinstance(want, Exception):
+        assert got is True  # refused, as orjson refuses it
+    else:
+        assert got.tobytes() == want.tobytes()
