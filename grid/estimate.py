@@ -236,27 +236,29 @@ class _Templates:
         """The node list's text (without its brackets) for these columns."""
         vm = np.ascontiguousarray(vm, dtype=float)
         va = np.ascontiguousarray(va, dtype=float)
-        tails = self.tails(sigma_vm, sigma_va)
+        n = len(self.head_end)
+        svm = sva = None
+        if sigma_vm is None and sigma_va is None:
+            tails: tuple[np.ndarray, np.ndarray] | None = self.none_tails
+        else:
+            svm, sva = (np.full(n, np.nan) if s is None else np.ascontiguousarray(s, dtype=float)
+                        for s in (sigma_vm, sigma_va))
+            tails = self.tails(svm, sva)
         if tails is not None:
             out = _json_kernels.write_node_list(self.heads, self.head_end, vm, va, *tails)
             if out.size:
                 return out.tobytes()
-        n = len(self.head_end)
-        svm, sva = (np.full(n, np.nan) if s is None else s for s in (sigma_vm, sigma_va))
+        if svm is None or sva is None:
+            svm = sva = np.full(n, np.nan)
         return self.general % _texts(vm, va, svm, sva)
 
-    def tails(self, sigma_vm: np.ndarray | None, sigma_va: np.ndarray | None
-              ) -> tuple[np.ndarray, np.ndarray] | None:
+    def tails(self, svm: np.ndarray, sva: np.ndarray) -> tuple[np.ndarray, np.ndarray] | None:
         """Each node's text after its angle, and where each ends; None if not writable.
 
-        Kept by the sigmas' bytes once they recur, so an answer with other sigmas never
-        gets these.
+        ``svm`` and ``sva``: the sigma columns (NaN where none). Kept by their bytes once
+        they recur, so an answer with other sigmas never gets these.
         """
-        if sigma_vm is None and sigma_va is None:
-            return self.none_tails
         n = len(self.head_end)
-        svm, sva = (np.full(n, np.nan) if s is None else np.ascontiguousarray(s, dtype=float)
-                    for s in (sigma_vm, sigma_va))
         key = svm.tobytes() + sva.tobytes()
         kept = self._kept.get(key)
         if kept is not None:
