@@ -40,6 +40,10 @@ Figures::
     load_auto_rps_c16_other_choice             auto at 16 connections with the other
                                                choice, one worker and two (rounds of half
                                                the time)
+    load_auto_cpu_ms_per_request,              a request's CPU seconds (server and its
+    load_auto_cores_used                       estimation processes) and the cores used,
+                                               one worker, one with the other choice,
+                                               two workers (16 connections)
     load_cpus, load_loadavg_start              what the machine had
 """
 
@@ -138,7 +142,7 @@ def bench_load(model_dir: Path) -> dict[str, Any]:
         with serve(models, tmp / "one.log") as (one, one_pid), \
                 serve(models, tmp / "two.log", workers=2) as (two, two_pid), \
                 serve(models, tmp / "one-other.log", estimate_processes=str(
-                    1 - chosen["workers1"])) as (one_other, _), \
+                    1 - chosen["workers1"])) as (one_other, one_other_pid), \
                 serve(models, tmp / "two-other.log", workers=2, estimate_processes=str(
                     1 - chosen["workers2"])) as (two_other, _):
             reason = httpx.post(one + path, content=body.read_bytes(),
@@ -150,17 +154,22 @@ def bench_load(model_dir: Path) -> dict[str, Any]:
             workers = worker_pids(two_pid)
             cpu = dict.fromkeys(workers, 0.0)
             cores = dict.fromkeys(("server", "wrk", "wall", "busy", "all"), 0.0)
+            other_cpu = other_wall = w2_wall = 0.0
             for _ in range(ROUNDS):
                 c1.append(load_wrk(one + path, body, ROUND_S, connections=1))
                 with _cores(one_pid, cores):
                     c16.append(load_wrk(one + path, body, ROUND_S, connections=16))
-                before = {p: cpu_s(p, children=True) for p in workers}
+                before, t0 = {p: cpu_s(p, children=True) for p in workers}, time.perf_counter()
                 w2.append(load_wrk(two + path, body, ROUND_S, connections=16))
+                w2_wall += time.perf_counter() - t0
                 for p in workers:
                     cpu[p] += cpu_s(p, children=True) - before[p]
                 p1.append(load_wrk(one + p2n2, body, ROUND_S / 2, connections=16))
                 p2.append(load_wrk(two + p2n2, body, ROUND_S / 2, connections=16))
+                before_other, t0 = cpu_s(one_other_pid, children=True), time.perf_counter()
                 o1.append(load_wrk(one_other + path, body, ROUND_S / 2, connections=16))
+                other_wall += time.perf_counter() - t0
+                other_cpu += cpu_s(one_other_pid, children=True) - before_other
                 o2.append(load_wrk(two_other + path, body, ROUND_S / 2, connections=16))
             lat, under = probes_under_load(one, one + path, body, 2 * ROUND_S)
             lat2, under2 = probes_under_load(two, two + path, body, 2 * ROUND_S)
@@ -188,6 +197,17 @@ def bench_load(model_dir: Path) -> dict[str, Any]:
             "load_auto_rps_c16_other_choice": {"workers1": round(other_1, 1),
                                                "workers2": round(other_2, 1)},
             "load_workers2_cpu_share": [round(c / total_cpu, 3) for c in cpu.values()],
+            # a request's CPU (server, estimation processes) in each set-up: the rate
+            # follows the cores a set-up uses where these agree
+            "load_auto_cpu_ms_per_request": {
+                "workers1": round(cores["server"] / sum(r.requests for r in c16) * 1e3, 2),
+                "workers1_other_choice": round(other_cpu / sum(r.requests for r in o1) * 1e3,
+                                               2),
+                "workers2": round(total_cpu / sum(r.requests for r in w2) * 1e3, 2)},
+            "load_auto_cores_used": {
+                "workers1": round(cores["server"] / cores["wall"], 2),
+                "workers1_other_choice": round(other_cpu / other_wall, 2),
+                "workers2": round(total_cpu / w2_wall, 2)},
             "load_auto_cores_c16": {
                 "server": round(cores["server"] / cores["wall"], 2),
                 "wrk": round(cores["wrk"] / cores["wall"], 2),
