@@ -20,23 +20,6 @@ from dsse.cli import app, fail, friendly
 APP_FACTORY = "service.app:create_app"
 
 
-def estimate_processes(workers: int, cores: int | None = None) -> int:
-    """``DSSE_ESTIMATE_PROCESSES`` unless set: 1 where each worker and its process get a core.
-
-    An estimation process takes WLS and ``auto`` off the event loop's GIL, and pays for
-    that in the pickling and process switches of every job: it wins where it has a core
-    of its own. On 2 cores (``dsse bench --only load``) one worker with its process served
-    ``auto`` at 457 req/s against 254 without; two workers without gave 674 against 476
-    with theirs.
-
-    Args:
-        workers: the server's worker processes.
-        cores: the cores this process may run on (default: its CPU affinity).
-    """
-    cores = len(os.sched_getaffinity(0)) if cores is None else cores
-    return 1 if 2 * workers <= cores else 0
-
-
 @app.command()
 @friendly
 def serve(
@@ -57,7 +40,6 @@ def serve(
         os.environ["DSSE_MODELS_DIR"] = str(models.resolve())
     if log_level is not None:
         os.environ["DSSE_LOG_LEVEL"] = log_level
-    os.environ.setdefault("DSSE_ESTIMATE_PROCESSES", str(estimate_processes(workers)))
     from service.settings import load_settings
 
     try:

@@ -1,14 +1,15 @@
 """Estimation in worker processes: WLS and ``auto`` off the server's interpreter lock.
 
-WLS (and ``auto``, whose P2N2 part runs with it) is Python and numpy holding the GIL
-most of its ~5 ms. Run on a thread of the server process it holds the lock against the
-event loop: every probe, P2N2 request and body the loop reads waits for the lock, up to
-the interpreter's switch interval each time, and every hand-over slows the estimate in
-turn (a flood of ``/healthz`` cut ``auto``'s rate by two thirds). With
-``DSSE_ESTIMATE_PROCESSES`` (under ``dsse serve`` 1 by default where each worker has
-two cores) those estimates run in that
-many worker processes of their own, each holding its own copy of the registry (feeders
-and models, loaded once at start-up): the event loop keeps the server's lock to itself.
+WLS (and ``auto``, whose P2N2 part runs with it) holds the GIL in its Python parts. Run
+on a thread of the server process it holds the lock against the event loop: a probe, a
+P2N2 request or a body the loop reads may wait for it, up to the interpreter's switch
+interval each time. With ``DSSE_ESTIMATE_PROCESSES`` (0 by default) those estimates run
+in that many worker processes of their own, each holding its own copy of the registry
+(feeders and models, loaded once at start-up): the event loop keeps the server's lock to
+itself. The WLS kernels are compiled and release the GIL, so that a job's pickling and
+process switches now cost about as much as the lock does: on two cores a second ``dsse
+serve`` worker serves ``auto`` faster than one worker with its process (``dsse bench
+--only load``, ``load_auto_rps_c16_other_choice``), which is why it is not the default.
 
 A job crosses as small, plain data: the feeder's name, the method, and the snapshot as
 its layout (a token with the layout's pickled bytes, which a worker unpickles only for a
