@@ -12,6 +12,8 @@ P2N2 request's time less; it is an ordinary record for any handler or formatter.
 from __future__ import annotations
 
 import logging
+import os
+import random
 import re
 import secrets
 import threading
@@ -21,6 +23,13 @@ from typing import Any
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
 from service.metrics import Metrics
+
+_IDS = random.Random(secrets.randbits(128))
+"""Generated request ids: 128 bits from a generator seeded from the OS once per process.
+A call of ``secrets`` per request is a system call that gives up the GIL, and taking it
+back waits for the estimation thread's Python parts (up to the interpreter's switch
+interval); the ids need to be unique, not secret."""
+os.register_at_fork(after_in_child=lambda: _IDS.seed(secrets.randbits(128)))
 
 access_log = logging.getLogger("dsse.access")
 REQUEST_ID_HEADER = b"x-request-id"
@@ -74,7 +83,7 @@ class RequestContextMiddleware:
                 rid = v
                 break
         if not _VALID_ID.match(rid):
-            rid = secrets.token_hex(16).encode()  # 128 random bits (uuid4().hex: 3x the time)
+            rid = b"%032x" % _IDS.getrandbits(128)
         state = scope.setdefault("state", {})
         state["request_id"] = rid.decode()
         t0 = time.perf_counter()

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import logging
+import os
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
@@ -105,3 +106,17 @@ def test_the_log_formatter_writes_the_time_as_logging_does(created: float) -> No
     for t in (created, created, created + 0.25, created + 1):  # the second kept, then not
         rec.created, rec.msecs = t, int((t - int(t)) * 1000) + 0.0
         assert ours.format(rec) == std.format(rec)
+
+
+def test_a_forked_worker_generates_other_ids_than_its_parent() -> None:
+    from service import middleware
+
+    read, write = os.pipe()
+    pid = os.fork()
+    if pid == 0:  # the child: its next id, to the parent
+        os.write(write, b"%032x" % middleware._IDS.getrandbits(128))
+        os._exit(0)
+    os.waitpid(pid, 0)
+    child = os.read(read, 64)
+    assert len(child) == 32
+    assert child != b"%032x" % middleware._IDS.getrandbits(128)
