@@ -38,15 +38,16 @@ from __future__ import annotations
 
 import time
 from collections.abc import Sequence
+from dataclasses import dataclass
 from typing import Literal, Protocol, get_args
 
 import numpy as np
 
-from grid.calibration import inverse_variance
 from grid.errors import ConvergenceError, DsseError, InvalidMeasurement, NotObservableError
 from grid.estimate import Estimate
 from grid.feeder import Feeder
 from grid.measurements import Measurement
+from service import _policy_kernels
 
 Method = Literal["auto", "p2n2", "wls"]
 METHODS: tuple[str, ...] = get_args(Method)
@@ -281,8 +282,8 @@ def _choose(fast: Outcome, w: Outcome) -> Outcome:
     iters = f" in {diag.iterations} iterations" if diag is not None else ""
     have_sigmas = not (fast.sigma_vm_pu is None or fast.sigma_va_deg is None
                        or w.sigma_vm_pu is None or w.sigma_va_deg is None)
-    if out_of_range and (chi2_failed or not have_sigmas or bool(states)
-                         or _p2n2_weight(fast, w) < 0.5):
+    agree = _agreement(fast, w) if have_sigmas else None
+    if out_of_range and (chi2_failed or agree is None or bool(states) or agree.share < 0.5):
         # the network extrapolates: WLS, which needs no training range, carries the answer
         w.warnings = list(fast.warnings) + w.warnings
         _warn_chi2(w)
@@ -309,7 +310,8 @@ def _choose(fast: Outcome, w: Outcome) -> Outcome:
                    or fast.sigma_va_deg is None else "WLS gives no node sigmas for it")
         w.reason = f"observable: {passed}; {lacking}, WLS answered"
         return w
-    z = _disagreement(fast, w)
+    assert agree is not None
+    z = agree.z
     if z > DISAGREE_Z:
         # one of them is wrong; WLS's measurements passed their test, the network is suspect
         w.warnings = list(fast.warnings) + w.warnings
@@ -319,7 +321,7 @@ def _choose(fast: Outcome, w: Outcome) -> Outcome:
         w.reason = (f"observable: {passed}; P2N2 disagrees with it by {z:.1f} combined sigmas "
                     "(median over nodes): WLS answered")
         return w
-    return _combined(fast, w, passed + range_note)
+    return _combined(fast, w, passed + range_note, agree)
 
 
 DISAGREE_Z = 4.0
@@ -340,64 +342,56 @@ nu. With the correlation, WLS gets weight only where its sigma is below ``1 / ρ
 P2N2's."""
 
 
-def _wls_sigma_known(w: Estimate) -> np.ndarray:
-    """Nodes whose WLS standard deviations are usable (finite and positive).
+@dataclass(frozen=True)
+class _Agreement:
+    """P2N2's and WLS's answers node by node (:func:`service._policy_kernels.agreement`).
 
     A WLS sigma of zero from noisy measurements is not a certainty but a missing figure;
-    inverse-variance weighting would hand such a node to WLS alone. Where it is missing
-    the node keeps P2N2's answer (and its sigma), and it takes no part in the weight and
-    disagreement medians.
+    inverse-variance weighting would hand such a node to WLS alone. Where a WLS sigma is
+    not finite and positive the node keeps P2N2's answer (and its sigma), and it takes no
+    part in the medians.
+
+    Attributes:
+        z: the median over nodes of the magnitude difference in combined standard
+            deviations (0 where no node has WLS sigmas).
+        share: the median over nodes of P2N2's least-variance weight of the magnitudes
+            against WLS (1 where no node has WLS sigmas).
+        missing: nodes without a WLS sigma.
+        combined: (4, nodes): the magnitudes and angles combined node by node by least
+            variance for errors correlated ``ERROR_CORRELATION``, and their standard
+            deviations (:func:`grid.calibration.inverse_variance`; angles combined
+            relative to WLS's, so that they do not wrap).
     """
-    sv, sa = np.asarray(w.sigma_vm_pu, dtype=float), np.asarray(w.sigma_va_deg, dtype=float)
-    return np.isfinite(sv) & (sv > 0) & np.isfinite(sa) & (sa > 0)
+
+    z: float
+    share: float
+    missing: int
+    combined: np.ndarray
 
 
-def _disagreement(fast: Estimate, w: Estimate) -> float:
-    """Median over nodes of the magnitude difference in combined standard deviations."""
-    ok = _wls_sigma_known(w)
-    if not ok.any():
-        return 0.0
-    s = np.sqrt(np.square(fast.sigma_vm_pu[ok]) + np.square(w.sigma_vm_pu[ok]))  # type: ignore[index]
-    return float(np.median(np.abs(fast.vm_pu[ok] - w.vm_pu[ok]) / s))
+def _agreement(fast: Estimate, w: Estimate) -> _Agreement:
+    """The :class:`_Agreement` of two answers that both have sigmas."""
+    cols = [np.ascontiguousarray(x, dtype=np.float64) for x in (
+        fast.vm_pu, fast.va_deg, fast.sigma_vm_pu, fast.sigma_va_deg,
+        w.vm_pu, w.va_deg, w.sigma_vm_pu, w.sigma_va_deg)]
+    out = np.empty((4, cols[0].shape[0]))
+    z, share, missing = _policy_kernels.agreement(*cols, ERROR_CORRELATION, out)
+    return _Agreement(z, share, missing, out)
 
 
-def _p2n2_weight(fast: Estimate, w: Estimate) -> float:
-    """The median over nodes of P2N2's inverse-variance weight against WLS."""
-    ok = _wls_sigma_known(w)
-    if not ok.any():
-        return 1.0
-    sf, sw = fast.sigma_vm_pu[ok], w.sigma_vm_pu[ok]  # type: ignore[index]
-    c = ERROR_CORRELATION * sf * sw
-    return float(np.median(np.clip((sw ** 2 - c) / (sf ** 2 + sw ** 2 - 2 * c), 0.0, 1.0)))
-
-
-def _combined(fast: Estimate, w: Estimate, passed: str) -> Estimate:
+def _combined(fast: Estimate, w: Estimate, passed: str, agree: _Agreement) -> Estimate:
     """P2N2's and WLS's answers combined node by node (least variance, correlated errors)."""
-    ok = _wls_sigma_known(w)
-    vm, sv = inverse_variance(fast.vm_pu, fast.sigma_vm_pu, w.vm_pu,  # type: ignore[arg-type]
-                              np.where(ok, w.sigma_vm_pu, 1.0),  # type: ignore[arg-type]
-                              ERROR_CORRELATION)
-    wa, va_w = w.va_deg, fast.va_deg
-    d_va = (va_w - wa + 180.0) % 360.0 - 180.0  # P2N2's angle relative to WLS's
-    d, sa = inverse_variance(d_va, fast.sigma_va_deg, np.zeros_like(wa),  # type: ignore[arg-type]
-                             np.where(ok, w.sigma_va_deg, 1.0),  # type: ignore[arg-type]
-                             ERROR_CORRELATION)
-    va = (wa + d + 180.0) % 360.0 - 180.0
-    if not ok.all():
-        vm, sv = np.where(ok, vm, fast.vm_pu), np.where(ok, sv, fast.sigma_vm_pu)
-        va, sa = np.where(ok, va, fast.va_deg), np.where(ok, sa, fast.sigma_va_deg)
-    share = _p2n2_weight(fast, w)
+    vm, va, sv, sa = agree.combined
     return Estimate(
         feeder=w.feeder, v_pu=None, method=COMBINED, sigma_vm_pu=sv, sigma_va_deg=sa,  # type: ignore[arg-type]
         observable=True, wls=w.wls, model=fast.model, imputed=fast.imputed,
         ignored=fast.ignored, warnings=list(fast.warnings) + list(w.warnings),
         polar=(vm, va),
         reason=(f"observable: {passed}; P2N2 and WLS combined node by node by least "
-                f"variance (P2N2's weight: median {share:.3f}, its calibrated sigmas against "
-                f"WLS's covariance, errors correlated {ERROR_CORRELATION:g})"
-                + ("" if ok.all() else
-                                      f"; {int((~ok).sum())} node(s) without a WLS sigma "
-                                      "keep P2N2's answer")))
+                f"variance (P2N2's weight: median {agree.share:.3f}, its calibrated sigmas "
+                f"against WLS's covariance, errors correlated {ERROR_CORRELATION:g})"
+                + ("" if not agree.missing else
+                   f"; {agree.missing} node(s) without a WLS sigma keep P2N2's answer")))
 
 
 def _warn_chi2(est: Estimate) -> None:

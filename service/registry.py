@@ -43,7 +43,7 @@ from grid.measurements import (
     load_scenario,
     make_plan,
 )
-from service import _p2n2_kernels
+from service import _p2n2_kernels, _policy_kernels
 from service.p2n2 import MANIFEST, ONNX_FILE, P2N2Model
 from service.snapshot import SnapshotParser
 from service.templates import SnapshotTemplates
@@ -172,6 +172,7 @@ def load_entry(folder: Path, max_measurements: int, onnx_threads: int = 1,
         entry.parser = SnapshotParser(feeder, plan, max_measurements)
         _warm_wls(feeder, plan)
         warm_json(feeder)
+        _policy_kernels.warm()
     except (DsseError, OSError) as exc:
         entry.feeder = entry.model = entry.plan = entry.parser = None
         entry.reason = str(exc)
