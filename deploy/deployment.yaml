@@ -52,11 +52,12 @@ spec:
                   optional: true
           resources:
             # from `dsse bench --only load`: one worker saturates one core; its RSS is
-            # ~210 MiB serving IEEE 123 and its estimation process's (DSSE_ESTIMATE_PROCESSES)
-            # ~180 MiB (plus ~MiBs per extra feeder in each, bench group feeders)
+            # ~330 MiB serving IEEE 123 after auto, p2n2 and wls load (plus ~5 MiB per
+            # extra feeder, bench group many_feeders; an estimation process, if
+            # DSSE_ESTIMATE_PROCESSES is set, ~290 MiB more)
             requests:
               cpu: "1"
-              memory: 448Mi
+              memory: 384Mi
             limits:
               memory: 768Mi
           startupProbe:
