@@ -13,6 +13,7 @@ from pathlib import Path
 from typing import Any, TypeVar
 
 V = TypeVar("V")
+_MISSING = object()
 
 
 def file_sha256(path: str | Path) -> str:
@@ -57,9 +58,10 @@ class OwnerCache:
         """The value of ``(owner, key)``, made by ``make()`` the first time."""
         with self._lock:
             kept = self._owners.setdefault(owner, OrderedDict())
-            if key in kept:
+            value = kept.get(key, _MISSING)
+            if value is not _MISSING:
                 kept.move_to_end(key)
-                return kept[key]  # type: ignore[no-any-return]
+                return value  # type: ignore[no-any-return]
         value = make()
         with self._lock:
             kept[key] = value

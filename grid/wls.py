@@ -129,8 +129,10 @@ from grid.measurements import (
     CHANNELS,
     DISCRETE_KINDS,
     SIGMA_KEYS,
+    LayoutKey,
     MeasurementBlock,
     feeder_state,
+    layout_key_of,
 )
 from grid.util import OwnerCache
 
@@ -2444,11 +2446,11 @@ def _chi2_threshold(dof: int, confidence: float) -> float:
     return float(chi2.ppf(confidence, dof))
 
 
-def layout_key(measurements: Sequence[Any]) -> tuple[tuple[Any, ...], ...]:
-    """What makes two snapshots share a measurement layout: ids, kinds and places."""
+def layout_key(measurements: Sequence[Any]) -> LayoutKey:
+    """What makes two snapshots share a measurement layout: ids, kinds and places (interned)."""
     if isinstance(measurements, MeasurementBlock):
         return measurements.layout.key
-    return tuple((m.id, m.kind, m.bus, m.phase, m.element) for m in measurements)
+    return layout_key_of((m.id, m.kind, m.bus, m.phase, m.element) for m in measurements)
 
 
 _ESTIMATORS = OwnerCache(_CACHE_SIZE)  # per feeder: the latest layouts' estimators

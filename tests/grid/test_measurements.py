@@ -3,12 +3,18 @@
 from __future__ import annotations
 
 import math
+import os
+import pickle
+import subprocess
+import sys
 
 import numpy as np
 import pytest
 
 from grid.errors import InvalidMeasurement, InvalidScenario
 from grid.measurements import (
+    LayoutKey,
+    MeasurementLayout,
     Scenario,
     builtin_scenarios,
     load_scenario,
@@ -164,3 +170,23 @@ def test_default_sigmas_from_the_plan(ieee123, plan1):
     (m,) = parse_snapshot(ieee123, body, plan1)
     assert m.element == "S1a"
     assert m.sigmas == pytest.approx((30.0 * 0.1, 12.0 * 0.1))
+
+
+def test_layouts_of_one_configuration_share_one_key(plan1) -> None:
+    a, b = MeasurementLayout(plan1.measurements), MeasurementLayout(list(plan1.measurements))
+    assert a is not b and a.key is b.key  # one object: look-ups compare it by identity
+    plain = tuple((m.id, m.kind, m.bus, m.phase, m.element) for m in plan1.measurements)
+    assert a.key == plain and hash(a.key) == hash(plain)
+    assert pickle.loads(pickle.dumps(a)).key is a.key
+
+
+def test_a_layout_key_hashes_afresh_in_another_process(plan1) -> None:
+    """Strings hash differently in each process: a loaded key must not keep the old hash."""
+    key = MeasurementLayout(plan1.measurements).key
+    check = ("import pickle, sys; k = pickle.loads(sys.stdin.buffer.read()); "
+             "assert hash(k) == tuple.__hash__(k) == hash(tuple(k)), 'stale hash'; "
+             "print(type(k).__name__)")
+    out = subprocess.run([sys.executable, "-c", check], input=pickle.dumps(key),
+                         capture_output=True, env={**os.environ, "PYTHONHASHSEED": "random"},
+                         check=True)
+    assert out.stdout.decode().strip() == LayoutKey.__name__
