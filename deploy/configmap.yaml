@@ -16,10 +16,10 @@ data:
   DSSE_ONNX_THREADS: "1"
   DSSE_ONNX_BATCH_THREADS: "1"
   DSSE_ESTIMATE_THREADS: "1"
-  # WLS and auto on the pool's thread of the worker (its compiled kernels release the
-  # GIL); "1" runs them in a process of their own, which holds the feeders and models a
-  # second time and pays a pickling round trip a job: scale with replicas instead.
-  DSSE_ESTIMATE_PROCESSES: "0"
+  # WLS and auto in a worker process of their own: the probes and P2N2 keep the event
+  # loop's GIL, and auto keeps its rate when they flood the pod (the pod's memory holds
+  # the feeders and models twice).
+  DSSE_ESTIMATE_PROCESSES: "1"
   # Estimates waiting beyond the one running: at ~6 ms each, 64 is under half a second
   # of queue; a fuller pod answers 503 with Retry-After and the Service sends the
   # client's retry to a pod with room.

@@ -51,15 +51,15 @@ spec:
                   key: DSSE_API_TOKEN
                   optional: true
           resources:
-            # from `dsse bench --only load`: one worker saturates one core; its RSS is
-            # ~330 MiB serving IEEE 123 after auto, p2n2 and wls load (plus ~5 MiB per
-            # extra feeder, bench group many_feeders; an estimation process, if
-            # DSSE_ESTIMATE_PROCESSES is set, ~290 MiB more)
+            # from `dsse bench --only load`: one worker with its estimation process
+            # (DSSE_ESTIMATE_PROCESSES) uses 1-1.4 cores; after auto, p2n2 and wls load
+            # the worker's RSS is ~330 MiB serving IEEE 123 and its estimation process's
+            # ~290 MiB (plus ~5 MiB per extra feeder in each, bench group many_feeders)
             requests:
               cpu: "1"
-              memory: 384Mi
+              memory: 640Mi
             limits:
-              memory: 768Mi
+              memory: 1Gi
           startupProbe:
             # loading the feeders (ONNX sessions, WLS structure) takes seconds per feeder
             httpGet:

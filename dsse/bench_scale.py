@@ -34,12 +34,12 @@ Figures::
                                                its workers2_ceiling (cores over the
                                                server's) bounds what a second worker
                                                of the same kind could add
-    load_estimate_processes                    DSSE_ESTIMATE_PROCESSES by default, for
-                                               one worker and for two
+    load_estimate_processes                    DSSE_ESTIMATE_PROCESSES that dsse serve
+                                               chose for one worker and for two
+                                               (:func:`dsse.cmd_serve.estimate_processes`)
     load_auto_rps_c16_other_choice             auto at 16 connections with the other
-                                               choice (an estimation process a worker),
-                                               one worker and two (rounds of half the
-                                               time)
+                                               choice, one worker and two (rounds of half
+                                               the time)
     load_auto_cpu_ms_per_request,              a request's CPU seconds (server and its
     load_auto_cores_used                       estimation processes) and the cores used,
                                                one worker, one with the other choice,
@@ -75,7 +75,7 @@ from dsse.bench_http import (
     serve,
     worker_pids,
 )
-from service.settings import Settings
+from dsse.cmd_serve import estimate_processes
 
 ROUNDS = 3
 ROUND_S = 5.0
@@ -138,8 +138,7 @@ def bench_load(model_dir: Path) -> dict[str, Any]:
         out: dict[str, Any] = {"load_model": which, "load_cpus": os.cpu_count(),
                                "load_loadavg_start": round(os.getloadavg()[0], 2)}
         # the defaults of dsse serve, and the other choice of each (estimation processes)
-        default = Settings.model_fields["estimate_processes"].default
-        chosen = {"workers1": default, "workers2": default}
+        chosen = {"workers1": estimate_processes(1), "workers2": estimate_processes(2)}
         with serve(models, tmp / "one.log") as (one, one_pid), \
                 serve(models, tmp / "two.log", workers=2) as (two, two_pid), \
                 serve(models, tmp / "one-other.log", estimate_processes=str(

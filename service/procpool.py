@@ -1,15 +1,15 @@
 """Estimation in worker processes: WLS and ``auto`` off the server's interpreter lock.
 
-WLS (and ``auto``, whose P2N2 part runs with it) holds the GIL in its Python parts. Run
-on a thread of the server process it holds the lock against the event loop: a probe, a
-P2N2 request or a body the loop reads may wait for it, up to the interpreter's switch
-interval each time. With ``DSSE_ESTIMATE_PROCESSES`` (0 by default) those estimates run
-in that many worker processes of their own, each holding its own copy of the registry
-(feeders and models, loaded once at start-up): the event loop keeps the server's lock to
-itself. The WLS kernels are compiled and release the GIL, so that a job's pickling and
-process switches now cost about as much as the lock does: on two cores a second ``dsse
-serve`` worker serves ``auto`` faster than one worker with its process (``dsse bench
---only load``, ``load_auto_rps_c16_other_choice``), which is why it is not the default.
+WLS (and ``auto``, whose P2N2 part runs with it) holds the GIL in its Python parts, and
+gives it up in each compiled kernel and inference. Run on a thread of the server process
+it competes with the event loop for the lock: the loop's probes, P2N2 requests and bodies
+wait for it, and after each kernel the estimate waits for the loop. A flood of
+``/healthz`` or P2N2 requests on the same worker cut ``auto``'s rate from ~330 to 105-237
+req/s on a thread, and from ~450 to 346-378 in a process. With
+``DSSE_ESTIMATE_PROCESSES`` (under ``dsse serve`` 1 by default where each worker has two
+cores, :func:`dsse.cmd_serve.estimate_processes`) those estimates run in that many worker
+processes of their own, each holding its own copy of the registry (feeders and models,
+loaded once at start-up): the event loop keeps the server's lock to itself.
 
 A job crosses as small, plain data: the feeder's name, the method, and the snapshot as
 its layout (a token with the layout's pickled bytes, which a worker unpickles only for a

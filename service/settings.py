@@ -35,11 +35,10 @@ class Settings(BaseSettings):
             lets one run at a time: use ``dsse serve --workers`` for more cores.
         estimate_processes: worker processes that run single WLS and ``auto`` estimates
             off the server's GIL (:mod:`service.procpool`), each with its own copy of the
-            feeders and models; 0 (the default) runs them on the pool's threads. Each
-            job pays for the GIL it frees with pickling and process switches, and a
-            process holds as much memory as a worker: a second core serves more as a
-            second worker (``dsse serve --workers``; ``dsse bench --only load``). The
-            pool's bound counts their jobs (as many run at once as there are processes).
+            feeders and models; 0 runs them on the pool's threads. ``dsse serve`` makes
+            it 1 unless set where the machine has two cores a worker, else 0
+            (:func:`dsse.cmd_serve.estimate_processes`). The pool's bound counts their
+            jobs (as many run at once as there are processes).
         max_queue: estimates that may wait for the pool beyond those running; a request
             finding it full is answered 503 with ``Retry-After``.
         log_level: level of the service's logs.

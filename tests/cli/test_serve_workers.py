@@ -1,5 +1,5 @@
-"""``dsse serve --workers 2``: two worker processes, each listening, both served, and
-no estimation process of their own unless asked for."""
+"""``dsse serve --workers 2``: two worker processes, each listening, both served; and
+how many estimation processes each worker gets."""
 
 from __future__ import annotations
 
@@ -13,54 +13,39 @@ import httpx
 import pytest
 
 from dsse.bench_http import _free_port, cpu_s, listeners, worker_pids
-from tests.conftest import MODEL_DIR, ROOT
+from dsse.cmd_serve import estimate_processes
+from tests.conftest import MODEL_DIR
 
 
-def _serve(models: Path, port: int, workers: int) -> subprocess.Popen[bytes]:
-    env = {k: v for k, v in os.environ.items() if not k.startswith("DSSE_")}
-    return subprocess.Popen(
-        [sys.executable, "-c", "from dsse.cli import main; main()", "serve", "--models",
-         str(models), "--port", str(port), "--workers", str(workers), "--log-level",
-         "warning"], env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
+@pytest.mark.parametrize(("workers", "cores", "processes"), [
+    (1, 1, 0),  # the process would share the worker's only core
+    (1, 2, 1),
+    (2, 2, 0),  # two workers already use both cores
+    (2, 4, 1),
+    (3, 4, 0),
+    (4, 8, 1),
+])
+def test_a_worker_gets_an_estimation_process_where_it_has_a_core_for_it(
+        workers: int, cores: int, processes: int) -> None:
+    assert estimate_processes(workers, cores) == processes
 
 
-def _feeder_folder(tmp_path: Path) -> Path:
-    models = tmp_path / "models" / "ieee123"
-    models.mkdir(parents=True)
-    (models / "feeder.json").write_bytes((MODEL_DIR / "feeder.json").read_bytes())
-    return models.parent
-
-
-@pytest.mark.slow
-def test_one_worker_estimates_on_its_own_threads_by_default(tmp_path: Path) -> None:
-    port = _free_port()
-    proc = _serve(_feeder_folder(tmp_path), port, 1)
-    try:
-        deadline = time.monotonic() + 180
-        while True:
-            assert proc.poll() is None, proc.stdout.read().decode()  # type: ignore[union-attr]
-            assert time.monotonic() < deadline, "the server did not get ready"
-            try:
-                if httpx.get(f"http://127.0.0.1:{port}/readyz", timeout=2).status_code == 200:
-                    break
-            except httpx.HTTPError:
-                pass
-            time.sleep(0.2)
-        # no estimation process (DSSE_ESTIMATE_PROCESSES is 0 unless set), on any machine
-        assert worker_pids(proc.pid) == [proc.pid]
-        r = httpx.post(f"http://127.0.0.1:{port}/v1/feeders/ieee123/estimate?method=wls",
-                       content=(ROOT / "examples" / "snapshot-scenario1.json").read_bytes(),
-                       headers={"content-type": "application/json"}, timeout=60)
-        assert r.status_code == 200 and r.json()["method_used"] == "wls", r.text
-    finally:
-        proc.terminate()
-        proc.wait(30)
+def test_the_default_counts_the_cores_this_process_may_use() -> None:
+    cores = len(os.sched_getaffinity(0))
+    assert estimate_processes(1) == (1 if cores >= 2 else 0)
 
 
 @pytest.mark.slow
 def test_two_workers_listen_and_both_get_connections(tmp_path: Path) -> None:
+    models = tmp_path / "models" / "ieee123"
+    models.mkdir(parents=True)
+    (models / "feeder.json").write_bytes((MODEL_DIR / "feeder.json").read_bytes())
     port = _free_port()
-    proc = _serve(_feeder_folder(tmp_path), port, 2)
+    env = {k: v for k, v in os.environ.items() if not k.startswith("DSSE_")}
+    proc = subprocess.Popen(
+        [sys.executable, "-c", "from dsse.cli import main; main()", "serve", "--models",
+         str(tmp_path / "models"), "--port", str(port), "--workers", "2", "--log-level",
+         "warning"], env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
     try:
         deadline = time.monotonic() + 180
         while listeners(port) < 2:
@@ -74,14 +59,11 @@ def test_two_workers_listen_and_both_get_connections(tmp_path: Path) -> None:
             assert httpx.get(f"http://127.0.0.1:{port}/readyz", timeout=10).status_code == 200
         spent = {p: cpu_s(p) - before[p] for p in workers}
         assert all(s > 0 for s in spent.values()), spent
-        # DSSE_ESTIMATE_PROCESSES is 0 unless set: each worker estimates on its own threads
-        assert all(worker_pids(p) == [p] for p in workers), [worker_pids(p) for p in workers]
         # a second server on the same port is refused, not admitted to the workers' group
         other = subprocess.run(
             [sys.executable, "-c", "from dsse.cli import main; main()", "serve", "--models",
              str(tmp_path / "models"), "--port", str(port), "--workers", "2"],
-            env={**{k: v for k, v in os.environ.items() if not k.startswith("DSSE_")},
-                 "COLUMNS": "200"}, capture_output=True, text=True, timeout=120)
+            env={**env, "COLUMNS": "200"}, capture_output=True, text=True, timeout=120)
         assert other.returncode == 1
         assert f"cannot listen on 127.0.0.1:{port}" in other.stdout + other.stderr
     finally:
