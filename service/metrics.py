@@ -73,26 +73,17 @@ class Metrics:
             registry=r)
         # the labelled latency histograms of every request, by their labels: a dict look-up
         # instead of labels()'s checks and lock (1.4 us each)
-        self._request_latency: dict[tuple[str, str, str, int], Any] = {}
-        self._estimate_latency: dict[tuple[str, str, str], Any] = {}
+        self._request_latency: dict[tuple[str, ...], Any] = {}
+        self._estimate_latency: dict[tuple[str, ...], Any] = {}
 
     def request_latency(self, route: str, feeder: str, method: str, status: int) -> Any:
         """``request_seconds``'s child of these labels."""
-        key = (route, feeder, method, status)
-        child = self._request_latency.get(key)
-        if child is None:
-            child = self._request_latency[key] = self.request_seconds.labels(route, feeder, method,
-                                                                     str(status))
-        return child
+        return _child(self._request_latency, self.request_seconds, route, feeder, method,
+                      str(status))
 
     def estimate_latency(self, feeder: str, method: str, status: str) -> Any:
         """``estimate_seconds``'s child of these labels."""
-        key = (feeder, method, status)
-        child = self._estimate_latency.get(key)
-        if child is None:
-            child = self._estimate_latency[key] = self.estimate_seconds.labels(feeder, method,
-                                                                               status)
-        return child
+        return _child(self._estimate_latency, self.estimate_seconds, feeder, method, status)
 
     def watch_pool(self, pending: Callable[[], int]) -> None:
         """Read the estimation pool's waiting jobs when scraped."""
@@ -176,3 +167,11 @@ class _BatcherCollector:
             rows.add_metric([feeder], batcher.rows)
         yield calls
         yield rows
+
+
+def _child(kept: dict[tuple[str, ...], Any], metric: Any, *labels: str) -> Any:
+    """``metric.labels(*labels)``, kept in ``kept`` by its labels."""
+    child = kept.get(labels)
+    if child is None:
+        child = kept[labels] = metric.labels(*labels)
+    return child
