@@ -40,6 +40,10 @@ Figures::
     load_auto_rps_c16_other_choice             auto at 16 connections with the other
                                                choice, one worker and two (rounds of half
                                                the time)
+    load_auto_rps_c16_beside_p2n2,             auto at 16 connections while a second
+    load_p2n2_rps_beside_auto                  client posts P2N2 requests (4 connections)
+                                               to the same worker, with each choice of
+                                               estimation process, and that P2N2 rate
     load_auto_cpu_ms_per_request,              a request's CPU seconds (server and its
     load_auto_cores_used                       estimation processes) and the cores used,
                                                one worker, one with the other choice,
@@ -123,6 +127,21 @@ def probes_under_load(base: str, url: str, body: Path, seconds: float
     return lat, result["load"]
 
 
+def beside_p2n2(auto_url: str, p2n2_url: str, body: Path) -> tuple[Any, Any]:
+    """The (auto, p2n2) loads of ``auto`` beside a second client's P2N2 requests.
+
+    ``auto`` at 16 connections while P2N2 requests come at 4 connections to the same server.
+    """
+    result: dict[str, Any] = {}
+    other = threading.Thread(target=lambda: result.setdefault(
+        "p2n2", load_wrk(p2n2_url, body, ROUND_S + 1, connections=4)))
+    other.start()
+    time.sleep(0.5)  # the P2N2 load running first
+    auto = load_wrk(auto_url, body, ROUND_S, connections=16)
+    other.join()
+    return auto, result["p2n2"]
+
+
 @bench("load")
 def bench_load(model_dir: Path) -> dict[str, Any]:
     """``auto`` at 1 and 16 connections, with one and two workers; probes under load."""
@@ -173,6 +192,9 @@ def bench_load(model_dir: Path) -> dict[str, Any]:
                 o2.append(load_wrk(two_other + path, body, ROUND_S / 2, connections=16))
             lat, under = probes_under_load(one, one + path, body, 2 * ROUND_S)
             lat2, under2 = probes_under_load(two, two + path, body, 2 * ROUND_S)
+            beside = {k: beside_p2n2(base + path, base + p2n2, body)
+                      for k, base in (("workers1", one), ("workers1_other_choice", one_other))}
+            auto_runs = c16 + w2 + o1 + o2 + [under, under2, *(v[0] for v in beside.values())]
         rps1 = statistics.median(r.rps for r in c1)
         rps16 = statistics.median(r.rps for r in c16)
         rps_w2 = statistics.median(r.rps for r in w2)
@@ -215,9 +237,8 @@ def bench_load(model_dir: Path) -> dict[str, Any]:
                 # what a second worker could add at most: the cores one does not use
                 "workers2_ceiling": round((os.cpu_count() or 1) * cores["wall"]
                                           / (cores["server"] or 1.0), 2)},
-            "load_auto_non2xx_c16": sum(r.non2xx for r in c16 + w2 + o1 + o2 + [under, under2]),
-            "load_auto_socket_errors_c16": sum(r.errors - r.non2xx
-                                               for r in c16 + w2 + o1 + o2 + [under, under2]),
+            "load_auto_non2xx_c16": sum(r.non2xx for r in auto_runs),
+            "load_auto_socket_errors_c16": sum(r.errors - r.non2xx for r in auto_runs),
             "load_p2n2_errors_c16": sum(r.errors for r in p1 + p2),
             "load_auto_rps_under_probes": round(under.rps, 1),
             "http_healthz_p99_under_load_ms": round(_p99(lat["healthz"]), 2),
@@ -226,6 +247,8 @@ def bench_load(model_dir: Path) -> dict[str, Any]:
             "http_probes_p99_under_load_ms_workers2": {
                 k: round(_p99(v), 2) for k, v in lat2.items()},
             "http_probes_under_load": sum(len(v) for v in [*lat.values(), *lat2.values()]),
+            "load_auto_rps_c16_beside_p2n2": {k: round(v[0].rps, 1) for k, v in beside.items()},
+            "load_p2n2_rps_beside_auto": {k: round(v[1].rps, 1) for k, v in beside.items()},
             "load_loadavg_end": round(os.getloadavg()[0], 2),
         })
         out["load_goals_met"] = {

@@ -29,7 +29,8 @@ def estimate_processes(workers: int, cores: int | None = None) -> int:
     connections (``dsse bench --only load`` and side-by-side runs): one worker with its
     process served 441-473 req/s against 328-351 without in a quiet spell of the host, and
     346-378 against 105-237 while a second client flooded the same worker with
-    ``/healthz`` or P2N2 requests (each of whose GIL hand-overs the estimate waits for);
+    ``/healthz`` or P2N2 requests (each of whose GIL hand-overs the estimate waits for;
+    ``load_auto_rps_c16_beside_p2n2``: 256 against 127 beside P2N2 at 4 connections);
     only when the host lost a quarter of its cycles to its neighbours did the process lose
     (142-155 against 181-186). Two workers without processes gave 509-557 against 372-416
     with theirs.

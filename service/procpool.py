@@ -5,7 +5,8 @@ gives it up in each compiled kernel and inference. Run on a thread of the server
 it competes with the event loop for the lock: the loop's probes, P2N2 requests and bodies
 wait for it, and after each kernel the estimate waits for the loop. A flood of
 ``/healthz`` or P2N2 requests on the same worker cut ``auto``'s rate from ~330 to 105-237
-req/s on a thread, and from ~450 to 346-378 in a process. With
+req/s on a thread, and from ~450 to 346-378 in a process (``dsse bench --only load``,
+``load_auto_rps_c16_beside_p2n2``). With
 ``DSSE_ESTIMATE_PROCESSES`` (under ``dsse serve`` 1 by default where each worker has two
 cores, :func:`dsse.cmd_serve.estimate_processes`) those estimates run in that many worker
 processes of their own, each holding its own copy of the registry (feeders and models,
