@@ -452,13 +452,33 @@ def _lower_solve(lm: np.ndarray, b: np.ndarray) -> np.ndarray:
 
 
 @njit(cache=True, nogil=True)
-def _cho_solve(lm: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """``M^-1 B`` for ``M = L L^T`` (``lm``: L, k x k) and ``B`` (k x m), column by column."""
-    y = _lower_solve(lm, b)
+def _lower_t_solve(lm: np.ndarray, y: np.ndarray) -> np.ndarray:
+    """``L^-T Y`` for lower-triangular ``L`` (k x k) and ``Y`` (k x m), a row at a time."""
+    k, m = y.shape
     out = np.empty_like(y)
-    for j in range(y.shape[1]):
-        _backward(lm, np.ascontiguousarray(y[:, j]), out[:, j])
+    acc = np.empty(m)
+    for i in range(k - 1, -1, -1):
+        for j in range(m):
+            acc[j] = y[i, j]
+        for c in range(i + 1, k):
+            f = lm[c, i]
+            for j in range(m):
+                acc[j] -= f * out[c, j]
+        f = 1.0 / lm[i, i]
+        for j in range(m):
+            out[i, j] = acc[j] * f
     return out
+
+
+@njit(cache=True, nogil=True)
+def _cho_solve(lm: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """``M^-1 B`` for ``M = L L^T`` (``lm``: L, k x k) and ``B`` (k x m), by rows.
+
+    Row operations over the m columns at once: the column-by-column back substitution,
+    a copy and a dot product a column, took three times as long (29 against 10 us at
+    k = 44, m = 18).
+    """
+    return _lower_t_solve(lm, _lower_solve(lm, b))
 
 
 @njit(cache=True, nogil=True)

@@ -171,6 +171,20 @@ def test_anderson_mixing_is_the_numpy_formula() -> None:
         x = got
 
 
+@pytest.mark.parametrize(("k", "m"), [(1, 1), (5, 1), (44, 18), (30, 178)])
+def test_cho_solve_is_the_cholesky_solve(k: int, m: int) -> None:
+    rng = np.random.default_rng(k + m)
+    a = rng.standard_normal((k, 3 * k))
+    g = np.eye(k) + a @ a.T
+    b = rng.standard_normal((k, m))
+    lm = np.linalg.cholesky(g)
+    np.testing.assert_allclose(kern._cho_solve(lm, b), sla.cho_solve((lm, True), b),
+                               rtol=1e-10, atol=1e-12)
+    np.testing.assert_allclose(kern._lower_t_solve(lm, b),
+                               sla.solve_triangular(lm, b, lower=True, trans="T"),
+                               rtol=1e-10, atol=1e-12)
+
+
 @pytest.mark.parametrize("columns", [1, 3, 8])
 def test_least_squares_is_lstsq(columns: int) -> None:
     rng = np.random.default_rng(columns)
