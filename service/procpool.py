@@ -13,25 +13,35 @@ processes of their own, each holding its own copy of the registry (feeders and m
 loaded once at start-up): the event loop keeps the server's lock to itself.
 
 A job crosses as small, plain data: the feeder's name, the method, and the snapshot as
-its layout (a token with the layout's pickled bytes, which a worker unpickles only for a
-token it has not seen, so that each worker keeps one object per layout and its
-per-layout caches hold) and its two rows of numbers. The answer comes back as the
-estimate's fields (the parent puts its own feeder back) or the error's class and
-fields. The code and inputs are those a thread would run, so the answer is the same.
+its layout (a token, with the layout's pickled bytes the first time a worker is sent it, so
+that each worker keeps one object per layout and its per-layout caches hold) and its two
+rows of numbers. The answer comes back as the estimate's fields (the parent puts its own
+feeder back) or the error's class and fields. The code and inputs are those a thread would
+run, so the answer is the same.
+
+Each worker has a pipe of its own: the server writes a job to it from the thread that
+submits it, and one thread a worker reads its answers, in the order it was sent them.
+``concurrent.futures.ProcessPoolExecutor`` moved every job and answer through a manager
+thread and a queue-feeder thread, three hand-overs of the server's lock a job: it cost
+365-395 µs of the server's CPU a job against 120-130 for the pipe (a job of this size, 16
+in flight, measured side by side).
 """
 
 from __future__ import annotations
 
+import contextlib
 import gc
 import itertools
 import multiprocessing
 import os
 import pickle
+import signal
 import threading
 import weakref
+from collections import deque
 from collections.abc import Sequence
-from concurrent.futures import Future, ProcessPoolExecutor
-from concurrent.futures.process import BrokenProcessPool
+from concurrent.futures import Future
+from multiprocessing.connection import Connection
 from pathlib import Path
 from typing import Any
 
@@ -60,10 +70,6 @@ def _init_worker(models_dir: str, max_measurements: int, onnx_threads: int) -> N
     gc.freeze()
 
 
-def _pid() -> int:
-    return os.getpid()
-
-
 def _estimate_job(feeder: str, method: str, payload: tuple[Any, ...]) -> tuple[str, Any]:
     """Estimate one snapshot in the worker: ("ok", estimate fields) or ("error", ...)."""
     from service import policy
@@ -84,7 +90,190 @@ def _estimate_job(feeder: str, method: str, payload: tuple[Any, ...]) -> tuple[s
     return "ok", {k: v for k, v in est.__dict__.items() if k != "feeder"}
 
 
+_STOP = b"stop"
+
+
+def _worker_main(conn: Connection, models_dir: str, max_measurements: int,
+                 onnx_threads: int) -> None:
+    """A worker process: load the registry, say so, then answer jobs in order until stopped.
+
+    It ignores Ctrl-C (the terminal's SIGINT reaches the whole process group): the server
+    stops it when it shuts down, and a server that is gone closes its socket.
+    """
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    try:
+        _init_worker(models_dir, max_measurements, onnx_threads)
+    except BaseException as exc:
+        conn.send_bytes(pickle.dumps(("failed", f"{type(exc).__name__}: {exc}")))
+        raise
+    conn.send_bytes(pickle.dumps(("ready", os.getpid())))
+    while True:
+        try:
+            data = conn.recv_bytes()
+        except (EOFError, OSError):
+            return  # the server is gone
+        if data == _STOP:
+            return
+        try:
+            answer = pickle.dumps(_estimate_job(*pickle.loads(data)), pickle.HIGHEST_PROTOCOL)
+        except Exception as exc:  # sent back as the job's error
+            answer = _raised(exc)
+        try:
+            conn.send_bytes(answer)
+        except OSError:
+            return
+
+
+def _raised(exc: Exception) -> bytes:
+    """A job's unexpected error, pickled (as a RuntimeError naming it where it cannot be)."""
+    try:
+        return pickle.dumps(("raised", exc), pickle.HIGHEST_PROTOCOL)
+    except Exception:
+        return pickle.dumps(("raised", RuntimeError(f"{type(exc).__name__}: {exc}")))
+
+
 # --- in the server ---------------------------------------------------------------------------
+
+
+def _restarted() -> ApiError:
+    return ApiError(503, "estimator_restarted", "an estimation worker process died; it "
+                    "is being started afresh: retry shortly", headers={"Retry-After": "5"})
+
+
+_IN_FLIGHT = 2  # jobs a worker's socket holds: one running, one read next
+
+
+class _Worker:
+    """One estimation process: its socket, the jobs it holds, and the thread reading answers.
+
+    At most ``_IN_FLIGHT`` jobs are in the socket (the rest wait here, and the reader sends
+    the next as an answer comes back), so that sending never waits for a busy worker: the
+    server's event loop submits.
+    """
+
+    def __init__(self, initargs: tuple[Any, ...], on_exit: Any) -> None:
+        # spawn: a fresh interpreter (the server's threads and onnxruntime sessions are
+        # not fork-safe)
+        ctx = multiprocessing.get_context("spawn")
+        self.conn, child = ctx.Pipe(duplex=True)
+        self.process = ctx.Process(target=_worker_main, args=(child, *initargs), daemon=True,
+                                   name="dsse-estimate")
+        self.process.start()
+        child.close()
+        self.ready: Future[int] = Future()
+        self.alive = True
+        self.stopping = False
+        self._sent_layouts: set[int] = set()  # layout tokens whose bytes it was given
+        self._jobs: deque[tuple[Future[Any], Any]] = deque()  # in the socket, in order
+        self._backlog: deque[tuple[Future[Any], Any, bytes]] = deque()
+        self._lock = threading.Lock()
+        self._on_exit = on_exit
+        self._reader = threading.Thread(target=self._read, name="dsse-estimate-answers",
+                                        daemon=True)
+        self._reader.start()
+
+    @property
+    def load(self) -> int:
+        """Jobs given and not answered."""
+        return len(self._jobs) + len(self._backlog)
+
+    def give(self, out: Future[Any], feeder_obj: Any, job: tuple[Any, ...],
+             token: int | None) -> bool:
+        """Take one job (``job[2]`` its payload); False where the worker has died."""
+        with self._lock:
+            if not self.alive:
+                return False
+            if token is not None:
+                if token in self._sent_layouts:
+                    payload = job[2]
+                    job = (job[0], job[1], (payload[0], payload[1], None, *payload[3:]))
+                else:
+                    self._sent_layouts.add(token)
+            data = pickle.dumps(job, pickle.HIGHEST_PROTOCOL)
+            out.set_running_or_notify_cancel()  # an answer on its way cannot be cancelled
+            if len(self._jobs) < _IN_FLIGHT:
+                self._send(out, feeder_obj, data)
+            else:
+                self._backlog.append((out, feeder_obj, data))
+        return True
+
+    def _send(self, out: Future[Any], feeder_obj: Any, data: bytes) -> None:
+        self._jobs.append((out, feeder_obj))
+        with contextlib.suppress(OSError):  # it died: the reader fails the job with the others
+            self.conn.send_bytes(data)
+
+    def stop(self, timeout_s: float = 30.0) -> None:
+        """Let it finish the jobs it was given, then stop it."""
+        with self._lock:
+            self.stopping = True
+        deadline_s = timeout_s
+        while self.load and self.alive and deadline_s > 0:
+            self._reader.join(0.05)
+            deadline_s -= 0.05
+        with self._lock:
+            if self.alive:
+                with contextlib.suppress(OSError):
+                    self.conn.send_bytes(_STOP)
+        self.process.join(timeout_s)
+        if self.process.is_alive():
+            self.process.kill()
+            self.process.join()
+        self._reader.join(timeout_s)
+        self.conn.close()
+
+    def _read(self) -> None:
+        try:
+            kind, value = pickle.loads(self.conn.recv_bytes())
+            if kind != "ready":
+                raise RuntimeError(f"an estimation process could not load the models: {value}")
+            self.ready.set_result(value)
+            while True:
+                data = self.conn.recv_bytes()
+                with self._lock:
+                    out, feeder_obj = self._jobs.popleft()
+                    if self._backlog:
+                        self._send(*self._backlog.popleft())
+                try:
+                    _resolve(out, feeder_obj, pickle.loads(data))
+                except Exception as exc:  # an answer that cannot be read
+                    if not out.done():
+                        out.set_exception(exc)
+        except (EOFError, OSError):
+            pass
+        except BaseException as exc:  # the start waits on it
+            if not self.ready.done():
+                self.ready.set_exception(exc)
+        with self._lock:
+            self.alive = False
+            held = [j[0] for j in self._jobs] + [j[0] for j in self._backlog]
+            self._jobs.clear()
+            self._backlog.clear()
+        was_ready = self.ready.done() and self.ready.exception() is None
+        if not self.ready.done():
+            self.ready.set_exception(RuntimeError(
+                "an estimation process exited while loading the models (see its log)"))
+        for out in held:
+            out.set_exception(_restarted())
+        if was_ready and not self.stopping:
+            self._on_exit(self)
+
+
+def _resolve(out: Future[Any], feeder_obj: Any, answer: tuple[str, Any]) -> None:
+    """A job's future from its worker's answer."""
+    kind, state = answer
+    if kind == "raised":
+        out.set_exception(state)
+    elif kind == "error":
+        cls, args, fields = state
+        exc = cls.__new__(cls)
+        exc.args = args
+        exc.__dict__.update(fields)
+        out.set_exception(exc)
+    else:
+        est = Estimate.__new__(Estimate)
+        est.__dict__.update(state)
+        est.__dict__["feeder"] = feeder_obj
+        out.set_result(est)
 
 
 class ProcessEstimates:
@@ -96,7 +285,8 @@ class ProcessEstimates:
         max_measurements: as the server's registry.
         onnx_threads: onnxruntime threads of their models' sessions.
 
-    Call :meth:`start` before :meth:`estimate`, and :meth:`shutdown` at the end.
+    The workers start loading at once; :meth:`start` waits for them, and :meth:`shutdown`
+    stops them. A worker that dies fails the jobs it held with a 503 and is started afresh.
     """
 
     def __init__(self, processes: int, models_dir: Path, max_measurements: int,
@@ -106,25 +296,23 @@ class ProcessEstimates:
         self.processes = processes
         self._initargs = (str(models_dir), max_measurements, onnx_threads)
         self._lock = threading.Lock()
-        self._pool = self._new_pool()
+        self._closed = False
+        self._workers = [_Worker(self._initargs, self._replace) for _ in range(processes)]
         self._tokens: weakref.WeakKeyDictionary[MeasurementLayout, tuple[int, bytes]] = \
             weakref.WeakKeyDictionary()
         self._counter = itertools.count(1)
 
-    def _new_pool(self) -> ProcessPoolExecutor:
-        # spawn: a fresh interpreter (the server's threads and onnxruntime sessions are
-        # not fork-safe)
-        return ProcessPoolExecutor(self.processes, mp_context=multiprocessing.get_context(
-            "spawn"), initializer=_init_worker, initargs=self._initargs)
-
     def start(self) -> list[int]:
-        """Start every worker and wait until each has loaded the registry; their pids."""
-        futures = [self._pool.submit(_pid) for _ in range(self.processes)]
-        return sorted({f.result() for f in futures})
+        """Wait until every worker has loaded the registry; their pids."""
+        return sorted(w.ready.result() for w in list(self._workers))
 
     def shutdown(self) -> None:
-        """Finish the running jobs and stop the workers."""
-        self._pool.shutdown(wait=True, cancel_futures=True)
+        """Finish the jobs sent and stop the workers."""
+        with self._lock:
+            self._closed = True
+            workers = list(self._workers)
+        for w in workers:
+            w.stop()
 
     def estimate(self, feeder: str, feeder_obj: Any, measurements: Sequence[Measurement],
                  method: str) -> Estimate:
@@ -135,9 +323,9 @@ class ProcessEstimates:
                method: str) -> Future[Estimate]:
         """``policy.estimate`` of one snapshot in a worker: its future.
 
-        The future's error is what the estimate raised, as it raised it (a
-        :class:`~grid.errors.DsseError`), or a 503 :class:`ApiError` where a worker died
-        (the workers are then started afresh).
+        The job goes to the worker with the fewest jobs in hand. The future's error is
+        what the estimate raised, as it raised it (a :class:`~grid.errors.DsseError`), or
+        a 503 :class:`ApiError` where a worker died (it is then started afresh).
 
         Args:
             feeder: the feeder's name.
@@ -145,51 +333,30 @@ class ProcessEstimates:
             measurements: the snapshot, parsed.
             method: ``auto`` or ``wls`` (or ``p2n2``).
         """
-        pool = self._pool
         out: Future[Estimate] = Future()
-        try:
-            job = pool.submit(_estimate_job, feeder, method, self._pack(measurements))
-        except BrokenProcessPool:
-            out.set_exception(self._restarted(pool))
-            return out
-
-        def done(f: Future[tuple[str, Any]]) -> None:
-            try:
-                kind, state = f.result()
-            except BrokenProcessPool:
-                out.set_exception(self._restarted(pool))
-                return
-            except BaseException as exc:  # the job could not be run or sent back
-                out.set_exception(exc)
-                return
-            if kind == "error":
-                cls, args, fields = state
-                exc = cls.__new__(cls)
-                exc.args = args
-                exc.__dict__.update(fields)
-                out.set_exception(exc)
-                return
-            est = Estimate.__new__(Estimate)
-            est.__dict__.update(state)
-            est.__dict__["feeder"] = feeder_obj
-            out.set_result(est)
-
-        job.add_done_callback(done)
+        payload, token = self._pack(measurements)
+        job = (feeder, method, payload)
+        for worker in sorted(self._workers, key=lambda w: w.load):
+            if worker.give(out, feeder_obj, job, token):
+                return out
+        out.set_exception(_restarted())
         return out
 
-    def _restarted(self, broken: ProcessPoolExecutor) -> ApiError:
+    def _replace(self, dead: _Worker) -> None:
         with self._lock:
-            if self._pool is broken:
-                self._pool = self._new_pool()
-        return ApiError(503, "estimator_restarted", "an estimation worker process died; it "
-                        "is being started afresh: retry shortly", headers={"Retry-After": "5"})
+            if self._closed or dead not in self._workers:
+                return
+            dead.process.join(5.0)
+            self._workers[self._workers.index(dead)] = _Worker(self._initargs, self._replace)
 
-    def _pack(self, measurements: Sequence[Measurement]) -> tuple[Any, ...]:
+    def _pack(self, measurements: Sequence[Measurement]
+              ) -> tuple[tuple[Any, ...], int | None]:
         if isinstance(measurements, MeasurementBlock):
             lay = measurements.layout
             token = self._tokens.get(lay)
             if token is None:
                 token = (next(self._counter), pickle.dumps(lay, protocol=pickle.HIGHEST_PROTOCOL))
                 self._tokens[lay] = token
-            return ("block", token[0], token[1], measurements.values, measurements.sigmas)
-        return ("list", list(measurements))
+            return (("block", token[0], token[1], measurements.values, measurements.sigmas),
+                    token[0])
+        return ("list", list(measurements)), None

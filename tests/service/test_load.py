@@ -169,3 +169,41 @@ def test_worker_processes_answer_and_refuse_as_the_threads_do(standin_models: Pa
             got[processes] = answers
     assert got[1] == got[0]
     assert {code for code, _ in got[0]} >= {200, 422}  # answers and refusals both compared
+
+
+def _estimation_processes() -> list[Any]:
+    import multiprocessing
+
+    return [p for p in multiprocessing.active_children() if p.name == "dsse-estimate"]
+
+
+def test_a_worker_process_that_dies_is_started_afresh(standin_models: Path) -> None:
+    """Its jobs fail with a 503 that says so; its successor answers as it did."""
+    with live_server(models_dir=standin_models, estimate_processes=1) as base:
+        def post() -> httpx.Response:
+            return httpx.post(f"{base}{URL}?method=wls", content=BODY, timeout=60,
+                              headers={"content-type": "application/json"})
+
+        first = post()
+        assert first.status_code == 200, first.text
+        (old,) = _estimation_processes()
+        old.kill()
+        old.join(10)
+        codes = []
+        deadline = time.monotonic() + 120
+        while time.monotonic() < deadline:
+            r = post()
+            codes.append(r.status_code)
+            if r.status_code == 200:
+                break
+            assert r.status_code == 503, r.text
+            assert r.json()["error"]["code"] == "estimator_restarted"
+            assert int(r.headers["retry-after"]) >= 1
+            time.sleep(0.2)
+        assert codes[-1] == 200, codes
+        (new,) = _estimation_processes()
+        assert new.pid != old.pid
+        # the successor was sent the layout afresh: the same answer as the first worker's
+        assert json.dumps(_without_elapsed(r.content)) == json.dumps(
+            _without_elapsed(first.content))
+    assert _estimation_processes() == []  # shut down with the server
