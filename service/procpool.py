@@ -177,18 +177,17 @@ class _Worker:
         """Jobs given and not answered."""
         return len(self._jobs) + len(self._backlog)
 
-    def give(self, out: Future[Any], feeder_obj: Any, job: tuple[Any, ...],
-             token: int | None) -> bool:
+    def give(self, out: Future[Any], feeder_obj: Any, job: tuple[Any, ...]) -> bool:
         """Take one job (``job[2]`` its payload); False where the worker has died."""
         with self._lock:
             if not self.alive:
                 return False
-            if token is not None:
-                if token in self._sent_layouts:
-                    payload = job[2]
+            payload = job[2]
+            if payload[0] == "block":  # ("block", token, layout bytes, values, sigmas)
+                if payload[1] in self._sent_layouts:
                     job = (job[0], job[1], (payload[0], payload[1], None, *payload[3:]))
                 else:
-                    self._sent_layouts.add(token)
+                    self._sent_layouts.add(payload[1])
             data = pickle.dumps(job, pickle.HIGHEST_PROTOCOL)
             out.set_running_or_notify_cancel()  # an answer on its way cannot be cancelled
             if len(self._jobs) < _IN_FLIGHT:
@@ -334,29 +333,26 @@ class ProcessEstimates:
             method: ``auto`` or ``wls`` (or ``p2n2``).
         """
         out: Future[Estimate] = Future()
-        payload, token = self._pack(measurements)
-        job = (feeder, method, payload)
+        job = (feeder, method, self._pack(measurements))
         for worker in sorted(self._workers, key=lambda w: w.load):
-            if worker.give(out, feeder_obj, job, token):
+            if worker.give(out, feeder_obj, job):
                 return out
         out.set_exception(_restarted())
         return out
 
     def _replace(self, dead: _Worker) -> None:
+        dead.process.join(5.0)
         with self._lock:
             if self._closed or dead not in self._workers:
                 return
-            dead.process.join(5.0)
             self._workers[self._workers.index(dead)] = _Worker(self._initargs, self._replace)
 
-    def _pack(self, measurements: Sequence[Measurement]
-              ) -> tuple[tuple[Any, ...], int | None]:
+    def _pack(self, measurements: Sequence[Measurement]) -> tuple[Any, ...]:
         if isinstance(measurements, MeasurementBlock):
             lay = measurements.layout
             token = self._tokens.get(lay)
             if token is None:
                 token = (next(self._counter), pickle.dumps(lay, protocol=pickle.HIGHEST_PROTOCOL))
                 self._tokens[lay] = token
-            return (("block", token[0], token[1], measurements.values, measurements.sigmas),
-                    token[0])
-        return ("list", list(measurements)), None
+            return ("block", token[0], token[1], measurements.values, measurements.sigmas)
+        return ("list", list(measurements))
