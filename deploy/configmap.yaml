@@ -20,6 +20,9 @@ data:
   # loop's GIL, and auto keeps its rate when they flood the pod (the pod's memory holds
   # the feeders and models twice).
   DSSE_ESTIMATE_PROCESSES: "1"
+  # The estimates go to that process: the event loop runs none of them itself (true only
+  # where a worker has one core and no estimation process).
+  DSSE_ESTIMATE_INLINE: "false"
   # Estimates waiting beyond the one running: at ~6 ms each, 64 is under half a second
   # of queue; a fuller pod answers 503 with Retry-After and the Service sends the
   # client's retry to a pod with room.

@@ -3,8 +3,9 @@
 Group ``load``: ``auto`` under concurrent load, a second worker, liveness under load.
 Group ``many_feeders`` (opt-in, minutes): 100 feeders in one server (:func:`bench_feeders`).
 
-Real servers (``dsse serve`` in subprocesses: one with one worker, one with two, and the
-two again with the other choice of estimation processes) driven
+Real servers (``dsse serve`` in subprocesses: one with one worker, one with two, the
+two again with the other choice of estimation processes, and two workers with the other
+choice of estimates on the event loop) driven
 by wrk (required for this group) with the scenario-1 snapshot, ``method=auto``. Rounds
 alternate between the loads so that each sees the same share of a noisy machine; each
 figure is the median over rounds.
@@ -40,6 +41,11 @@ Figures::
     load_auto_rps_c16_other_choice             auto at 16 connections with the other
                                                choice, one worker and two (rounds of half
                                                the time)
+    load_estimate_inline,                      DSSE_ESTIMATE_INLINE that dsse serve chose
+    load_auto_rps_c16_workers2_other_inline,   (:func:`dsse.cmd_serve.estimate_inline`),
+    load_workers2_vs_other_inline              and two workers at 16 connections with
+                                               the other choice (rounds of half the
+                                               time): what the event-loop seam saves
     load_auto_rps_c16_beside_p2n2,             auto at 16 connections while a second
     load_p2n2_rps_beside_auto                  client posts P2N2 requests (4 connections)
                                                to the same worker, with each choice of
@@ -79,7 +85,7 @@ from dsse.bench_http import (
     serve,
     worker_pids,
 )
-from dsse.cmd_serve import estimate_processes
+from dsse.cmd_serve import estimate_inline, estimate_processes
 
 ROUNDS = 3
 ROUND_S = 5.0
@@ -158,22 +164,25 @@ def bench_load(model_dir: Path) -> dict[str, Any]:
                                "load_loadavg_start": round(os.getloadavg()[0], 2)}
         # the defaults of dsse serve, and the other choice of each (estimation processes)
         chosen = {"workers1": estimate_processes(1), "workers2": estimate_processes(2)}
+        inline = {"workers1": estimate_inline(1), "workers2": estimate_inline(2)}
         with serve(models, tmp / "one.log") as (one, one_pid), \
                 serve(models, tmp / "two.log", workers=2) as (two, two_pid), \
                 serve(models, tmp / "one-other.log", estimate_processes=str(
                     1 - chosen["workers1"])) as (one_other, one_other_pid), \
                 serve(models, tmp / "two-other.log", workers=2, estimate_processes=str(
-                    1 - chosen["workers2"])) as (two_other, _):
+                    1 - chosen["workers2"])) as (two_other, _), \
+                serve(models, tmp / "two-inline-other.log", workers=2, estimate_inline=str(
+                    int(not inline["workers2"]))) as (two_inl, two_inl_pid):
             reason = httpx.post(one + path, content=body.read_bytes(),
                                 headers={"content-type": "application/json"}).json()["reason"]
-            for base in (one, two, one_other, two_other):  # warm-up
+            for base in (one, two, one_other, two_other, two_inl):  # warm-up
                 load_wrk(base + path, body, 2, connections=16)
-            c1, c16, w2, p1, p2, o1, o2 = [], [], [], [], [], [], []
+            c1, c16, w2, p1, p2, o1, o2, i2 = [], [], [], [], [], [], [], []
             p2n2 = path.replace("method=auto", "method=p2n2")
             workers = worker_pids(two_pid)
             cpu = dict.fromkeys(workers, 0.0)
             cores = dict.fromkeys(("server", "wrk", "wall", "busy", "all"), 0.0)
-            other_cpu = other_wall = w2_wall = 0.0
+            other_cpu = other_wall = w2_wall = inl_cpu = 0.0
             for _ in range(ROUNDS):
                 c1.append(load_wrk(one + path, body, ROUND_S, connections=1))
                 with _cores(one_pid, cores):
@@ -190,16 +199,19 @@ def bench_load(model_dir: Path) -> dict[str, Any]:
                 other_wall += time.perf_counter() - t0
                 other_cpu += cpu_s(one_other_pid, children=True) - before_other
                 o2.append(load_wrk(two_other + path, body, ROUND_S / 2, connections=16))
+                before_inl = cpu_s(two_inl_pid, children=True)
+                i2.append(load_wrk(two_inl + path, body, ROUND_S / 2, connections=16))
+                inl_cpu += cpu_s(two_inl_pid, children=True) - before_inl
             lat, under = probes_under_load(one, one + path, body, 2 * ROUND_S)
             lat2, under2 = probes_under_load(two, two + path, body, 2 * ROUND_S)
             beside = {k: beside_p2n2(base + path, base + p2n2, body)
                       for k, base in (("workers1", one), ("workers1_other_choice", one_other))}
-            auto_runs = c16 + w2 + o1 + o2 + [under, under2, *(v[0] for v in beside.values())]
+            auto_runs = c16 + w2 + o1 + o2 + i2 + [under, under2, *(v[0] for v in beside.values())]
         rps1 = statistics.median(r.rps for r in c1)
         rps16 = statistics.median(r.rps for r in c16)
         rps_w2 = statistics.median(r.rps for r in w2)
-        p2n2_1, p2n2_2, other_1, other_2 = (statistics.median(r.rps for r in runs)
-                                            for runs in (p1, p2, o1, o2))
+        p2n2_1, p2n2_2, other_1, other_2, inl_2 = (statistics.median(r.rps for r in runs)
+                                                   for runs in (p1, p2, o1, o2, i2))
         total_cpu = sum(cpu.values()) or 1.0
         out.update({
             "load_auto_reason": reason,
@@ -218,6 +230,11 @@ def bench_load(model_dir: Path) -> dict[str, Any]:
             "load_estimate_processes": chosen,
             "load_auto_rps_c16_other_choice": {"workers1": round(other_1, 1),
                                                "workers2": round(other_2, 1)},
+            # the event-loop seam (service.executor.EstimationPool.run_short): two workers
+            # with DSSE_ESTIMATE_INLINE the other way
+            "load_estimate_inline": inline,
+            "load_auto_rps_c16_workers2_other_inline": round(inl_2, 1),
+            "load_workers2_vs_other_inline": round(rps_w2 / inl_2, 3),
             "load_workers2_cpu_share": [round(c / total_cpu, 3) for c in cpu.values()],
             # a request's CPU (server, estimation processes) in each set-up: the rate
             # follows the cores a set-up uses where these agree
@@ -225,7 +242,8 @@ def bench_load(model_dir: Path) -> dict[str, Any]:
                 "workers1": round(cores["server"] / sum(r.requests for r in c16) * 1e3, 2),
                 "workers1_other_choice": round(other_cpu / sum(r.requests for r in o1) * 1e3,
                                                2),
-                "workers2": round(total_cpu / sum(r.requests for r in w2) * 1e3, 2)},
+                "workers2": round(total_cpu / sum(r.requests for r in w2) * 1e3, 2),
+                "workers2_other_inline": round(inl_cpu / sum(r.requests for r in i2) * 1e3, 2)},
             "load_auto_cores_used": {
                 "workers1": round(cores["server"] / cores["wall"], 2),
                 "workers1_other_choice": round(other_cpu / other_wall, 2),

@@ -43,6 +43,20 @@ def estimate_processes(workers: int, cores: int | None = None) -> int:
     return 1 if 2 * workers <= cores else 0
 
 
+def estimate_inline(workers: int, cores: int | None = None) -> bool:
+    """``DSSE_ESTIMATE_INLINE`` unless set: on where the workers are at least the cores.
+
+    A worker with a core and no more gains nothing from a pool thread beside its event
+    loop but the GIL's hand-overs (:meth:`service.executor.EstimationPool.run_short`).
+
+    Args:
+        workers: the server's worker processes.
+        cores: the cores this process may run on (default: its CPU affinity).
+    """
+    cores = len(os.sched_getaffinity(0)) if cores is None else cores
+    return workers >= cores
+
+
 @app.command()
 @friendly
 def serve(
@@ -64,6 +78,7 @@ def serve(
     if log_level is not None:
         os.environ["DSSE_LOG_LEVEL"] = log_level
     os.environ.setdefault("DSSE_ESTIMATE_PROCESSES", str(estimate_processes(workers)))
+    os.environ.setdefault("DSSE_ESTIMATE_INLINE", str(int(estimate_inline(workers))))
     from service.settings import load_settings
 
     try:

@@ -105,7 +105,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         threadpool_limits(limits=1, user_api="blas")
         procs = settings.estimate_processes
         app.state.pool = EstimationPool(max(settings.estimate_threads, procs),
-                                        settings.max_queue)
+                                        settings.max_queue, settings.estimate_inline)
         if procs:
             app.state.procs = ProcessEstimates(procs, settings.models_dir,
                                                settings.max_measurements, settings.onnx_threads)

@@ -39,6 +39,12 @@ class Settings(BaseSettings):
             it 1 unless set where the machine has two cores a worker, else 0
             (:func:`dsse.cmd_serve.estimate_processes`). The pool's bound counts their
             jobs (as many run at once as there are processes).
+        estimate_inline: let single WLS and ``auto`` estimates of a feeder whose latest
+            estimate took under ``service.executor.INLINE_MAX_S`` run on the event loop
+            rather than a pool thread (:meth:`service.executor.EstimationPool.run_short`):
+            what a worker with one core of its own saves in GIL hand-overs. ``dsse serve``
+            turns it on unless set where its workers are at least the cores
+            (:func:`dsse.cmd_serve.estimate_inline`).
         max_queue: estimates that may wait for the pool beyond those running; a request
             finding it full is answered 503 with ``Retry-After``.
         log_level: level of the service's logs.
@@ -65,6 +71,7 @@ class Settings(BaseSettings):
     onnx_batch_threads: int = Field(default_factory=lambda: min(os.cpu_count() or 1, 4), ge=1)
     estimate_threads: int = Field(default=1, ge=1)
     estimate_processes: int = Field(default=0, ge=0)
+    estimate_inline: bool = False
     max_queue: int = Field(default=64, ge=0)
     log_level: LogLevel = "info"
     opentelemetry: bool = False

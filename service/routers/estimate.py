@@ -107,7 +107,7 @@ async def estimate(request: Request) -> Response:
                 entry.name, entry.feeder, measurements, chosen))
         else:
             est = await _pool_run(request, entry.name, chosen, policy.estimate, entry.feeder,
-                                  entry.model, measurements, chosen)
+                                  entry.model, measurements, chosen, short=True)
     except DsseError as exc:
         metrics.record_failure(entry.name, chosen, dsse_error_status(exc)[1],
                                time.perf_counter() - t0)
@@ -143,16 +143,19 @@ async def estimate_batch(request: Request) -> Response:
 
 
 async def _pool_run(request: Request, feeder: str, method: str, fn: Callable[..., T] | None,
-                    *args: Any) -> T:
+                    *args: Any, short: bool = False) -> T:
     """``fn(*args)`` on the app's estimation pool; a full queue is counted and refused.
 
     With ``fn`` None, ``args[0]`` starts the job elsewhere and gives its future (a worker
-    process's estimate), counted against the same bound.
+    process's estimate), counted against the same bound. ``short``: a single estimate,
+    which an ``inline`` pool may run on the event loop (``EstimationPool.run_short``).
     """
     pool = request.app.state.pool
     try:
         if fn is None:
             return await pool.run_started(feeder, args[0])  # type: ignore[no-any-return]
+        if short:
+            return await pool.run_short(feeder, fn, *args)  # type: ignore[no-any-return]
         return await pool.run(feeder, fn, *args)  # type: ignore[no-any-return]
     except Overloaded:
         request.state.estimate_method = method

@@ -13,7 +13,7 @@ import httpx
 import pytest
 
 from dsse.bench_http import _free_port, cpu_s, listeners, worker_pids
-from dsse.cmd_serve import estimate_processes
+from dsse.cmd_serve import estimate_inline, estimate_processes
 from tests.conftest import MODEL_DIR
 
 
@@ -33,6 +33,19 @@ def test_a_worker_gets_an_estimation_process_where_it_has_a_core_for_it(
 def test_the_default_counts_the_cores_this_process_may_use() -> None:
     cores = len(os.sched_getaffinity(0))
     assert estimate_processes(1) == (1 if cores >= 2 else 0)
+    assert estimate_inline(1) == (cores == 1)
+
+
+@pytest.mark.parametrize(("workers", "cores", "inline"), [
+    (1, 1, True),  # the worker has the one core: a pool thread would only take turns
+    (1, 2, False),
+    (2, 2, True),
+    (3, 4, False),
+    (4, 4, True),
+])
+def test_short_estimates_run_on_the_event_loop_where_each_worker_has_one_core(
+        workers: int, cores: int, inline: bool) -> None:
+    assert estimate_inline(workers, cores) is inline
 
 
 @pytest.mark.slow

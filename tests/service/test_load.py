@@ -27,9 +27,15 @@ BODY = (ROOT / "examples" / "snapshot-scenario1.json").read_bytes()
 URL = "/v1/feeders/ieee123/estimate"
 
 
+# where single WLS and auto estimates run: a pool thread, a worker process, the event loop
+MODES = {"thread": {"estimate_processes": 0},
+         "process": {"estimate_processes": 1},
+         "inline": {"estimate_processes": 0, "estimate_inline": True}}
+
+
 @contextmanager
-def live_server(**settings: Any) -> Iterator[str]:
-    """A real uvicorn server of the app in a thread; yields its base URL."""
+def live_server(apps: list[Any] | None = None, **settings: Any) -> Iterator[str]:
+    """A real uvicorn server of the app in a thread; yields its base URL (the app: ``apps``)."""
     from service.app import create_app
     from service.settings import Settings
 
@@ -37,6 +43,8 @@ def live_server(**settings: Any) -> Iterator[str]:
         s.bind(("127.0.0.1", 0))
         port = s.getsockname()[1]
     app = create_app(Settings(log_level="warning", **settings))
+    if apps is not None:
+        apps.append(app)
     server = uvicorn.Server(uvicorn.Config(app, host="127.0.0.1", port=port,
                                            log_level="warning", access_log=False))
     thread = threading.Thread(target=server.run, daemon=True)
@@ -67,13 +75,18 @@ def _without_elapsed(raw: bytes) -> dict[str, Any]:
     return doc
 
 
-@pytest.mark.parametrize("processes", [0, 1])
+@pytest.mark.parametrize("mode", MODES)
 @pytest.mark.parametrize("method", ["auto", "wls"])
-def test_an_answer_is_the_same_alone_and_among_16_concurrent(standin_models: Path,
-                                                             method: str, processes: int) -> None:
-    with live_server(models_dir=standin_models, estimate_processes=processes) as base:
+def test_an_answer_is_the_same_alone_and_among_16_concurrent(
+        standin_models: Path, method: str, mode: str, monkeypatch: pytest.MonkeyPatch) -> None:
+    from service import executor
+
+    monkeypatch.setattr(executor, "INLINE_MAX_S", 1.0)  # every estimate short, whatever the host
+    apps: list[Any] = []
+    with live_server(apps, models_dir=standin_models, **MODES[mode]) as base:
         (alone,) = asyncio.run(_post_many(base, 1, method))
         crowd = asyncio.run(_post_many(base, 16, method))
+        inline_runs = apps[0].state.pool.inline_runs
     assert alone.status_code == 200, alone.text
     assert [r.status_code for r in crowd] == [200] * 16
     expected = _without_elapsed(alone.content)
@@ -81,13 +94,20 @@ def test_an_answer_is_the_same_alone_and_among_16_concurrent(standin_models: Pat
     for r in crowd:
         # the answer's bytes, elapsed time aside: orjson writes floats shortest-exact
         assert json.dumps(_without_elapsed(r.content)) == json.dumps(expected)
+    # the first, on a thread, timed the feeder's estimates: the crowd ran on the loop
+    assert inline_runs == (16 if mode == "inline" else 0)
 
 
-@pytest.mark.parametrize("processes", [0, 1])
-def test_a_full_queue_is_refused_with_503_retry_after_and_counted(standin_models: Path,
-                                                                   processes: int) -> None:
-    with live_server(models_dir=standin_models, max_queue=0, estimate_threads=1,
-                     estimate_processes=processes) as base:
+@pytest.mark.parametrize("mode", MODES)
+def test_a_full_queue_is_refused_with_503_retry_after_and_counted(
+        standin_models: Path, mode: str, monkeypatch: pytest.MonkeyPatch) -> None:
+    from service import executor
+
+    monkeypatch.setattr(executor, "INLINE_MAX_S", 1.0)
+    apps: list[Any] = []
+    with live_server(apps, models_dir=standin_models, max_queue=0, estimate_threads=1,
+                     **MODES[mode]) as base:
+        asyncio.run(_post_many(base, 1, "auto"))  # the feeder's estimates timed once
         for _ in range(5):  # one thread, no queue: of 16 at once, most find it busy
             answers = asyncio.run(_post_many(base, 16, "auto"))
             refused = [r for r in answers if r.status_code == 503]
@@ -105,6 +125,7 @@ def test_a_full_queue_is_refused_with_503_retry_after_and_counted(standin_models
         # the probes stay open while the pool is busy
         assert httpx.get(base + "/healthz").status_code == 200
         asyncio.run(_post_many(base, 1, "p2n2"))
+        assert (apps[0].state.pool.inline_runs >= len(ok)) is (mode == "inline")
     m = re.search(r'^dsse_overload_rejected_requests_total\{feeder="ieee123",'
                   r'reason="queue_full"\} (\S+)$', metrics, re.M)
     assert m, metrics
@@ -148,6 +169,43 @@ def test_the_pool_refuses_beyond_its_bound_and_recovers() -> None:
     pool.shutdown()
     with pytest.raises(ValueError, match="threads"):
         EstimationPool(threads=0)
+
+
+def test_short_estimates_run_on_the_loop_and_long_ones_on_a_thread() -> None:
+    """An inline pool: a feeder not seen yet and one whose estimates are long go to a thread."""
+    from service import executor
+
+    pool = executor.EstimationPool(threads=1, max_queue=1, inline=True)
+    loop_thread = threading.get_ident()
+
+    def job(seconds: float) -> int:
+        end = time.thread_time() + seconds
+        while time.thread_time() < end:  # CPU time, which the pool's means count
+            pass
+        return threading.get_ident()
+
+    async def run() -> list[int]:
+        return [await pool.run_short("short", job, 0.0) for _ in range(2)] + [
+            await pool.run_short("long", job, 2 * executor.INLINE_MAX_S) for _ in range(2)]
+
+    try:
+        first, second, long1, long2 = asyncio.run(run())
+        assert first != loop_thread  # not seen yet: a thread, which times it
+        assert second == loop_thread
+        assert long1 != loop_thread and long2 != loop_thread
+        assert pool.inline_runs == 1
+        assert pool.pending == 0
+
+        async def crowd() -> list[Any]:  # one runs, one waits, the third is refused
+            return list(await asyncio.gather(*(pool.run_short("short", job, 0.0)
+                                               for _ in range(3)), return_exceptions=True))
+
+        got = asyncio.run(crowd())
+        assert got[:2] == [loop_thread, loop_thread]
+        assert isinstance(got[2], executor.Overloaded)
+        assert pool.rejected == 1 and pool.pending == 0
+    finally:
+        pool.shutdown()
 
 
 def test_worker_processes_answer_and_refuse_as_the_threads_do(standin_models: Path) -> None:
