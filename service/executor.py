@@ -17,10 +17,10 @@ least the cores), a pool thread buys no parallelism, only hand-overs: every comp
 kernel and onnxruntime call releases the GIL and takes it back from the busy event loop.
 There :meth:`EstimationPool.run_short` runs a single estimate on the event loop itself
 when the feeder's latest estimate took under :data:`INLINE_MAX_S`, counted against the
-same bound (``inline``; ``DSSE_ESTIMATE_INLINE``). On 2 cores with two workers that
-saved 0.3 ms of CPU an ``auto`` request of IEEE 123 (1.6 against 1.9 ms) and served
-1,190 against 990 req/s at 16 connections (``dsse bench --only load``:
-``load_auto_rps_c16_workers2``).
+same bound (``inline``; ``DSSE_ESTIMATE_INLINE``). Two workers on 2 cores served
+``auto`` on IEEE 123 at 16 connections at 858 against 708 req/s with 2.24 against 2.57 ms
+of CPU a request (``dsse bench --only load``: ``load_auto_rps_c16_workers2`` and
+``..._other_inline``).
 
 The work and its inputs are what they would be on any thread, so the answer for a
 snapshot does not depend on the load.
@@ -194,8 +194,8 @@ class EstimationPool:
 
         Short: the feeder's latest job took under :data:`INLINE_MAX_S` of CPU; a feeder
         not seen yet, and one whose latest job built an estimator for a new layout, go to
-        a thread. On the loop the job is counted in first and lets the jobs counted before it run,
-        so that those waiting are bounded and refused as the pool's are.
+        a thread. On the loop the job is counted in first and lets the jobs counted
+        before it run, so that those waiting are bounded and refused as the pool's are.
 
         Raises:
             Overloaded: the queue is full.
