@@ -32,6 +32,7 @@ import asyncio
 import math
 import threading
 import time
+from collections import deque
 from collections.abc import Callable
 from concurrent.futures import Future, ThreadPoolExecutor
 from typing import Any, TypeVar
@@ -46,6 +47,12 @@ THREAD_PREFIX = "dsse-estimate"
 # the interpreter's switch interval, as long as the loop may wait behind a pool thread.
 INLINE_MAX_S = 0.005
 _EMA = 0.1  # weight of the latest job in the running mean of a job's time
+
+
+def _give_turn(turn: asyncio.Future[None]) -> None:
+    """Wake the job waiting on ``turn`` (unless it was cancelled meanwhile)."""
+    if not turn.done():
+        turn.set_result(None)
 
 
 class Overloaded(ApiError):
@@ -97,6 +104,7 @@ class EstimationPool:
         self._pending = 0  # submitted and not finished: running + waiting
         self._service_s = 0.005  # a running mean of one job's time, for Retry-After
         self._feeder_s: dict[str, float] = {}  # each feeder's latest short job's CPU time
+        self._turns: deque[asyncio.Future[None]] = deque()  # jobs waiting for the loop
         if inline:
             _pin_blas()  # the event loop's thread runs estimates too
 
@@ -194,8 +202,8 @@ class EstimationPool:
 
         Short: the feeder's latest job took under :data:`INLINE_MAX_S` of CPU; a feeder
         not seen yet, and one whose latest job built an estimator for a new layout, go to
-        a thread. On the loop the job is counted in first and lets the jobs counted
-        before it run, so that those waiting are bounded and refused as the pool's are.
+        a thread. On the loop the job is counted in first and waits for the jobs counted
+        before it, so that those waiting are bounded and refused as the pool's are.
 
         Raises:
             Overloaded: the queue is full.
@@ -204,11 +212,33 @@ class EstimationPool:
             return await asyncio.wrap_future(self._submit(feeder, feeder, fn, *args))
         self._admit(feeder)
         try:
-            await asyncio.sleep(0)
+            return await self._on_loop(feeder, fn, *args)
+        finally:
+            self._done()
+
+    async def _on_loop(self, feeder: str, fn: Callable[..., T], *args: Any) -> T:
+        """``fn(*args)`` on the event loop when its turn comes.
+
+        Turns go in arrival order, one a loop iteration, so that the loop reads its
+        sockets (a probe) between any two. Woken all in one iteration, sixteen estimates
+        would run back to back before the loop looked at its sockets again, and a probe
+        arriving meanwhile waited for them all (a p99 of 51 ms on two workers in a slow
+        spell of the host).
+        """
+        loop = asyncio.get_running_loop()
+        turn = loop.create_future()
+        self._turns.append(turn)
+        if len(self._turns) == 1:
+            loop.call_soon(_give_turn, turn)  # after the callbacks of this iteration
+        try:
+            await turn
             self.inline_runs += 1
             return self._timed(feeder, fn, *args)
         finally:
-            self._done()
+            head = self._turns[0] is turn
+            self._turns.remove(turn)
+            if head and self._turns:
+                _give_turn(self._turns[0])  # its task resumes after the next poll
 
     def shutdown(self) -> None:
         """Finish the running jobs, drop none, stop the threads."""

@@ -208,6 +208,30 @@ def test_short_estimates_run_on_the_loop_and_long_ones_on_a_thread() -> None:
         pool.shutdown()
 
 
+def test_estimates_on_the_loop_take_turns_one_a_loop_iteration() -> None:
+    """Between two estimates on the loop, what the first left for the loop runs (a probe)."""
+    from service import executor
+
+    pool = executor.EstimationPool(threads=1, max_queue=2, inline=True)
+    order: list[str] = []
+
+    def job(name: str) -> None:
+        order.append(name)
+        asyncio.get_running_loop().call_soon(order.append, f"loop after {name}")
+
+    async def run() -> None:
+        await pool.run_short("f", order.append, "seen")  # on a thread: the feeder's first
+        order.clear()
+        await asyncio.gather(*(pool.run_short("f", job, n) for n in ("a", "b", "c")))
+
+    try:
+        asyncio.run(run())
+    finally:
+        pool.shutdown()
+    assert order == ["a", "loop after a", "b", "loop after b", "c", "loop after c"]
+    assert pool.inline_runs == 3 and pool.pending == 0
+
+
 def test_worker_processes_answer_and_refuse_as_the_threads_do(standin_models: Path) -> None:
     """WLS and auto in a worker process: the same answers, the same errors."""
     scenario3 = (ROOT / "examples" / "snapshot-scenario3.json").read_bytes()
