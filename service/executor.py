@@ -18,9 +18,9 @@ kernel and onnxruntime call releases the GIL and takes it back from the busy eve
 There :meth:`EstimationPool.run_short` runs a single estimate on the event loop itself
 when the feeder's latest estimate took under :data:`INLINE_MAX_S`, counted against the
 same bound (``inline``; ``DSSE_ESTIMATE_INLINE``). Two workers on 2 cores served
-``auto`` on IEEE 123 at 16 connections at 858 against 708 req/s with 2.24 against 2.57 ms
-of CPU a request (``dsse bench --only load``: ``load_auto_rps_c16_workers2`` and
-``..._other_inline``).
+``auto`` on IEEE 123 at 16 connections at 843-858 against 708-755 req/s with 2.24-2.34
+against 2.49-2.57 ms of CPU a request (``dsse bench --only load``:
+``load_auto_rps_c16_workers2`` and ``..._other_inline``).
 
 The work and its inputs are what they would be on any thread, so the answer for a
 snapshot does not depend on the load.
