@@ -80,7 +80,8 @@ class EstimationPool:
         threads: threads running estimates.
         max_queue: jobs that may wait for a thread beyond those running; one more is
             refused with :class:`Overloaded`.
-        inline: let :meth:`run_short` run a feeder's short estimates on the event loop.
+        inline: let :meth:`run_short` run a feeder's short estimates on the event loop
+            (whose BLAS the app pins to one thread at start-up, as it does the process's).
 
     Attributes:
         threads: as given.
@@ -105,8 +106,6 @@ class EstimationPool:
         self._service_s = 0.005  # a running mean of one job's time, for Retry-After
         self._feeder_s: dict[str, float] = {}  # each feeder's latest short job's CPU time
         self._turns: deque[asyncio.Future[None]] = deque()  # jobs waiting for the loop
-        if inline:
-            _pin_blas()  # the event loop's thread runs estimates too
 
     @property
     def pending(self) -> int:
