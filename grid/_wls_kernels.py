@@ -905,8 +905,8 @@ def snapshot_rows(vals: np.ndarray, sigs: np.ndarray, lin_meas: np.ndarray,
     Returns:
         ``(bad, beta, s_along, s_across, z_along, pq_target, pq_scale, vm_target,
         vm_scale)`` as :class:`grid.wls._Snapshot` holds them; ``bad`` marks the
-        measurements with a non-finite value or sigma, or a sigma not above zero (their
-        rows are then meaningless).
+        measurements with a non-finite value or sigma, or a sigma not above zero (where
+        any is marked, the rows are empty).
     """
     n = vals.shape[0]
     bad = np.zeros(n, dtype=np.bool_)
@@ -914,6 +914,8 @@ def snapshot_rows(vals: np.ndarray, sigs: np.ndarray, lin_meas: np.ndarray,
         for c in range(2):
             if not (np.isfinite(vals[k, c]) and np.isfinite(sigs[k, c]) and sigs[k, c] > 0.0):
                 bad[k] = True
+    if bad.any():  # no rows: a zero sigma would divide by zero (Numba raises there)
+        lin_meas, power_meas, vm_meas = lin_meas[:0], power_meas[:0], vm_meas[:0]
     nl = lin_meas.shape[0]
     beta = np.empty(nl, dtype=np.complex128)
     s_along = np.empty(nl)
@@ -1515,3 +1517,106 @@ def selected_inverse(l_ptr: np.ndarray, l_idx: np.ndarray, l_val: np.ndarray,
         else:
             z[pos] = (1.0 - diag) / d
     return z, missing
+
+
+# --- one estimate in one call -----------------------------------------------------------------
+
+FUSED_DONE = 0
+FUSED_BAD_INPUT = 1  # a non-finite value or a sigma not above zero
+FUSED_ELSEWHERE = 2  # the structured gain does not settle it: the estimator's own path does
+
+
+@njit(cache=True, nogil=True)
+def structured_estimate(values: np.ndarray, sigmas: np.ndarray, v_start: np.ndarray,
+                        lay: tuple, part: tuple, ints: tuple, reals: tuple) -> tuple:
+    """One snapshot's estimate on the structured gain, from its numbers to its statistics.
+
+    The kernels ``WlsEstimator.estimate`` calls one after another where every row is
+    active (no bad data removed yet), in the same order on the same arguments:
+    :func:`snapshot_rows`, :func:`start_state`, :func:`linear_rows`, then
+    :func:`structured_gain` and :func:`chord_iterations` until they converge,
+    :func:`carried_residual` and :func:`structured_statistics`. What their Python calls
+    cost between them (the snapshot's arrays, the gain's fourteen pieces boxed twice, some
+    forty attribute reads) was a fifth of an estimate (``dsse bench --only wls``).
+
+    Args:
+        values: the measurements' values, in the layout's order.
+        sigmas: their sigmas.
+        v_start: complex node voltages to start from.
+        lay: the estimator's layout arrays (see ``WlsEstimator._fused_args``).
+        part: the all-rows partition's arrays.
+        ints: ``(n_meas, nu, sweeps, max_iterations, memory, n_blk_rows, nblk)``.
+        reals: ``(kw_per_pu, keep_pu, tolerance_pu, diverged_pu, structural_sigma_pu,
+            pivot_tolerance, omega_min)``.
+
+    Returns:
+        ``(status, x, iterations, objective, v, sigma_vm_pu, sigma_va_deg, lnr,
+        lnr_row)``; with a status other than ``FUSED_DONE`` only the status holds.
+
+    Raises:
+        numpy.linalg.LinAlgError: as :func:`structured_factor` (the estimator's own path
+            then decides).
+    """
+    (lin_meas, power_meas, vm_meas, value_slots, sigma_slots, src, pw_row, pw_count, pw_el,
+     el_from, el_to, el_cols, dtv_pw, lin_u, dtv, split_a, split_b, split_k, tv_vm, ent_row,
+     ent_el, tv, row_meas) = lay
+    (ent_keep, ent_pos, own_col, ent_on_b, ent_a_col, keep_el, a_cplx, on_rows, blk_of,
+     rows_b, rows_a, b_idx, a_idx, blk_pos, dense_pos, tv_sq, tv_a, y_rows, b_inc) = part
+    n_meas, nu, sweeps, max_it, memory, n_blk_rows, nblk = ints
+    kw_per_pu, keep_pu, tol_pu, diverged_pu, sigma_s, pivot_tol, omega_min = reals
+    empty = np.empty(0)
+    no_v = np.empty(0, dtype=np.complex128)
+    none = (FUSED_ELSEWHERE, empty, 0, 0.0, no_v, empty, empty, -1.0, -1)
+    vals = np.zeros(2 * n_meas)
+    sigs = np.ones(2 * n_meas)
+    for i in range(value_slots.shape[0]):
+        vals[value_slots[i]] = values[i]
+    for i in range(sigma_slots.shape[0]):
+        sigs[sigma_slots[i]] = sigmas[i]
+    (bad, beta, s_along, s_across, z_along, pq_target, pq_scale, vm_target,
+     vm_scale) = snapshot_rows(vals.reshape(-1, 2), sigs.reshape(-1, 2), lin_meas,
+                               power_meas, vm_meas, kw_per_pu)
+    if bad.any():
+        return FUSED_BAD_INPUT, empty, 0, 0.0, no_v, empty, empty, -1.0, -1
+    x = start_state(v_start, src, nu, pq_target, pw_row, pw_count, pw_el, el_from, el_to,
+                    el_cols, dtv_pw, sweeps)
+    nl0 = 2 * lin_meas.shape[0]
+    n_rows = nl0 + 2 * power_meas.shape[0] + vm_meas.shape[0] + 2 * split_a.shape[0]
+    weight = np.ones(n_rows)
+    h_lin, z_lin = linear_rows(beta, lin_u, s_along, s_across, z_along, weight[:nl0])
+    npw = power_meas.shape[0]
+    nv = vm_meas.shape[0]
+    k2 = split_a.shape[0]
+    # the whitening of every active row: the Python path's products with weight 1
+    sc = pq_scale * 1.0
+    sw = np.full((k2, 2), 1.0 / sigma_s)
+    vm_sc = vm_scale * 1.0
+    r_nl = np.empty(2 * npw + nv + 2 * k2)
+    r_lin = np.empty(nl0)
+    dx = np.empty(2 * nu)
+    it = 1
+    while True:
+        (d, ha, h0, h1, inv, d_b, d_a, d0_a, lm, kb, g_ab, xs, ls,
+         min_pivot) = structured_gain(
+            x.view(np.complex128), dtv, el_cols, pw_el, pw_row, pq_target, sc, split_a,
+            split_b, split_k, sw, tv_vm, vm_target, vm_sc, h_lin, ent_row, ent_el, ent_keep,
+            ent_pos, own_col, ent_on_b, ent_a_col, keep_el, a_cplx, n_blk_rows, on_rows,
+            blk_of, nblk, rows_b, rows_a, b_idx, a_idx)
+        if min_pivot < 0.0 or (min_pivot < pivot_tol and it == 1):
+            return none
+        it, _step, status = chord_iterations(
+            x, it, max_it, keep_pu, tol_pu, diverged_pu, memory, dtv, el_cols, pw_el, pw_row,
+            pq_target, sc, split_a, split_b, split_k, sw, tv_vm, vm_target, vm_sc, h_lin,
+            z_lin, b_idx, a_idx, inv, kb, lm, g_ab, xs, ls, tv, r_nl, r_lin, dx)
+        if status == CHORD_CONVERGED:
+            break
+        if status != CHORD_REGAIN or it >= max_it:
+            return none  # not finite, diverged, not converged: the Python path says which
+        it += 1
+    r, objective = carried_residual(r_lin, r_nl, d, dx, npw, blk_pos, on_rows, blk_of, h0,
+                                    h1, ha, b_idx, a_idx)
+    v = np.dot(tv, x.view(np.complex128))
+    svm, sva, lnr, lnr_row = structured_statistics(
+        v, y_rows, b_inc, kb, xs, inv, tv_sq, tv_a, ls, lm, d_b, d_a, d0_a, h0, h1, blk_of,
+        on_rows, ha, dense_pos, blk_pos, r, weight, row_meas, omega_min)
+    return FUSED_DONE, x, it, objective, v, svm, sva, lnr, lnr_row

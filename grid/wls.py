@@ -131,6 +131,7 @@ from grid.measurements import (
     SIGMA_KEYS,
     LayoutKey,
     MeasurementBlock,
+    MeasurementLayout,
     feeder_state,
     layout_key_of,
 )
@@ -752,9 +753,9 @@ class _Solution:
     iterations: int
     objective: float
     dof: int
-    factor: Factor | _StructuredGain
-    h: np.ndarray
-    r: np.ndarray
+    factor: Factor | _StructuredGain | None  # None: from the fused path (no bad data left)
+    h: np.ndarray | None
+    r: np.ndarray | None
 
 
 class WlsEstimator:
@@ -1081,16 +1082,20 @@ class WlsEstimator:
         of p.u.
         """
         net = self.net
+        return _wls_kernels.start_state(self._start_voltages(start), net.src, self.nu,
+                                        snap.pq_target, self.pw_row_of_el, self.pw_count,
+                                        self.pw_el, net.el_from, net.el_to, self.el_cols,
+                                        self.dtv_pw, _START_SWEEPS)
+
+    def _start_voltages(self, start: np.ndarray | None) -> np.ndarray:
+        """The node voltages to start from: ``start``, checked, or the no-load profile."""
+        net = self.net
         if start is None:
-            v = net.v_flat
-        else:
-            v = np.asarray(start)
-            if v.shape != (net.n,) or not np.isfinite(v).all():
-                raise ValueError(f"start must hold {net.n} finite complex node voltages (p.u.)")
-            v = np.ascontiguousarray(v, dtype=complex)
-        return _wls_kernels.start_state(v, net.src, self.nu, snap.pq_target, self.pw_row_of_el,
-                                        self.pw_count, self.pw_el, net.el_from, net.el_to,
-                                        self.el_cols, self.dtv_pw, _START_SWEEPS)
+            return net.v_flat
+        v = np.asarray(start)
+        if v.shape != (net.n,) or not np.isfinite(v).all():
+            raise ValueError(f"start must hold {net.n} finite complex node voltages (p.u.)")
+        return np.ascontiguousarray(v, dtype=complex)
 
     @property
     def dense(self) -> bool:
@@ -1442,6 +1447,75 @@ class WlsEstimator:
             out["lnr_meas"] = int(self.row_meas[i])
         return out
 
+    # --- one estimate in one compiled call ---------------------------------------------------
+
+    @cached_property
+    def _fused(self) -> tuple[tuple, tuple, tuple, tuple] | None:
+        """What :func:`~grid._wls_kernels.structured_estimate` takes that the layout fixes.
+
+        None where that path does not apply: another gain, no covariances, or no
+        structured gain for the full set of rows.
+        """
+        opts = self.options
+        if opts.gain != "structured" or not opts.covariance:
+            return None
+        part = self._partition(np.ones(self.n_rows - self.n_lin_rows))
+        if part is None:
+            return None
+        net = self.net
+        lay = (self.lin_meas, self.power_meas, self.vm_meas, self._value_slots,
+               self._sigma_slots, net.src, self.pw_row_of_el, self.pw_count, self.pw_el,
+               net.el_from, net.el_to, self.el_cols, self.dtv_pw, self.lin_u, self.dtv,
+               self.split_a, self.split_b, self.split_k, self.tv_vm, self.ent_row,
+               self.ent_el, self.tv, self.row_meas)
+        parts = (part.ent_keep, part.ent_pos, part.own_col, part.ent_on_b, part.ent_a_col,
+                 part.keep_el, part.a_cplx, part.on_rows, part.blk_of, part.rows_b,
+                 part.rows_a, part.b_idx, part.a_idx, part.blk_pos, part.dense_pos,
+                 part.tv_sq, part.tv_a, part.y_rows, part.b_inc)
+        ints = (int(self.n_meas), int(self.nu), _START_SWEEPS, int(opts.max_iterations),
+                _ANDERSON_MEMORY, len(part.blk_rows), int(part.nblk))
+        reals = (float(KW_PER_PU), _STRUCTURED_KEEP_PU, float(opts.tolerance_pu), _DIVERGED_PU,
+                 float(opts.structural_sigma_pu), float(opts.pivot_tolerance),
+                 float(opts.omega_min))
+        return lay, parts, ints, reals
+
+    def _estimate_fused(self, measurements: Sequence[Any], start: np.ndarray | None
+                        ) -> tuple[_Solution, dict[str, Any]] | None:
+        """The solution and statistics of every row in one compiled call, or None.
+
+        The fast path of :meth:`estimate`: the same kernels in the same order as
+        :meth:`_solve_structured` and :meth:`_statistics`, without the Python between
+        them. None sends the snapshot down the general path, which then also names what
+        is wrong with it: a snapshot not in the layout's own block form, bad values, a
+        feeder known to be unobservable, or one the structured gain does not settle.
+        """
+        args = self._fused
+        if (args is None or self.structurally_unobservable
+                or not isinstance(measurements, MeasurementBlock)
+                or not (measurements.layout.key is self.key
+                        or measurements.layout.key == self.key)):
+            return None
+        values = np.ascontiguousarray(measurements.values, dtype=float)
+        sigmas = np.ascontiguousarray(measurements.sigmas, dtype=float)
+        if values.shape != self._value_slots.shape or sigmas.shape != self._sigma_slots.shape:
+            return None
+        try:
+            (status, x, it, objective, v, svm, sva, lnr,
+             row) = _wls_kernels.structured_estimate(values, sigmas,
+                                                     self._start_voltages(start), *args)
+        except np.linalg.LinAlgError:
+            return None
+        if status != _wls_kernels.FUSED_DONE:
+            return None
+        dof = self.n_rows - self.n_state
+        thr = _chi2_threshold(dof, self.options.chi2_confidence)
+        sol = _Solution(u=x, iterations=int(it), objective=float(objective), dof=dof,
+                        factor=None, h=None, r=None)
+        stats = {"v": v, "svm": svm, "sva": sva, "lnr": float(lnr) if row >= 0 else None,
+                 "lnr_meas": int(self.row_meas[row]) if row >= 0 else -1, "threshold": thr,
+                 "chi2_passed": bool(objective <= thr)}
+        return sol, stats
+
     # --- public --------------------------------------------------------------------------
 
     def estimate(self, measurements: Sequence[Any], start: np.ndarray | None = None
@@ -1460,22 +1534,29 @@ class WlsEstimator:
         """
         t0 = time.perf_counter()
         opts = self.options
-        snap = self._snapshot(measurements)
-        if self.structurally_unobservable:
-            raise NotObservableError(self.structurally_unobservable)
         weight = np.ones(self.n_rows)
-        x0 = self._start(snap, start)
-        try:
-            sol = self._solve(snap, x0, weight)
-        except NotObservableError:
-            if self.structurally_unobservable is None:
-                self.structurally_unobservable = self._structural_verdict(snap, x0, weight)
-            raise
-        stats = self._statistics(sol, weight)
+        snap: _Snapshot | None = None
+        fused = self._estimate_fused(measurements, start)
+        if fused is not None:
+            sol, stats = fused
+        else:
+            snap = self._snapshot(measurements)
+            if self.structurally_unobservable:
+                raise NotObservableError(self.structurally_unobservable)
+            x0 = self._start(snap, start)
+            try:
+                sol = self._solve(snap, x0, weight)
+            except NotObservableError:
+                if self.structurally_unobservable is None:
+                    self.structurally_unobservable = self._structural_verdict(snap, x0, weight)
+                raise
+            stats = self._statistics(sol, weight)
         removed: list[str] = []
         while (opts.bad_data and opts.covariance and not stats["chi2_passed"]
                and len(removed) < opts.max_bad_data and stats["lnr"] is not None
                and stats["lnr"] > opts.lnr_threshold):
+            if snap is None:
+                snap = self._snapshot(measurements)
             k = stats["lnr_meas"]
             trial = weight.copy()
             trial[self.row_meas == k] = 0.0
@@ -1564,6 +1645,7 @@ class SparseWlsEstimator(WlsEstimator):
     """
 
     _LNR_ROWS = 24  # rows whose normalized residual is computed
+    _fused = None  # no structured gain here: every snapshot takes the general path
 
     def _build(self, layout: Sequence[MeasurementLike]) -> None:
         f = self.feeder
@@ -2541,6 +2623,11 @@ def warm_up(feeder: Feeder, plan: Any) -> None:
     q_kvar = np.array([[ld.kvar for ld in feeder.loads]])
     v = _network(feeder).v_flat[None, :]
     vals, sigs = plan.sample(v, np.ones((1, n_cur), dtype=complex), p_kw, q_kvar, None)
+    snapshot = plan.to_measurements(vals[0], sigs[0])
+    # as the service parses a snapshot: a block of its layout (the fused kernel's path)
+    block = MeasurementLayout(snapshot).block(
+        np.asarray([x for m in snapshot for x in m.values], dtype=float),
+        np.asarray([x for m in snapshot for x in m.sigmas], dtype=float))
     with contextlib.suppress(NotObservableError, ConvergenceError, InvalidMeasurement):
-        estimate_wls(feeder, plan.to_measurements(vals[0], sigs[0]))
+        estimate_wls(feeder, block)
 

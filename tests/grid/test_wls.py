@@ -387,6 +387,53 @@ def test_measurement_block_estimates_as_its_list(ieee123, truth123):
     assert a == b
 
 
+def _block(ms: Sequence[Measurement]):
+    return MeasurementLayout(ms).block(np.array([v for m in ms for v in m.values]),
+                                       np.array([s for m in ms for s in m.sigmas]))
+
+
+@pytest.mark.parametrize(("scenario", "seed", "tamper", "start", "removes"), [
+    ("1", 0, None, False, False), ("2", 1, None, False, False),
+    ("1", 2, "bad-pmu", False, True), ("1", 3, None, True, False)],
+    ids=["s1", "s2", "bad-pmu", "from-a-start"])
+def test_the_fused_kernel_gives_the_general_paths_answer_to_the_bit(
+        ieee123, truth123, scenario, seed, tamper, start, removes):
+    """A snapshot in block form takes one compiled call (structured_estimate); the same
+    snapshot as a list takes the estimator's general path: the same answer, bit for bit,
+    with the bad-data loop going on from the fused solution where chi-square fails."""
+    plan = make_plan(ieee123, load_scenario(scenario))
+    ms = snapshot(plan, truth123, 2, np.random.default_rng(seed))
+    if tamper == "bad-pmu":
+        ms = _bad_pmu(ms)
+    block = _block(ms)
+    est = WlsEstimator(ieee123, ms)
+    v0 = truth123.voltages_pu[1] if start else None
+    fused = est._estimate_fused(block, v0)
+    assert fused is not None and est._estimate_fused(ms, v0) is None
+    assert fused[1]["chi2_passed"] is not removes
+    a, b = est.estimate(ms, v0).to_json(), est.estimate(block, v0).to_json()
+    a.pop("elapsed_ms")
+    b.pop("elapsed_ms")
+    assert a == b
+    assert bool(b["wls"]["bad_data_removed"]) is removes
+
+
+@pytest.mark.parametrize("sigma", [0.0, float("nan")])
+def test_a_bad_sigma_is_named_in_block_and_list_form(ieee123, truth123, sigma):
+    """The fused kernel leaves bad numbers to the general path, which names them; a zero
+    sigma once divided by zero there."""
+    plan = make_plan(ieee123, load_scenario("1"))
+    ms = snapshot(plan, truth123, 2, np.random.default_rng(0))
+    est = WlsEstimator(ieee123, ms)
+    k = [m.id for m in ms].index("pmu-60-vb")
+    ms[k] = dataclasses.replace(ms[k], sigmas=(sigma, *ms[k].sigmas[1:]))
+    block = _block(ms)
+    assert est._estimate_fused(block, None) is None
+    for form in (block, ms):
+        with pytest.raises(InvalidMeasurement, match="measurement 'pmu-60-vb'"):
+            est.estimate(form)
+
+
 # --- the structured gain --------------------------------------------------------------------
 
 
