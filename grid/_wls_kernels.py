@@ -671,7 +671,8 @@ def chord_iterations(x: np.ndarray, first: int, last: int, keep_pu: float, tol_p
                      inv: np.ndarray, kb: np.ndarray, lm: np.ndarray, g_ab: np.ndarray,
                      xs: np.ndarray,
                      ls: np.ndarray, tv: np.ndarray, r_nl: np.ndarray, r_lin: np.ndarray,
-                     dx: np.ndarray) -> tuple[int, float, int]:
+                     dx: np.ndarray, agg: np.ndarray, aggb: np.ndarray, wv: np.ndarray,
+                     fresh: bool) -> tuple[int, float, int]:
     """Gauss-Newton iterations ``first..last`` on one structured gain, in place on ``x``.
 
     Each iteration: the residuals and the exact gradient at ``x`` (the nonlinear rows as
@@ -681,7 +682,9 @@ def chord_iterations(x: np.ndarray, first: int, last: int, keep_pu: float, tol_p
     Stops at convergence, at an update above ``keep_pu`` (the caller makes a new gain
     at the new ``x``), divergence, a non-finite update, or after ``last``. ``r_nl``,
     ``r_lin`` and ``dx`` are the last iteration's residuals (at ``x`` before its
-    update) and update.
+    update) and update. ``fresh``: ``r_nl``, ``agg``, ``aggb`` and ``wv`` already hold
+    :func:`nonlinear_terms` at ``x`` (:func:`structured_gain` made them at its point),
+    so the first iteration does not make them again.
 
     Returns:
         ``(iteration, step, status)``, status one of the ``CHORD_*`` codes.
@@ -693,9 +696,6 @@ def chord_iterations(x: np.ndarray, first: int, last: int, keep_pu: float, tol_p
     alpha = np.empty(n_ent, dtype=np.complex128)
     beta = np.empty(n_ent, dtype=np.complex128)
     gamma = np.empty(vm_target.shape[0], dtype=np.complex128)
-    agg = np.empty(ne, dtype=np.complex128)
-    aggb = np.empty(ne, dtype=np.complex128)
-    wv = np.empty(nu, dtype=np.complex128)
     u = np.empty(nu, dtype=np.complex128)
     vol = np.empty(ne, dtype=np.complex128)
     g = np.empty(n)
@@ -705,13 +705,14 @@ def chord_iterations(x: np.ndarray, first: int, last: int, keep_pu: float, tol_p
     step = np.inf
     dxc = np.empty(nu, dtype=np.complex128)
     for it in range(first, last + 1):
-        for j in range(nu):
-            u[j] = x[2 * j] + 1j * x[2 * j + 1]
-        vol[:] = np.dot(dtv, u)  # the products through BLAS, as NumPy's
-        wv[:] = 0.0
-        nonlinear_terms(u, vol, el_cols, pw_el, pw_row, pq_target, sc, split_a, split_b,
-                        split_k, sw, tv_vm, vm_target, vm_sc, r_nl, alpha, beta, gamma, agg,
-                        aggb, wv)
+        if not (fresh and it == first):
+            for j in range(nu):
+                u[j] = x[2 * j] + 1j * x[2 * j + 1]
+            vol[:] = np.dot(dtv, u)  # the products through BLAS, as NumPy's
+            wv[:] = 0.0
+            nonlinear_terms(u, vol, el_cols, pw_el, pw_row, pq_target, sc, split_a, split_b,
+                            split_k, sw, tv_vm, vm_target, vm_sc, r_nl, alpha, beta, gamma,
+                            agg, aggb, wv)
         wv += np.dot(agg, dtv)
         for e in range(ne):
             wv[el_cols[e]] += aggb[e]
@@ -839,7 +840,9 @@ def structured_gain(u: np.ndarray, dtv: np.ndarray, el_cols: np.ndarray, pw_el: 
                     own_col: np.ndarray, ent_on_b: np.ndarray, ent_a_col: np.ndarray,
                     keep_el: np.ndarray, a_cplx: np.ndarray, n_blk_rows: int,
                     on_rows: np.ndarray, blk: np.ndarray, nblk: int, rows_b: np.ndarray,
-                    rows_a: np.ndarray, b_idx: np.ndarray, a_idx: np.ndarray) -> tuple:
+                    rows_a: np.ndarray, b_idx: np.ndarray, a_idx: np.ndarray,
+                    r_nl: np.ndarray, agg: np.ndarray, aggb: np.ndarray, wv: np.ndarray
+                    ) -> tuple:
     """The structured gain at ``u``, from the rows' derivatives to its factorization.
 
     The entries' derivatives (:func:`nonlinear_terms`), the block rows
@@ -847,7 +850,9 @@ def structured_gain(u: np.ndarray, dtv: np.ndarray, el_cols: np.ndarray, pw_el: 
     rows, the phase splits' entries by :func:`dense_entry_rows`) and the pieces of
     :func:`structured_factor`: what some twenty NumPy operations and five kernels did
     between them, in one call. ``keep_el``, ``own_col``: the kept entries' elements and
-    their elements' current columns.
+    their elements' current columns. ``r_nl``, ``agg``, ``aggb``, ``wv``: filled with
+    :func:`nonlinear_terms` at ``u``, which the first chord iteration on this gain takes
+    (:func:`chord_iterations`, ``fresh``).
 
     Returns:
         ``(d, ha, h0, h1, inv, d_b, d_a, d0_a, lm, kb, g_ab, x, ls, min_pivot)``.
@@ -856,19 +861,16 @@ def structured_gain(u: np.ndarray, dtv: np.ndarray, el_cols: np.ndarray, pw_el: 
         numpy.linalg.LinAlgError: as :func:`structured_factor`.
     """
     nu = u.shape[0]
-    ne = dtv.shape[0]
-    npw = pq_target.shape[0]
     nv = vm_target.shape[0]
     k2 = split_a.shape[0]
     n_ent = ent_row.shape[0]
     alpha = np.empty(n_ent, dtype=np.complex128)
     beta = np.empty(n_ent, dtype=np.complex128)
     gamma = np.empty(nv, dtype=np.complex128)
+    wv[:] = 0.0
     nonlinear_terms(u, np.dot(dtv, u), el_cols, pw_el, pw_row, pq_target, sc, split_a,
-                    split_b, split_k, sw, tv_vm, vm_target, vm_sc,
-                    np.empty(2 * npw + nv + 2 * k2), alpha, beta, gamma,
-                    np.empty(ne, dtype=np.complex128), np.empty(ne, dtype=np.complex128),
-                    np.zeros(nu, dtype=np.complex128))
+                    split_b, split_k, sw, tv_vm, vm_target, vm_sc, r_nl, alpha, beta, gamma,
+                    agg, aggb, wv)
     hb0 = np.zeros(n_blk_rows)
     hb1 = np.zeros(n_blk_rows)
     ha = np.zeros((n_blk_rows, 2 * a_cplx.shape[0]))
@@ -1594,6 +1596,10 @@ def structured_estimate(values: np.ndarray, sigmas: np.ndarray, v_start: np.ndar
     r_nl = np.empty(2 * npw + nv + 2 * k2)
     r_lin = np.empty(nl0)
     dx = np.empty(2 * nu)
+    ne = dtv.shape[0]
+    agg = np.empty(ne, dtype=np.complex128)
+    aggb = np.empty(ne, dtype=np.complex128)
+    wv = np.empty(nu, dtype=np.complex128)
     it = 1
     while True:
         (d, ha, h0, h1, inv, d_b, d_a, d0_a, lm, kb, g_ab, xs, ls,
@@ -1601,13 +1607,14 @@ def structured_estimate(values: np.ndarray, sigmas: np.ndarray, v_start: np.ndar
             x.view(np.complex128), dtv, el_cols, pw_el, pw_row, pq_target, sc, split_a,
             split_b, split_k, sw, tv_vm, vm_target, vm_sc, h_lin, ent_row, ent_el, ent_keep,
             ent_pos, own_col, ent_on_b, ent_a_col, keep_el, a_cplx, n_blk_rows, on_rows,
-            blk_of, nblk, rows_b, rows_a, b_idx, a_idx)
+            blk_of, nblk, rows_b, rows_a, b_idx, a_idx, r_nl, agg, aggb, wv)
         if min_pivot < 0.0 or (min_pivot < pivot_tol and it == 1):
             return none
         it, _step, status = chord_iterations(
             x, it, max_it, keep_pu, tol_pu, diverged_pu, memory, dtv, el_cols, pw_el, pw_row,
             pq_target, sc, split_a, split_b, split_k, sw, tv_vm, vm_target, vm_sc, h_lin,
-            z_lin, b_idx, a_idx, inv, kb, lm, g_ab, xs, ls, tv, r_nl, r_lin, dx)
+            z_lin, b_idx, a_idx, inv, kb, lm, g_ab, xs, ls, tv, r_nl, r_lin, dx, agg, aggb,
+            wv, True)
         if status == CHORD_CONVERGED:
             break
         if status != CHORD_REGAIN or it >= max_it:

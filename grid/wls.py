@@ -1328,7 +1328,7 @@ class WlsEstimator:
 
     def _structured_gain(self, part: _Partition, u: np.ndarray, snap: _Snapshot,
                          sc: np.ndarray, sw: np.ndarray, vm_sc: np.ndarray,
-                         h_lin: np.ndarray) -> _StructuredGain:
+                         h_lin: np.ndarray, terms: tuple[np.ndarray, ...]) -> _StructuredGain:
         """The structured gain at ``u`` (complex), in one compiled call.
 
         The dense rows are the phasor rows, the magnitude rows and the phase splits: these
@@ -1343,6 +1343,8 @@ class WlsEstimator:
             sw: the phase-split rows' whitening (P, Q per pair).
             vm_sc: the magnitude rows' whitening.
             h_lin: the phasor rows' whitened Jacobian.
+            terms: ``(r_nl, agg, aggb, wv)``, filled with the rows' terms at ``u`` (see
+                :func:`grid._wls_kernels.structured_gain`).
 
         Raises:
             numpy.linalg.LinAlgError: as :class:`_StructuredGain`.
@@ -1353,7 +1355,7 @@ class WlsEstimator:
             h_lin, self.ent_row, self.ent_el, part.ent_keep, part.ent_pos, part.own_col,
             part.ent_on_b, part.ent_a_col, part.keep_el, part.a_cplx, len(part.blk_rows),
             part.on_rows, part.blk_of, part.nblk, part.rows_b, part.rows_a, part.b_idx,
-            part.a_idx))
+            part.a_idx, *terms))
 
     def _solve_structured(self, snap: _Snapshot, x0: np.ndarray, weight: np.ndarray
                           ) -> _Solution | None:
@@ -1378,13 +1380,17 @@ class WlsEstimator:
         r_nl = np.empty(2 * npw + nv + 2 * k2)
         r_lin = np.empty(nl0)
         dx = np.empty(2 * self.nu)
+        ne = self.dtv.shape[0]
+        terms = (r_nl, np.empty(ne, dtype=complex), np.empty(ne, dtype=complex),
+                 np.empty(self.nu, dtype=complex))
         it = 1
         while True:
             # a gain at the start and again while the updates are large: once they are
             # small the rate is the structured gain's own (what it leaves out), which a
             # new gain at a nearby point would not change
             try:
-                fac = self._structured_gain(part, x.view(complex), snap, sc, sw, vm_sc, h_lin)
+                fac = self._structured_gain(part, x.view(complex), snap, sc, sw, vm_sc, h_lin,
+                                            terms)
             except np.linalg.LinAlgError:
                 return None
             if fac.min_pivot < opts.pivot_tolerance and it == 1:
@@ -1397,8 +1403,7 @@ class WlsEstimator:
                 self.pw_row_of_el, snap.pq_target, sc, self.split_a, self.split_b,
                 self.split_k, sw, self.tv_vm, snap.vm_target, vm_sc, h_lin, z_lin,
                 part.b_idx, part.a_idx, fac.inv, fac.kb, fac.lm, fac.g_ab, fac.x, fac.ls,
-                self.tv,
-                r_nl, r_lin, dx)
+                self.tv, r_nl, r_lin, dx, *terms[1:], True)
             if status == _wls_kernels.CHORD_CONVERGED:
                 break
             if status == _wls_kernels.CHORD_NOT_FINITE:
