@@ -1545,9 +1545,10 @@ def structured_estimate(values: np.ndarray, sigmas: np.ndarray, v_start: np.ndar
         values: the measurements' values, in the layout's order.
         sigmas: their sigmas.
         v_start: complex node voltages to start from.
-        lay: the estimator's layout arrays (see ``WlsEstimator._fused_args``).
+        lay: the estimator's layout arrays (see ``WlsEstimator._fused``).
         part: the all-rows partition's arrays.
-        ints: ``(n_meas, nu, sweeps, max_iterations, memory, n_blk_rows, nblk)``.
+        ints: ``(n_meas, nu, sweeps, max_iterations, memory, n_blk_rows, nblk,
+            covariance)``; ``covariance`` 0: no statistics (empty sigmas, ``lnr_row`` -1).
         reals: ``(kw_per_pu, keep_pu, tolerance_pu, diverged_pu, structural_sigma_pu,
             pivot_tolerance, omega_min)``.
 
@@ -1564,7 +1565,7 @@ def structured_estimate(values: np.ndarray, sigmas: np.ndarray, v_start: np.ndar
      ent_el, tv, row_meas) = lay
     (ent_keep, ent_pos, own_col, ent_on_b, ent_a_col, keep_el, a_cplx, on_rows, blk_of,
      rows_b, rows_a, b_idx, a_idx, blk_pos, dense_pos, tv_sq, tv_a, y_rows, b_inc) = part
-    n_meas, nu, sweeps, max_it, memory, n_blk_rows, nblk = ints
+    n_meas, nu, sweeps, max_it, memory, n_blk_rows, nblk, covariance = ints
     kw_per_pu, keep_pu, tol_pu, diverged_pu, sigma_s, pivot_tol, omega_min = reals
     empty = np.empty(0)
     no_v = np.empty(0, dtype=np.complex128)
@@ -1623,6 +1624,8 @@ def structured_estimate(values: np.ndarray, sigmas: np.ndarray, v_start: np.ndar
     r, objective = carried_residual(r_lin, r_nl, d, dx, npw, blk_pos, on_rows, blk_of, h0,
                                     h1, ha, b_idx, a_idx)
     v = np.dot(tv, x.view(np.complex128))
+    if not covariance:
+        return FUSED_DONE, x, it, objective, v, empty, empty, -1.0, -1
     svm, sva, lnr, lnr_row = structured_statistics(
         v, y_rows, b_inc, kb, xs, inv, tv_sq, tv_a, ls, lm, d_b, d_a, d0_a, h0, h1, blk_of,
         on_rows, ha, dense_pos, blk_pos, r, weight, row_meas, omega_min)

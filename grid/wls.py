@@ -1458,11 +1458,11 @@ class WlsEstimator:
     def _fused(self) -> tuple[tuple, tuple, tuple, tuple] | None:
         """What :func:`~grid._wls_kernels.structured_estimate` takes that the layout fixes.
 
-        None where that path does not apply: another gain, no covariances, or no
-        structured gain for the full set of rows.
+        None where that path does not apply: another gain, or no structured gain for the
+        full set of rows.
         """
         opts = self.options
-        if opts.gain != "structured" or not opts.covariance:
+        if opts.gain != "structured":
             return None
         part = self._partition(np.ones(self.n_rows - self.n_lin_rows))
         if part is None:
@@ -1478,7 +1478,7 @@ class WlsEstimator:
                  part.rows_a, part.b_idx, part.a_idx, part.blk_pos, part.dense_pos,
                  part.tv_sq, part.tv_a, part.y_rows, part.b_inc)
         ints = (int(self.n_meas), int(self.nu), _START_SWEEPS, int(opts.max_iterations),
-                _ANDERSON_MEMORY, len(part.blk_rows), int(part.nblk))
+                _ANDERSON_MEMORY, len(part.blk_rows), int(part.nblk), int(opts.covariance))
         reals = (float(KW_PER_PU), _STRUCTURED_KEEP_PU, float(opts.tolerance_pu), _DIVERGED_PU,
                  float(opts.structural_sigma_pu), float(opts.pivot_tolerance),
                  float(opts.omega_min))
@@ -1516,7 +1516,9 @@ class WlsEstimator:
         thr = _chi2_threshold(dof, self.options.chi2_confidence)
         sol = _Solution(u=x, iterations=int(it), objective=float(objective), dof=dof,
                         factor=None, h=None, r=None)
-        stats = {"v": v, "svm": svm, "sva": sva, "lnr": float(lnr) if row >= 0 else None,
+        cov = self.options.covariance
+        stats = {"v": v, "svm": svm if cov else None, "sva": sva if cov else None,
+                 "lnr": float(lnr) if row >= 0 else None,
                  "lnr_meas": int(self.row_meas[row]) if row >= 0 else -1, "threshold": thr,
                  "chi2_passed": bool(objective <= thr)}
         return sol, stats

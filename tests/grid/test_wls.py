@@ -392,30 +392,33 @@ def _block(ms: Sequence[Measurement]):
                                        np.array([s for m in ms for s in m.sigmas]))
 
 
-@pytest.mark.parametrize(("scenario", "seed", "tamper", "start", "removes"), [
-    ("1", 0, None, False, False), ("2", 1, None, False, False),
-    ("1", 2, "bad-pmu", False, True), ("1", 3, None, True, False)],
-    ids=["s1", "s2", "bad-pmu", "from-a-start"])
+@pytest.mark.parametrize(("scenario", "seed", "tamper", "start", "covariance", "removes"), [
+    ("1", 0, None, False, True, False), ("2", 1, None, False, True, False),
+    ("1", 2, "bad-pmu", False, True, True), ("1", 3, None, True, True, False),
+    ("1", 2, "bad-pmu", False, False, False)],
+    ids=["s1", "s2", "bad-pmu", "from-a-start", "no-covariance"])
 def test_the_fused_kernel_gives_the_general_paths_answer_to_the_bit(
-        ieee123, truth123, scenario, seed, tamper, start, removes):
+        ieee123, truth123, scenario, seed, tamper, start, covariance, removes):
     """A snapshot in block form takes one compiled call (structured_estimate); the same
     snapshot as a list takes the estimator's general path: the same answer, bit for bit,
-    with the bad-data loop going on from the fused solution where chi-square fails."""
+    with the bad-data loop going on from the fused solution where chi-square fails (and
+    without covariances, no sigmas and no bad data removed, as on the general path)."""
     plan = make_plan(ieee123, load_scenario(scenario))
     ms = snapshot(plan, truth123, 2, np.random.default_rng(seed))
     if tamper == "bad-pmu":
         ms = _bad_pmu(ms)
     block = _block(ms)
-    est = WlsEstimator(ieee123, ms)
+    est = WlsEstimator(ieee123, ms, wls.WlsOptions(covariance=covariance))
     v0 = truth123.voltages_pu[1] if start else None
     fused = est._estimate_fused(block, v0)
     assert fused is not None and est._estimate_fused(ms, v0) is None
-    assert fused[1]["chi2_passed"] is not removes
+    assert fused[1]["chi2_passed"] is not (tamper == "bad-pmu")
     a, b = est.estimate(ms, v0).to_json(), est.estimate(block, v0).to_json()
     a.pop("elapsed_ms")
     b.pop("elapsed_ms")
     assert a == b
     assert bool(b["wls"]["bad_data_removed"]) is removes
+    assert (b["voltages"][0]["sigma_vm_pu"] is not None) is covariance
 
 
 @pytest.mark.parametrize("sigma", [0.0, float("nan")])
