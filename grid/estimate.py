@@ -306,11 +306,14 @@ def _templates(feeder: Feeder) -> _Templates:
 def warm_json(feeder: Feeder) -> None:
     """Load (the first time: compile, some seconds) the node-list writer for a feeder.
 
-    With and without sigmas, so that a server's first answers do not wait for it.
+    With and without sigmas, writable and read-only (a P2N2 answer's calibrated sigmas),
+    so that a server's first answers do not wait for it.
     """
     n = feeder.n_nodes
     ones = np.ones(n)
-    for sigmas in (None, np.full(n, 1e-3)):
+    fixed = np.full(n, 1e-3)
+    fixed.setflags(write=False)
+    for sigmas in (None, np.full(n, 1e-3), fixed):
         Estimate(feeder=feeder, v_pu=None, method="p2n2", polar=(ones, ones),  # type: ignore[arg-type]
                  sigma_vm_pu=sigmas, sigma_va_deg=sigmas).to_json_bytes()
 

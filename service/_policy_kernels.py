@@ -81,6 +81,13 @@ def agreement(vm_f: np.ndarray, va_f: np.ndarray, svm_f: np.ndarray, sva_f: np.n
 
 
 def warm() -> None:
-    """Load (or compile) the kernel now rather than on the first ``auto`` answer."""
+    """Load (or compile) the kernel now rather than on the first ``auto`` answer.
+
+    Also with P2N2's sigmas read-only, as an answer's calibrated ones are: a form no
+    warm-up made was compiled by the first ``auto`` request of a fresh install (1.9 s).
+    """
     one = np.ones(1)
+    fixed = np.ones(1)
+    fixed.setflags(write=False)
     agreement(one, one, one, one, one, one, one, one, 0.5, np.empty((4, 1)))
+    agreement(one, one, fixed, fixed, one, one, one, one, 0.5, np.empty((4, 1)))

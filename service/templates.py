@@ -83,7 +83,10 @@ class SnapshotTemplates:
         self._last_miss_runs = -1
         self._last_learn_s = -1e9
         one = np.frombuffer(b"{", dtype=np.uint8)  # read-only, as a body's bytes are
-        _values_of(one, one, np.array([0, 1]), _IS_NUMBER, np.zeros(0), 0, 0)  # loaded now
+        # loaded now, in both forms a read calls it (a compiled form a call's types ask for
+        # and no warm-up made was compiled by the first request of a fresh install: 1.6 s)
+        _values_of(one, one, np.array([0, 1]), _IS_NUMBER, np.zeros(0), 0, 0)
+        _values_of(one, one, np.array([0, 1]), _IS_NUMBER, np.zeros(0))
         none = np.zeros(0, dtype=np.intp)
         _checked_block(np.zeros(0), none, none, none, none)
 

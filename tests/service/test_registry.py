@@ -139,3 +139,48 @@ def test_feeder_detail_describes_the_plan(client: TestClient) -> None:
     assert plan["load-S1a"]["load"] == "S1a" and plan["load-S1a"]["source"] == "pseudo"
     assert plan["load-S1a"]["rel_sigma"] == pytest.approx(0.1)
     assert d["model"]["arch"] == "p2n2" and d["scenario"] == "scenario-1"
+
+
+_FIRST_REQUESTS = """
+import json, sys
+from fastapi.testclient import TestClient
+from numba.core.registry import CPUDispatcher
+from service.app import create_app
+from service.settings import Settings
+
+def forms():
+    return {f"{name}.{k}": len(v.signatures) for name, m in list(sys.modules.items())
+            if name.split(".")[0] in ("grid", "service")
+            for k, v in vars(m).items() if isinstance(v, CPUDispatcher)}
+
+body = open(sys.argv[2], "rb").read()
+with TestClient(create_app(Settings(models_dir=sys.argv[1]))) as c:
+    before = forms()
+    for method in ("p2n2", "wls", "auto", "p2n2", "auto"):
+        r = c.post(f"/v1/feeders/ieee123/estimate?method={method}", content=body,
+                   headers={"content-type": "application/json"})
+        assert r.status_code == 200, r.text
+    after = forms()
+print(json.dumps({"kernels": len(after),
+                  "new": {k: [before.get(k, 0), n] for k, n in after.items()
+                          if n != before.get(k, 0)}}))
+"""
+
+
+def test_a_started_server_compiles_nothing_for_its_first_answers(real_models: Path) -> None:
+    """Every compiled kernel a P2N2, WLS or ``auto`` answer calls was loaded at start-up in
+    the types that answer calls it with: a form no warm-up made was compiled (on a fresh
+    install: 1.6-2.1 s) by the first request that asked for it. In a process of its own,
+    so that no other test has loaded a form already."""
+    import subprocess
+    import sys
+
+    from tests.conftest import ROOT
+
+    out = subprocess.run(
+        [sys.executable, "-c", _FIRST_REQUESTS, str(real_models),
+         str(ROOT / "examples" / "snapshot-scenario1.json")],
+        cwd=ROOT, capture_output=True, text=True, timeout=600, check=True)
+    got = json.loads(out.stdout.strip().splitlines()[-1])
+    assert got["kernels"] > 20
+    assert got["new"] == {}
