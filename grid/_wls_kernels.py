@@ -1539,7 +1539,8 @@ def structured_estimate(values: np.ndarray, sigmas: np.ndarray, v_start: np.ndar
     :func:`structured_gain` and :func:`chord_iterations` until they converge,
     :func:`carried_residual` and :func:`structured_statistics`. What their Python calls
     cost between them (the snapshot's arrays, the gain's fourteen pieces boxed twice, some
-    forty attribute reads) was a fifth of an estimate (``dsse bench --only wls``).
+    forty attribute reads) was a fifth of an estimate (IEEE 123, timed side by side in one
+    process; ``dsse bench --only wls`` times the estimate).
 
     Args:
         values: the measurements' values, in the layout's order.
