@@ -849,7 +849,9 @@ def structured_gain(u: np.ndarray, dtv: np.ndarray, el_cols: np.ndarray, pw_el: 
     (:func:`gain_rows`), the dense rows ``D`` (the phasor rows ``h_lin``, the magnitude
     rows, the phase splits' entries by :func:`dense_entry_rows`) and the pieces of
     :func:`structured_factor`: what some twenty NumPy operations and five kernels did
-    between them, in one call. ``keep_el``, ``own_col``: the kept entries' elements and
+    between them, in one call. The dense rows are near-exact (``structural_sigma_pu``), so
+    their couplings to other loads' currents, small in themselves, are not small against
+    the other rows. ``keep_el``, ``own_col``: the kept entries' elements and
     their elements' current columns. ``r_nl``, ``agg``, ``aggb``, ``wv``: filled with
     :func:`nonlinear_terms` at ``u``, which the first chord iteration on this gain takes
     (:func:`chord_iterations`, ``fresh``).
@@ -1521,6 +1523,69 @@ def selected_inverse(l_ptr: np.ndarray, l_idx: np.ndarray, l_val: np.ndarray,
     return z, missing
 
 
+# --- Gauss-Newton on the structured gain ---------------------------------------------------
+
+CHORD_DOUBT = 5  # a load block not positive definite, or a small first pivot
+
+
+@njit(cache=True, nogil=True)
+def structured_iterations(x: np.ndarray, max_it: int, keep_pu: float, tol_pu: float,
+                          diverged_pu: float, memory: int, pivot_tol: float,
+                          dtv: np.ndarray, el_cols: np.ndarray, pw_el: np.ndarray,
+                          pw_row: np.ndarray, pq_target: np.ndarray, sc: np.ndarray,
+                          split_a: np.ndarray, split_b: np.ndarray, split_k: np.ndarray,
+                          sw: np.ndarray, tv_vm: np.ndarray, vm_target: np.ndarray,
+                          vm_sc: np.ndarray, h_lin: np.ndarray, z_lin: np.ndarray,
+                          ent_row: np.ndarray, ent_el: np.ndarray, tv: np.ndarray,
+                          part: tuple, n_blk_rows: int, nblk: int, r_nl: np.ndarray,
+                          r_lin: np.ndarray, dx: np.ndarray) -> tuple:
+    """Gauss-Newton from ``x`` (in place) on structured gains, until it converges.
+
+    A gain (:func:`structured_gain`) at the start and again while the updates are large
+    (:func:`chord_iterations` stops above ``keep_pu``): once they are small the rate is
+    the structured gain's own (what it leaves out), which a new gain at a nearby point
+    would not change. ``part``: the partition's arrays as
+    :func:`structured_estimate` takes them. ``r_nl``, ``r_lin``, ``dx``: as
+    :func:`chord_iterations` leaves them.
+
+    Returns:
+        ``(status, iteration, step, *gain)``: a ``CHORD_*`` status (``CHORD_DOUBT``
+        where a load block is not positive definite or the first gain's smallest scaled
+        pivot is below ``pivot_tol``: the exact gain decides; ``CHORD_EXHAUSTED`` once
+        ``max_it`` is reached) and the last gain's pieces (see :func:`structured_gain`).
+
+    Raises:
+        numpy.linalg.LinAlgError: as :func:`structured_factor`.
+    """
+    (ent_keep, ent_pos, own_col, ent_on_b, ent_a_col, keep_el, a_cplx, on_rows, blk_of,
+     rows_b, rows_a, b_idx, a_idx) = part[:13]
+    ne = dtv.shape[0]
+    agg = np.empty(ne, dtype=np.complex128)
+    aggb = np.empty(ne, dtype=np.complex128)
+    wv = np.empty(dtv.shape[1], dtype=np.complex128)
+    it = 1
+    while True:
+        gain = structured_gain(
+            x.view(np.complex128), dtv, el_cols, pw_el, pw_row, pq_target, sc, split_a,
+            split_b, split_k, sw, tv_vm, vm_target, vm_sc, h_lin, ent_row, ent_el, ent_keep,
+            ent_pos, own_col, ent_on_b, ent_a_col, keep_el, a_cplx, n_blk_rows, on_rows,
+            blk_of, nblk, rows_b, rows_a, b_idx, a_idx, r_nl, agg, aggb, wv)
+        inv, lm, kb, g_ab, xs, ls, min_pivot = (gain[4], gain[8], gain[9], gain[10],
+                                                gain[11], gain[12], gain[13])
+        if min_pivot < 0.0 or (min_pivot < pivot_tol and it == 1):
+            return (CHORD_DOUBT, it, np.inf) + gain  # noqa: RUF005 (Numba's tuple sum)
+        it, step, status = chord_iterations(
+            x, it, max_it, keep_pu, tol_pu, diverged_pu, memory, dtv, el_cols, pw_el, pw_row,
+            pq_target, sc, split_a, split_b, split_k, sw, tv_vm, vm_target, vm_sc, h_lin,
+            z_lin, b_idx, a_idx, inv, kb, lm, g_ab, xs, ls, tv, r_nl, r_lin, dx, agg, aggb,
+            wv, True)
+        if status == CHORD_REGAIN and it >= max_it:
+            status = CHORD_EXHAUSTED
+        if status != CHORD_REGAIN:
+            return (status, it, step) + gain  # noqa: RUF005
+        it += 1
+
+
 # --- one estimate in one call -----------------------------------------------------------------
 
 FUSED_DONE = 0
@@ -1564,8 +1629,8 @@ def structured_estimate(values: np.ndarray, sigmas: np.ndarray, v_start: np.ndar
     (lin_meas, power_meas, vm_meas, value_slots, sigma_slots, src, pw_row, pw_count, pw_el,
      el_from, el_to, el_cols, dtv_pw, lin_u, dtv, split_a, split_b, split_k, tv_vm, ent_row,
      ent_el, tv, row_meas) = lay
-    (ent_keep, ent_pos, own_col, ent_on_b, ent_a_col, keep_el, a_cplx, on_rows, blk_of,
-     rows_b, rows_a, b_idx, a_idx, blk_pos, dense_pos, tv_sq, tv_a, y_rows, b_inc) = part
+    on_rows, blk_of, b_idx, a_idx = part[7], part[8], part[11], part[12]
+    blk_pos, dense_pos, tv_sq, tv_a, y_rows, b_inc = part[13:]
     n_meas, nu, sweeps, max_it, memory, n_blk_rows, nblk, covariance = ints
     kw_per_pu, keep_pu, tol_pu, diverged_pu, sigma_s, pivot_tol, omega_min = reals
     empty = np.empty(0)
@@ -1598,30 +1663,13 @@ def structured_estimate(values: np.ndarray, sigmas: np.ndarray, v_start: np.ndar
     r_nl = np.empty(2 * npw + nv + 2 * k2)
     r_lin = np.empty(nl0)
     dx = np.empty(2 * nu)
-    ne = dtv.shape[0]
-    agg = np.empty(ne, dtype=np.complex128)
-    aggb = np.empty(ne, dtype=np.complex128)
-    wv = np.empty(nu, dtype=np.complex128)
-    it = 1
-    while True:
-        (d, ha, h0, h1, inv, d_b, d_a, d0_a, lm, kb, g_ab, xs, ls,
-         min_pivot) = structured_gain(
-            x.view(np.complex128), dtv, el_cols, pw_el, pw_row, pq_target, sc, split_a,
-            split_b, split_k, sw, tv_vm, vm_target, vm_sc, h_lin, ent_row, ent_el, ent_keep,
-            ent_pos, own_col, ent_on_b, ent_a_col, keep_el, a_cplx, n_blk_rows, on_rows,
-            blk_of, nblk, rows_b, rows_a, b_idx, a_idx, r_nl, agg, aggb, wv)
-        if min_pivot < 0.0 or (min_pivot < pivot_tol and it == 1):
-            return none
-        it, _step, status = chord_iterations(
-            x, it, max_it, keep_pu, tol_pu, diverged_pu, memory, dtv, el_cols, pw_el, pw_row,
-            pq_target, sc, split_a, split_b, split_k, sw, tv_vm, vm_target, vm_sc, h_lin,
-            z_lin, b_idx, a_idx, inv, kb, lm, g_ab, xs, ls, tv, r_nl, r_lin, dx, agg, aggb,
-            wv, True)
-        if status == CHORD_CONVERGED:
-            break
-        if status != CHORD_REGAIN or it >= max_it:
-            return none  # not finite, diverged, not converged: the Python path says which
-        it += 1
+    (status, it, _step, d, ha, h0, h1, inv, d_b, d_a, d0_a, lm, kb, _g_ab, xs, ls,
+     _pivot) = structured_iterations(
+        x, max_it, keep_pu, tol_pu, diverged_pu, memory, pivot_tol, dtv, el_cols, pw_el,
+        pw_row, pq_target, sc, split_a, split_b, split_k, sw, tv_vm, vm_target, vm_sc, h_lin,
+        z_lin, ent_row, ent_el, tv, part, n_blk_rows, nblk, r_nl, r_lin, dx)
+    if status != CHORD_CONVERGED:
+        return none  # doubt, not finite, diverged, not converged: the Python path says which
     r, objective = carried_residual(r_lin, r_nl, d, dx, npw, blk_pos, on_rows, blk_of, h0,
                                     h1, ha, b_idx, a_idx)
     v = np.dot(tv, x.view(np.complex128))

@@ -641,6 +641,18 @@ class _Partition:
     dense_pos: np.ndarray  # each of rows_b, then rows_a: its place among all rows (-1: none)
     blk_pos: np.ndarray  # each block row's place among all rows
 
+    @cached_property
+    def arrays(self) -> tuple[Any, ...]:
+        """The arrays the compiled kernels take, in their order.
+
+        As :func:`grid._wls_kernels.structured_iterations` and ``structured_estimate``
+        unpack them.
+        """
+        return (self.ent_keep, self.ent_pos, self.own_col, self.ent_on_b, self.ent_a_col,
+                self.keep_el, self.a_cplx, self.on_rows, self.blk_of, self.rows_b,
+                self.rows_a, self.b_idx, self.a_idx, self.blk_pos, self.dense_pos,
+                self.tv_sq, self.tv_a, self.y_rows, self.b_inc)
+
 
 class _StructuredGain:
     """A Gauss-Newton gain with the feeder's structure, factorized in small pieces.
@@ -1326,37 +1338,6 @@ class WlsEstimator:
         self._partitions[key] = part
         return part
 
-    def _structured_gain(self, part: _Partition, u: np.ndarray, snap: _Snapshot,
-                         sc: np.ndarray, sw: np.ndarray, vm_sc: np.ndarray,
-                         h_lin: np.ndarray, terms: tuple[np.ndarray, ...]) -> _StructuredGain:
-        """The structured gain at ``u`` (complex), in one compiled call.
-
-        The dense rows are the phasor rows, the magnitude rows and the phase splits: these
-        are near-exact (``structural_sigma_pu``), so their couplings to other loads'
-        currents, small in themselves, are not small against the other rows.
-
-        Args:
-            part: the b/a split of the active rows.
-            u: the reduced state (complex).
-            snap: the snapshot's targets.
-            sc: the power rows' whitening (P, Q per measurement).
-            sw: the phase-split rows' whitening (P, Q per pair).
-            vm_sc: the magnitude rows' whitening.
-            h_lin: the phasor rows' whitened Jacobian.
-            terms: ``(r_nl, agg, aggb, wv)``, filled with the rows' terms at ``u`` (see
-                :func:`grid._wls_kernels.structured_gain`).
-
-        Raises:
-            numpy.linalg.LinAlgError: as :class:`_StructuredGain`.
-        """
-        return _StructuredGain(part, _wls_kernels.structured_gain(
-            u, self.dtv, self.el_cols, self.pw_el, self.pw_row_of_el, snap.pq_target, sc,
-            self.split_a, self.split_b, self.split_k, sw, self.tv_vm, snap.vm_target, vm_sc,
-            h_lin, self.ent_row, self.ent_el, part.ent_keep, part.ent_pos, part.own_col,
-            part.ent_on_b, part.ent_a_col, part.keep_el, part.a_cplx, len(part.blk_rows),
-            part.on_rows, part.blk_of, part.nblk, part.rows_b, part.rows_a, part.b_idx,
-            part.a_idx, *terms))
-
     def _solve_structured(self, snap: _Snapshot, x0: np.ndarray, weight: np.ndarray
                           ) -> _Solution | None:
         """Gauss-Newton with the exact gradient and the structured chord gain.
@@ -1380,39 +1361,25 @@ class WlsEstimator:
         r_nl = np.empty(2 * npw + nv + 2 * k2)
         r_lin = np.empty(nl0)
         dx = np.empty(2 * self.nu)
-        ne = self.dtv.shape[0]
-        terms = (r_nl, np.empty(ne, dtype=complex), np.empty(ne, dtype=complex),
-                 np.empty(self.nu, dtype=complex))
-        it = 1
-        while True:
-            # a gain at the start and again while the updates are large: once they are
-            # small the rate is the structured gain's own (what it leaves out), which a
-            # new gain at a nearby point would not change
-            try:
-                fac = self._structured_gain(part, x.view(complex), snap, sc, sw, vm_sc, h_lin,
-                                            terms)
-            except np.linalg.LinAlgError:
-                return None
-            if fac.min_pivot < opts.pivot_tolerance and it == 1:
-                return None
-            # the iterations on this gain, compiled: what their NumPy calls cost was most
-            # of a snapshot's time (dsse bench --only wls)
-            it, step, status = _wls_kernels.chord_iterations(
-                x, it, opts.max_iterations, _STRUCTURED_KEEP_PU, opts.tolerance_pu,
-                _DIVERGED_PU, _ANDERSON_MEMORY, self.dtv, self.el_cols, self.pw_el,
+        # the gains and the iterations on them, compiled: what their NumPy calls cost was
+        # most of a snapshot's time (dsse bench --only wls)
+        try:
+            status, it, step, *gain = _wls_kernels.structured_iterations(
+                x, opts.max_iterations, _STRUCTURED_KEEP_PU, opts.tolerance_pu, _DIVERGED_PU,
+                _ANDERSON_MEMORY, opts.pivot_tolerance, self.dtv, self.el_cols, self.pw_el,
                 self.pw_row_of_el, snap.pq_target, sc, self.split_a, self.split_b,
                 self.split_k, sw, self.tv_vm, snap.vm_target, vm_sc, h_lin, z_lin,
-                part.b_idx, part.a_idx, fac.inv, fac.kb, fac.lm, fac.g_ab, fac.x, fac.ls,
-                self.tv, r_nl, r_lin, dx, *terms[1:], True)
-            if status == _wls_kernels.CHORD_CONVERGED:
-                break
-            if status == _wls_kernels.CHORD_NOT_FINITE:
-                return None
-            if status == _wls_kernels.CHORD_DIVERGED:
-                raise _diverged(it, step)
-            if status == _wls_kernels.CHORD_EXHAUSTED or it >= opts.max_iterations:
-                raise _not_converged(opts, step)
-            it += 1  # CHORD_REGAIN
+                self.ent_row, self.ent_el, self.tv, part.arrays, len(part.blk_rows),
+                part.nblk, r_nl, r_lin, dx)
+        except np.linalg.LinAlgError:
+            return None
+        if status in (_wls_kernels.CHORD_DOUBT, _wls_kernels.CHORD_NOT_FINITE):
+            return None
+        if status == _wls_kernels.CHORD_DIVERGED:
+            raise _diverged(it, step)
+        if status == _wls_kernels.CHORD_EXHAUSTED:
+            raise _not_converged(opts, step)
+        fac = _StructuredGain(part, tuple(gain))
         # the last update is small: the residual carried over linearly
         r, objective = _wls_kernels.carried_residual(
             r_lin, r_nl, fac.d, dx, npw, part.blk_pos, part.on_rows, part.blk_of, fac.h0,
@@ -1473,10 +1440,7 @@ class WlsEstimator:
                net.el_from, net.el_to, self.el_cols, self.dtv_pw, self.lin_u, self.dtv,
                self.split_a, self.split_b, self.split_k, self.tv_vm, self.ent_row,
                self.ent_el, self.tv, self.row_meas)
-        parts = (part.ent_keep, part.ent_pos, part.own_col, part.ent_on_b, part.ent_a_col,
-                 part.keep_el, part.a_cplx, part.on_rows, part.blk_of, part.rows_b,
-                 part.rows_a, part.b_idx, part.a_idx, part.blk_pos, part.dense_pos,
-                 part.tv_sq, part.tv_a, part.y_rows, part.b_inc)
+        parts = part.arrays
         ints = (int(self.n_meas), int(self.nu), _START_SWEEPS, int(opts.max_iterations),
                 _ANDERSON_MEMORY, len(part.blk_rows), int(part.nblk), int(opts.covariance))
         reals = (float(KW_PER_PU), _STRUCTURED_KEEP_PU, float(opts.tolerance_pu), _DIVERGED_PU,
