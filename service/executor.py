@@ -20,7 +20,9 @@ when the feeder's latest estimate took under :data:`INLINE_MAX_S`, counted again
 same bound (``inline``; ``DSSE_ESTIMATE_INLINE``). Two workers on 2 cores served
 ``auto`` on IEEE 123 at 16 connections at 843-858 against 708-755 req/s with 2.24-2.34
 against 2.49-2.57 ms of CPU a request (``dsse bench --only load``:
-``load_auto_rps_c16_workers2`` and ``..._other_inline``).
+``load_auto_rps_c16_workers2`` and ``..._other_inline``). Since WLS estimates a snapshot
+in one compiled call (one hand-over of the GIL an estimate) the two are within the host's
+noise (``load_workers2_vs_other_inline`` 0.94-1.19 in three full runs).
 
 The work and its inputs are what they would be on any thread, so the answer for a
 snapshot does not depend on the load.
