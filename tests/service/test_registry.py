@@ -142,7 +142,7 @@ def test_feeder_detail_describes_the_plan(client: TestClient) -> None:
 
 
 _FIRST_REQUESTS = """
-import json, sys
+import json, os, sys
 from fastapi.testclient import TestClient
 from numba.core.registry import CPUDispatcher
 from service.app import create_app
@@ -163,7 +163,10 @@ with TestClient(create_app(Settings(models_dir=sys.argv[1]))) as c:
     after = forms()
 print(json.dumps({"kernels": len(after),
                   "new": {k: [before.get(k, 0), n] for k, n in after.items()
-                          if n != before.get(k, 0)}}))
+                          if n != before.get(k, 0)}}), flush=True)
+# the check is done: leave without the interpreter's teardown, which once (1 fresh-clone
+# run in 5) ended this script with status 120 after its answer was printed
+os._exit(0)
 """
 
 
@@ -180,7 +183,8 @@ def test_a_started_server_compiles_nothing_for_its_first_answers(real_models: Pa
     out = subprocess.run(
         [sys.executable, "-c", _FIRST_REQUESTS, str(real_models),
          str(ROOT / "examples" / "snapshot-scenario1.json")],
-        cwd=ROOT, capture_output=True, text=True, timeout=600, check=True)
+        cwd=ROOT, capture_output=True, text=True, timeout=600, check=False)
+    assert out.returncode == 0, out.stderr[-4000:]
     got = json.loads(out.stdout.strip().splitlines()[-1])
     assert got["kernels"] > 20
     assert got["new"] == {}
