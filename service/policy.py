@@ -37,7 +37,7 @@ exactly what single calls answer.
 from __future__ import annotations
 
 import time
-from collections.abc import Sequence
+from collections.abc import Awaitable, Callable, Sequence
 from dataclasses import dataclass
 from typing import Literal, Protocol, get_args
 
@@ -146,6 +146,55 @@ async def estimate_p2n2(feeder: Feeder, model: NeuralModel | None,
     if isinstance(out, Estimate):
         out.reason = "P2N2 (requested)"
     (out,) = _named(_timed([out], t0))
+    if isinstance(out, DsseError):
+        raise out
+    return out
+
+
+async def estimate_auto(feeder: Feeder, model: NeuralModel, measurements: Sequence[Measurement],
+                        wls: Callable[[np.ndarray | None], Awaitable[Estimate]]) -> Estimate:
+    """``estimate(..., "auto")`` for the event loop, WLS run by ``wls``: the same answer.
+
+    P2N2's inference is awaited from the model's batcher, stacked with concurrent
+    requests' (P2N2's and ``auto``'s); ``wls(start)`` runs :func:`auto_wls` wherever the
+    caller puts it (a worker process, a pool thread, a turn of the loop) from P2N2's
+    estimate, or from a flat start (None) where P2N2 could not answer. Then the policy
+    chooses, as :func:`estimate` does. ``elapsed_ms`` is the whole, waits included.
+
+    Args:
+        feeder: the feeder.
+        model: its P2N2 model.
+        measurements: the snapshot, parsed.
+        wls: runs ``auto_wls(feeder, measurements, start)``; the errors it raises on
+            purpose (a :class:`~grid.errors.DsseError`) are WLS's outcome, any other
+            (a full queue) the request's.
+
+    Raises:
+        InvalidMeasurement: measurements the model cannot use.
+        DsseError: neither estimator could answer.
+    """
+    t0 = time.perf_counter()
+    model.check(measurements, allow_unknown=True)
+    (fast,) = await model.estimate_many_async([measurements])
+    w: Outcome
+    try:
+        w = await wls(fast.v_pu if isinstance(fast, Estimate) else None)
+    except DsseError as exc:
+        w = exc
+    (out,) = _named(_timed([_choose(fast, w)], t0))
+    if isinstance(out, DsseError):
+        raise out
+    return out
+
+
+def auto_wls(feeder: Feeder, measurements: Sequence[Measurement],
+             start: np.ndarray | None) -> Estimate:
+    """``auto``'s WLS from P2N2's estimate ``start`` (None: a flat start), before the choice.
+
+    Raises:
+        DsseError: what WLS raises (not observable, no convergence, bad data it refuses).
+    """
+    (out,) = _wls_many(feeder, [measurements], [start])
     if isinstance(out, DsseError):
         raise out
     return out

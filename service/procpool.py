@@ -15,9 +15,11 @@ loaded once at start-up): the event loop keeps the server's lock to itself.
 A job crosses as small, plain data: the feeder's name, the method, and the snapshot as
 its layout (a token, with the layout's pickled bytes the first time a worker is sent it, so
 that each worker keeps one object per layout and its per-layout caches hold) and its two
-rows of numbers. The answer comes back as the estimate's fields (the parent puts its own
-feeder back) or the error's class and fields. The code and inputs are those a thread would
-run, so the answer is the same.
+rows of numbers; for ``auto``, whose P2N2 part the server runs on its event loop (stacked
+with concurrent requests' inferences), the job is auto's WLS from P2N2's estimate
+(:data:`AUTO_WLS`, with that start). The answer comes back as the estimate's fields (the
+parent puts its own feeder back) or the error's class and fields. The code and inputs are
+those a thread would run, so the answer is the same.
 
 Each worker has a pipe of its own: the server writes a job to it from the thread that
 submits it, and one thread a worker reads its answers, in the order it was sent them.
@@ -45,6 +47,8 @@ from multiprocessing.connection import Connection
 from pathlib import Path
 from typing import Any
 
+import numpy as np
+
 from grid.errors import DsseError
 from grid.estimate import Estimate
 from grid.measurements import Measurement, MeasurementBlock, MeasurementLayout
@@ -54,6 +58,8 @@ from service.errors import ApiError
 
 _REGISTRY: Any = None
 _LAYOUTS: dict[int, MeasurementLayout] = {}
+AUTO_WLS = "auto-wls"
+"""The method of a job that is ``auto``'s WLS half (:func:`service.policy.auto_wls`)."""
 
 
 def _init_worker(models_dir: str, max_measurements: int, onnx_threads: int) -> None:
@@ -70,7 +76,8 @@ def _init_worker(models_dir: str, max_measurements: int, onnx_threads: int) -> N
     gc.freeze()
 
 
-def _estimate_job(feeder: str, method: str, payload: tuple[Any, ...]) -> tuple[str, Any]:
+def _estimate_job(feeder: str, method: str, payload: tuple[Any, ...],
+                  start: np.ndarray | None = None) -> tuple[str, Any]:
     """Estimate one snapshot in the worker: ("ok", estimate fields) or ("error", ...)."""
     from service import policy
 
@@ -84,7 +91,10 @@ def _estimate_job(feeder: str, method: str, payload: tuple[Any, ...]) -> tuple[s
     else:
         measurements = payload[1]
     try:
-        est = policy.estimate(entry.feeder, entry.model, measurements, method)
+        if method == AUTO_WLS:
+            est = policy.auto_wls(entry.feeder, measurements, start)
+        else:
+            est = policy.estimate(entry.feeder, entry.model, measurements, method)
     except DsseError as exc:
         return "error", (type(exc), exc.args, exc.__dict__)
     return "ok", {k: v for k, v in est.__dict__.items() if k != "feeder"}
@@ -178,14 +188,15 @@ class _Worker:
         return len(self._jobs) + len(self._backlog)
 
     def give(self, out: Future[Any], feeder_obj: Any, job: tuple[Any, ...]) -> bool:
-        """Take one job (``job[2]`` its payload); False where the worker has died."""
+        """Take one job (``job[2]`` its payload, ``job[3]`` its start); False if the worker died."""
         with self._lock:
             if not self.alive:
                 return False
             payload = job[2]
             if payload[0] == "block":  # ("block", token, layout bytes, values, sigmas)
                 if payload[1] in self._sent_layouts:
-                    job = (job[0], job[1], (payload[0], payload[1], None, *payload[3:]))
+                    job = (job[0], job[1], (payload[0], payload[1], None, *payload[3:]),
+                           *job[3:])
                 else:
                     self._sent_layouts.add(payload[1])
             data = pickle.dumps(job, pickle.HIGHEST_PROTOCOL)
@@ -314,13 +325,13 @@ class ProcessEstimates:
             w.stop()
 
     def estimate(self, feeder: str, feeder_obj: Any, measurements: Sequence[Measurement],
-                 method: str) -> Estimate:
+                 method: str, start: np.ndarray | None = None) -> Estimate:
         """:meth:`submit`, waited for."""
-        return self.submit(feeder, feeder_obj, measurements, method).result()
+        return self.submit(feeder, feeder_obj, measurements, method, start).result()
 
     def submit(self, feeder: str, feeder_obj: Any, measurements: Sequence[Measurement],
-               method: str) -> Future[Estimate]:
-        """``policy.estimate`` of one snapshot in a worker: its future.
+               method: str, start: np.ndarray | None = None) -> Future[Estimate]:
+        """``policy.estimate`` of one snapshot in a worker (or auto's WLS half): its future.
 
         The job goes to the worker with the fewest jobs in hand. The future's error is
         what the estimate raised, as it raised it (a :class:`~grid.errors.DsseError`), or
@@ -330,10 +341,12 @@ class ProcessEstimates:
             feeder: the feeder's name.
             feeder_obj: this process's feeder of that name (the estimate's ``feeder``).
             measurements: the snapshot, parsed.
-            method: ``auto`` or ``wls`` (or ``p2n2``).
+            method: ``auto`` or ``wls`` (or ``p2n2``); :data:`AUTO_WLS`: ``auto``'s WLS
+                from ``start`` (:func:`service.policy.auto_wls`).
+            start: with :data:`AUTO_WLS`, P2N2's voltages (None: a flat start).
         """
         out: Future[Estimate] = Future()
-        job = (feeder, method, self._pack(measurements))
+        job = (feeder, method, self._pack(measurements), start)
         for worker in sorted(self._workers, key=lambda w: w.load):
             if worker.give(out, feeder_obj, job):
                 return out

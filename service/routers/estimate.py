@@ -5,10 +5,11 @@ snapshot parser, estimate, and answer ``Estimate.to_json_bytes()``. A body that 
 one read before with only its numbers changed skips the decoding and the parser
 (:mod:`service.templates`). P2N2 runs on the
 event loop, its inference awaited from the model's batcher where one is slow enough to
-be worth stacking with concurrent requests' (:mod:`service.batching`); WLS, ``auto`` and
-batches run on the process's estimation pool (:mod:`service.executor`: a few threads
-behind a bounded queue, 503 with ``Retry-After`` when it is full) so that a long one does
-not stall other requests and many at once do not fight for the GIL.
+be worth stacking with concurrent requests' (:mod:`service.batching`), and so does
+``auto``'s P2N2 part; WLS (``auto``'s too) and batches run on the process's estimation
+pool (:mod:`service.executor`: a few threads behind a bounded queue, 503 with
+``Retry-After`` when it is full) so that a long one does not stall other requests and many
+at once do not fight for the GIL.
 
 Both routes are :class:`~service.routers.common.RequestOnlyRoute`: documented from their
 declared dependencies (the bearer token, the feeder path, the method query), but the
@@ -18,9 +19,10 @@ endpoints run those checks themselves, as plain functions, first thing.
 from __future__ import annotations
 
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Awaitable, Callable, Sequence
 from typing import Any, TypeVar
 
+import numpy as np
 import orjson
 from fastapi import APIRouter, Depends, Request
 from starlette.responses import Response
@@ -40,6 +42,7 @@ from service.deps import FeederName, authorize, feeder_entry, require_token
 from service.errors import ApiError, dsse_error_status
 from service.executor import Overloaded
 from service.metrics import Metrics
+from service.procpool import AUTO_WLS
 from service.registry import FeederEntry
 from service.routers.common import (
     MethodQuery,
@@ -101,6 +104,9 @@ async def estimate(request: Request) -> Response:
     try:
         if chosen == "p2n2":
             est = await policy.estimate_p2n2(entry.feeder, entry.model, measurements)  # type: ignore
+        elif chosen == "auto" and entry.model is not None:
+            est = await policy.estimate_auto(entry.feeder, entry.model, measurements,
+                                             _auto_wls(request, entry, measurements))
         elif request.app.state.procs is not None:  # in a worker process, off this GIL
             procs = request.app.state.procs
             est = await _pool_run(request, entry.name, chosen, None, lambda: procs.submit(
@@ -140,6 +146,21 @@ async def estimate_batch(request: Request) -> Response:
     # Megabytes of JSON: decode, check and estimate off the event loop.
     return await _pool_run(request, entry.name, method or "", _batch, request, entry, raw,
                            method)
+
+
+def _auto_wls(request: Request, entry: FeederEntry, measurements: Sequence[Measurement]
+              ) -> Callable[[np.ndarray | None], Awaitable[Estimate]]:
+    """Where ``auto``'s WLS runs from P2N2's start: a worker process, else the pool."""
+    procs = request.app.state.procs
+
+    def run(start: np.ndarray | None) -> Awaitable[Estimate]:
+        if procs is not None:
+            return _pool_run(request, entry.name, "auto", None, lambda: procs.submit(
+                entry.name, entry.feeder, measurements, AUTO_WLS, start))
+        return _pool_run(request, entry.name, "auto", policy.auto_wls, entry.feeder,
+                         measurements, start, short=True)
+
+    return run
 
 
 async def _pool_run(request: Request, feeder: str, method: str, fn: Callable[..., T] | None,

@@ -99,6 +99,34 @@ def test_an_answer_is_the_same_alone_and_among_16_concurrent(
 
 
 @pytest.mark.parametrize("mode", MODES)
+def test_auto_with_p2n2_on_the_loop_answers_what_the_whole_policy_does(
+        real_models: Path, mode: str, monkeypatch: pytest.MonkeyPatch) -> None:
+    """A single ``auto`` estimate runs P2N2 on the event loop and WLS where the mode puts
+    it (``policy.estimate_auto``); a batch runs the whole policy in one job. Both answer
+    alike, to the bit: when the body is new (a list of measurements) and when it repeats
+    (a template's block, whose layout a worker process is sent once), for a snapshot both
+    estimators answer (``p2n2+wls``) and one only P2N2 can."""
+    from service import executor
+
+    monkeypatch.setattr(executor, "INLINE_MAX_S", 1.0)
+    scenario3 = (ROOT / "examples" / "snapshot-scenario3.json").read_bytes()
+    with live_server(models_dir=real_models, **MODES[mode]) as base, \
+            httpx.Client(base_url=base, timeout=60,
+                         headers={"content-type": "application/json"}) as c:
+        used = []
+        for body in (BODY, BODY, BODY, scenario3, scenario3):
+            single = c.post(f"{URL}?method=auto", content=body)
+            whole = c.post(f"{URL}/batch?method=auto",
+                           content=json.dumps({"snapshots": [json.loads(body)]}))
+            assert single.status_code == 200 and whole.status_code == 200, single.text
+            (expected,) = whole.json()["estimates"]
+            expected.pop("elapsed_ms")
+            assert json.dumps(_without_elapsed(single.content)) == json.dumps(expected)
+            used.append(expected["method_used"])
+    assert used[0] == "p2n2+wls" and used[-1] == "p2n2"
+
+
+@pytest.mark.parametrize("mode", MODES)
 def test_a_full_queue_is_refused_with_503_retry_after_and_counted(
         standin_models: Path, mode: str, monkeypatch: pytest.MonkeyPatch) -> None:
     from service import executor
