@@ -17,6 +17,9 @@ Figures (group ``http``)::
                                                         a process of its own, no middleware
                                                         (dsse.bench_echo), same request and
                                                         answer sizes, in the same rounds
+    http_p2n2_vs_bare_echo_rounds                       the ratio of each round's P2N2 rate
+                                                        to the bare echo's round after it:
+                                                        how far the host moves it in a run
     p2n2_request_ms                                     where a P2N2 request's time goes,
                                                         timed in-process step by step (ms)
     http_p2n2_mean_batch                                snapshots per inference the
@@ -534,6 +537,8 @@ def bench_http(model_dir: Path) -> dict[str, Any]:
             "http_bare_echo_rps": round(bare.rps, 1),
             "http_bare_echo_errors": bare.errors,
             "http_p2n2_vs_bare_echo": round(p2n2.rps / bare.rps, 3),
+            "http_p2n2_vs_bare_echo_rounds": [round(p.rps / b.rps, 3)
+                                              for p, b in zip(p2n2_runs, bare_runs, strict=True)],
             "http_echo_vs_bare_echo": round(echo.rps / bare.rps, 3),
             "http_p2n2_mean_batch": mean_batch,
             "http_request_bytes": body.stat().st_size,

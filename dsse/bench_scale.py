@@ -17,6 +17,8 @@ Figures::
     load_auto_p50_ms_c16, load_auto_p99_ms_c16
     load_auto_rps_c16_workers2                 two workers, 16 connections
     load_workers2_vs_1                         the ratio (goal >= 1.6 on two cores)
+    load_workers2_vs_1_rounds                  each round's two-worker rate over its
+                                               one-worker rate (16 connections)
     load_p2n2_rps_c16, ..._workers2, load_p2n2_workers2_vs_1
                                                the same for p2n2 (rounds of half the time)
     load_workers2_cpu_share                    each worker's share (with its estimation
@@ -223,6 +225,8 @@ def bench_load(model_dir: Path) -> dict[str, Any]:
             "load_auto_p99_ms_c16": round(statistics.median(r.p99_ms for r in c16), 2),
             "load_auto_rps_c16_workers2": round(rps_w2, 1),
             "load_workers2_vs_1": round(rps_w2 / rps16, 3),
+            "load_workers2_vs_1_rounds": [round(w.rps / c.rps, 3)
+                                          for c, w in zip(c16, w2, strict=True)],
             "load_workers2_processes": len(workers),
             "load_p2n2_rps_c16": round(p2n2_1, 1),
             "load_p2n2_rps_c16_workers2": round(p2n2_2, 1),
