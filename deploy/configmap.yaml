@@ -16,12 +16,14 @@ data:
   DSSE_ONNX_THREADS: "1"
   DSSE_ONNX_BATCH_THREADS: "1"
   DSSE_ESTIMATE_THREADS: "1"
-  # WLS and auto in a worker process of their own: the probes and P2N2 keep the event
-  # loop's GIL, and auto keeps its rate when they flood the pod (the pod's memory holds
-  # the feeders and models twice).
-  DSSE_ESTIMATE_PROCESSES: "1"
-  # The estimates go to that process: the event loop runs none of them itself (true only
-  # where a worker has one core and no estimation process).
+  # WLS on the pool's thread, no estimation process: WLS gives up the GIL for the whole
+  # estimate and auto's P2N2 part runs on the event loop, so a thread serves more than a
+  # process (README, "Under load") and the pod holds the feeders and models once. "1"
+  # keeps long estimates of the general path (bad data, the sparse formulation of very
+  # large feeders) off the event loop's lock, for twice the memory.
+  DSSE_ESTIMATE_PROCESSES: "0"
+  # The estimates go to that thread: the event loop runs none of them itself (true only
+  # where a worker has one core and no more: --workers as many as the pod's cores).
   DSSE_ESTIMATE_INLINE: "false"
   # Estimates waiting beyond the one running: at ~6 ms each, 64 is under half a second
   # of queue; a fuller pod answers 503 with Retry-After and the Service sends the

@@ -51,13 +51,13 @@ spec:
                   key: DSSE_API_TOKEN
                   optional: true
           resources:
-            # from `dsse bench --only load`: one worker with its estimation process
-            # (DSSE_ESTIMATE_PROCESSES) uses 1-1.4 cores; after auto, p2n2 and wls load
-            # the worker's RSS is ~330 MiB serving IEEE 123 and its estimation process's
-            # ~290 MiB (plus ~5 MiB per extra feeder in each, bench group many_feeders)
+            # from `dsse bench --only load`: one worker serves auto on its event loop and
+            # its pool thread, 1.6-1.7 cores where it has two, and one core at its
+            # request's rate; after auto, p2n2 and wls load the worker's RSS is ~346 MiB
+            # serving IEEE 123 (plus ~5 MiB per extra feeder, bench group many_feeders)
             requests:
               cpu: "1"
-              memory: 640Mi
+              memory: 400Mi
             limits:
               memory: 1Gi
           startupProbe:

@@ -37,9 +37,9 @@ Figures::
                                                its workers2_ceiling (cores over the
                                                server's) bounds what a second worker
                                                of the same kind could add
-    load_estimate_processes                    DSSE_ESTIMATE_PROCESSES that dsse serve
-                                               chose for one worker and for two
-                                               (:func:`dsse.cmd_serve.estimate_processes`)
+    load_estimate_processes                    DSSE_ESTIMATE_PROCESSES of the default
+                                               servers (Settings' default) for one
+                                               worker and for two
     load_auto_rps_c16_other_choice             auto at 16 connections with the other
                                                choice, one worker and two (rounds of half
                                                the time)
@@ -87,7 +87,8 @@ from dsse.bench_http import (
     serve,
     worker_pids,
 )
-from dsse.cmd_serve import estimate_inline, estimate_processes
+from dsse.cmd_serve import estimate_inline
+from service.settings import Settings
 
 ROUNDS = 3
 ROUND_S = 5.0
@@ -165,7 +166,8 @@ def bench_load(model_dir: Path) -> dict[str, Any]:
         out: dict[str, Any] = {"load_model": which, "load_cpus": os.cpu_count(),
                                "load_loadavg_start": round(os.getloadavg()[0], 2)}
         # the defaults of dsse serve, and the other choice of each (estimation processes)
-        chosen = {"workers1": estimate_processes(1), "workers2": estimate_processes(2)}
+        default = Settings.model_fields["estimate_processes"].default
+        chosen = {"workers1": default, "workers2": default}
         inline = {"workers1": estimate_inline(1), "workers2": estimate_inline(2)}
         with serve(models, tmp / "one.log") as (one, one_pid), \
                 serve(models, tmp / "two.log", workers=2) as (two, two_pid), \

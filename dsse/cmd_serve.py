@@ -20,29 +20,6 @@ from dsse.cli import app, fail, friendly
 APP_FACTORY = "service.app:create_app"
 
 
-def estimate_processes(workers: int, cores: int | None = None) -> int:
-    """``DSSE_ESTIMATE_PROCESSES`` unless set: 1 where each worker and its process get a core.
-
-    An estimation process takes WLS and ``auto`` off the event loop's GIL, and pays for
-    that in the pickling and process switches of every job (0.35-0.9 ms of CPU a
-    request): it wins where it has a core of its own. On 2 cores, ``auto`` at 16
-    connections (``dsse bench --only load`` and side-by-side runs): one worker with its
-    process served 441-473 req/s against 328-351 without in a quiet spell of the host, and
-    346-378 against 105-237 while a second client flooded the same worker with
-    ``/healthz`` or P2N2 requests (each of whose GIL hand-overs the estimate waits for;
-    ``load_auto_rps_c16_beside_p2n2``: 256 against 127 beside P2N2 at 4 connections);
-    only when the host lost a quarter of its cycles to its neighbours did the process lose
-    (142-155 against 181-186). Two workers without processes gave 509-557 against 372-416
-    with theirs.
-
-    Args:
-        workers: the server's worker processes.
-        cores: the cores this process may run on (default: its CPU affinity).
-    """
-    cores = len(os.sched_getaffinity(0)) if cores is None else cores
-    return 1 if 2 * workers <= cores else 0
-
-
 def estimate_inline(workers: int, cores: int | None = None) -> bool:
     """``DSSE_ESTIMATE_INLINE`` unless set: on where the workers are at least the cores.
 
@@ -77,7 +54,6 @@ def serve(
         os.environ["DSSE_MODELS_DIR"] = str(models.resolve())
     if log_level is not None:
         os.environ["DSSE_LOG_LEVEL"] = log_level
-    os.environ.setdefault("DSSE_ESTIMATE_PROCESSES", str(estimate_processes(workers)))
     os.environ.setdefault("DSSE_ESTIMATE_INLINE", str(int(estimate_inline(workers))))
     from service.settings import load_settings
 

@@ -1,16 +1,18 @@
-"""Estimation in worker processes: WLS and ``auto`` off the server's interpreter lock.
+"""Estimation in worker processes: WLS off the server's interpreter lock.
 
-WLS (and ``auto``, whose P2N2 part runs with it) holds the GIL in its Python parts, and
-gives it up in each compiled kernel and inference. Run on a thread of the server process
-it competes with the event loop for the lock: the loop's probes, P2N2 requests and bodies
-wait for it, and after each kernel the estimate waits for the loop. A flood of
+WLS holds the GIL in its Python parts, and gives it up in each compiled kernel. Run on a
+thread of the server process it competes with the event loop for the lock: the loop's
+probes, P2N2 requests and bodies wait for it, and after each kernel the estimate waits for
+the loop. When an estimate was many kernels with Python between them, a flood of
 ``/healthz`` or P2N2 requests on the same worker cut ``auto``'s rate from ~330 to 105-237
 req/s on a thread, and from ~450 to 346-378 in a process (``dsse bench --only load``,
-``load_auto_rps_c16_beside_p2n2``). With
-``DSSE_ESTIMATE_PROCESSES`` (under ``dsse serve`` 1 by default where each worker has two
-cores, :func:`dsse.cmd_serve.estimate_processes`) those estimates run in that many worker
-processes of their own, each holding its own copy of the registry (feeders and models,
-loaded once at start-up): the event loop keeps the server's lock to itself.
+``load_auto_rps_c16_beside_p2n2``). With ``DSSE_ESTIMATE_PROCESSES`` those estimates run
+in that many worker processes of their own, each holding its own copy of the registry
+(feeders and models, loaded once at start-up): the event loop keeps the server's lock to
+itself. The default is 0: since WLS estimates a snapshot of the service's block form in
+one compiled call and ``auto``'s P2N2 part runs on the event loop, a pool thread serves
+more, beside a P2N2 flood too (README, "Under load"); a process still shields the loop
+from long estimates of the general path (bad data removed, the sparse formulation).
 
 A job crosses as small, plain data: the feeder's name, the method, and the snapshot as
 its layout (a token, with the layout's pickled bytes the first time a worker is sent it, so

@@ -35,10 +35,11 @@ class Settings(BaseSettings):
             lets one run at a time: use ``dsse serve --workers`` for more cores.
         estimate_processes: worker processes that run single WLS and ``auto`` estimates
             off the server's GIL (:mod:`service.procpool`), each with its own copy of the
-            feeders and models; 0 runs them on the pool's threads. ``dsse serve`` makes
-            it 1 unless set where the machine has two cores a worker, else 0
-            (:func:`dsse.cmd_serve.estimate_processes`). The pool's bound counts their
-            jobs (as many run at once as there are processes).
+            feeders and models; 0 (the default) runs them on the pool's threads, where
+            WLS's one compiled call gives up the GIL for the whole estimate. For a
+            feeder whose estimates take the general path for long (bad data removed, the
+            sparse formulation), a process keeps them off the event loop's lock. The
+            pool's bound counts their jobs (as many run at once as there are processes).
         estimate_inline: let single WLS and ``auto`` estimates of a feeder whose latest
             estimate took under ``service.executor.INLINE_MAX_S`` run on the event loop
             rather than a pool thread (:meth:`service.executor.EstimationPool.run_short`):

@@ -1,5 +1,5 @@
 """``dsse serve --workers 2``: two worker processes, each listening, both served; and
-how many estimation processes each worker gets."""
+where each worker runs its short estimates."""
 
 from __future__ import annotations
 
@@ -13,26 +13,12 @@ import httpx
 import pytest
 
 from dsse.bench_http import _free_port, cpu_s, listeners, worker_pids
-from dsse.cmd_serve import estimate_inline, estimate_processes
+from dsse.cmd_serve import estimate_inline
 from tests.conftest import MODEL_DIR
-
-
-@pytest.mark.parametrize(("workers", "cores", "processes"), [
-    (1, 1, 0),  # the process would share the worker's only core
-    (1, 2, 1),
-    (2, 2, 0),  # two workers already use both cores
-    (2, 4, 1),
-    (3, 4, 0),
-    (4, 8, 1),
-])
-def test_a_worker_gets_an_estimation_process_where_it_has_a_core_for_it(
-        workers: int, cores: int, processes: int) -> None:
-    assert estimate_processes(workers, cores) == processes
 
 
 def test_the_default_counts_the_cores_this_process_may_use() -> None:
     cores = len(os.sched_getaffinity(0))
-    assert estimate_processes(1) == (1 if cores >= 2 else 0)
     assert estimate_inline(1) == (cores == 1)
 
 
