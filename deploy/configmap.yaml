@@ -20,7 +20,8 @@ data:
   # estimate and auto's P2N2 part runs on the event loop, so a thread serves more than a
   # process (README, "Under load") and the pod holds the feeders and models once. "1"
   # keeps long estimates of the general path (bad data, the sparse formulation of very
-  # large feeders) off the event loop's lock, for twice the memory.
+  # large feeders) and a pod's heavy P2N2 traffic off the event loop's lock, for twice
+  # the memory.
   DSSE_ESTIMATE_PROCESSES: "0"
   # The estimates go to that thread: the event loop runs none of them itself (true only
   # where a worker has one core and no more: --workers as many as the pod's cores).
