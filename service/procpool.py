@@ -11,8 +11,9 @@ in that many worker processes of their own, each holding its own copy of the reg
 (feeders and models, loaded once at start-up): the event loop keeps the server's lock to
 itself. The default is 0: since WLS estimates a snapshot of the service's block form in
 one compiled call and ``auto``'s P2N2 part runs on the event loop, a pool thread serves
-more, beside a P2N2 flood too (README, "Under load"); a process still shields the loop
-from long estimates of the general path (bad data removed, the sparse formulation).
+more (beside a P2N2 flood in two runs of three: README, "Under load"); a process still
+shields the loop from long estimates of the general path (bad data removed, the sparse
+formulation) and from a worker's heavy P2N2 traffic.
 
 A job crosses as small, plain data: the feeder's name, the method, and the snapshot as
 its layout (a token, with the layout's pickled bytes the first time a worker is sent it, so
@@ -197,8 +198,7 @@ class _Worker:
             payload = job[2]
             if payload[0] == "block":  # ("block", token, layout bytes, values, sigmas)
                 if payload[1] in self._sent_layouts:
-                    job = (job[0], job[1], (payload[0], payload[1], None, *payload[3:]),
-                           *job[3:])
+                    job = (*job[:2], (payload[0], payload[1], None, *payload[3:]), *job[3:])
                 else:
                     self._sent_layouts.add(payload[1])
             data = pickle.dumps(job, pickle.HIGHEST_PROTOCOL)
