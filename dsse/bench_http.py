@@ -51,7 +51,7 @@ import subprocess
 import sys
 import tempfile
 import time
-from collections.abc import Iterator
+from collections.abc import Collection, Iterator
 from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
@@ -120,14 +120,16 @@ def _models_for(model_dir: Path, tmp: Path) -> tuple[Path, str]:
 
 
 @contextmanager
-def serve(models: Path, log: Path, workers: int = 1, **settings: str
-          ) -> Iterator[tuple[str, int]]:
+def serve(models: Path, log: Path, workers: int = 1, cpus: Collection[int] | None = None,
+          **settings: str) -> Iterator[tuple[str, int]]:
     """``dsse serve`` in a subprocess; yields (base URL, server pid).
 
     Args:
         models: the models folder.
         log: file for the server's output.
         workers: worker processes (``--workers``).
+        cpus: the CPUs the server (every thread and process it starts) may run on, as a
+            container's CPU limit would hold it; None: any.
         settings: ``DSSE_*`` variables, by lower-case name without the prefix.
     """
     port = _free_port()
@@ -138,7 +140,9 @@ def serve(models: Path, log: Path, workers: int = 1, **settings: str
            "--models", str(models), "--host", "127.0.0.1", "--port", str(port),
            "--workers", str(workers)]
     with log.open("wb") as out:
-        proc = subprocess.Popen(cmd, env=env, stdout=out, stderr=subprocess.STDOUT)
+        pin = None if cpus is None else (lambda: os.sched_setaffinity(0, set(cpus)))
+        proc = subprocess.Popen(cmd, env=env, stdout=out, stderr=subprocess.STDOUT,
+                                preexec_fn=pin)
     base = f"http://127.0.0.1:{port}"
     try:
         deadline = time.monotonic() + 300

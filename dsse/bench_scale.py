@@ -48,6 +48,11 @@ Figures::
     load_workers2_vs_other_inline              and two workers at 16 connections with
                                                the other choice (rounds of half the
                                                time): what the event-loop seam saves
+    load_auto_rps_c16_one_core,                one worker held to one CPU (its threads
+    load_workers2_vs_one_core                  too, as a pod's CPU limit of 1 would hold
+                                               it) at 16 connections (rounds of half the
+                                               time), and two workers on the machine's
+                                               cores against it: what each core adds
     load_auto_rps_c16_beside_p2n2,             auto at 16 connections while a second
     load_p2n2_rps_beside_auto                  client posts P2N2 requests (4 connections)
                                                to the same worker, with each choice of
@@ -169,6 +174,7 @@ def bench_load(model_dir: Path) -> dict[str, Any]:
         default = Settings.model_fields["estimate_processes"].default
         chosen = {"workers1": default, "workers2": default}
         inline = {"workers1": estimate_inline(1), "workers2": estimate_inline(2)}
+        one_cpu = sorted(os.sched_getaffinity(0))[:1]
         with serve(models, tmp / "one.log") as (one, one_pid), \
                 serve(models, tmp / "two.log", workers=2) as (two, two_pid), \
                 serve(models, tmp / "one-other.log", estimate_processes=str(
@@ -176,12 +182,13 @@ def bench_load(model_dir: Path) -> dict[str, Any]:
                 serve(models, tmp / "two-other.log", workers=2, estimate_processes=str(
                     1 - chosen["workers2"])) as (two_other, _), \
                 serve(models, tmp / "two-inline-other.log", workers=2, estimate_inline=str(
-                    int(not inline["workers2"]))) as (two_inl, two_inl_pid):
+                    int(not inline["workers2"]))) as (two_inl, two_inl_pid), \
+                serve(models, tmp / "one-core.log", cpus=one_cpu) as (one_core, _):
             reason = httpx.post(one + path, content=body.read_bytes(),
                                 headers={"content-type": "application/json"}).json()["reason"]
-            for base in (one, two, one_other, two_other, two_inl):  # warm-up
+            for base in (one, two, one_other, two_other, two_inl, one_core):  # warm-up
                 load_wrk(base + path, body, 2, connections=16)
-            c1, c16, w2, p1, p2, o1, o2, i2 = [], [], [], [], [], [], [], []
+            c1, c16, w2, p1, p2, o1, o2, i2, k1 = [], [], [], [], [], [], [], [], []
             p2n2 = path.replace("method=auto", "method=p2n2")
             workers = worker_pids(two_pid)
             cpu = dict.fromkeys(workers, 0.0)
@@ -206,16 +213,18 @@ def bench_load(model_dir: Path) -> dict[str, Any]:
                 before_inl = cpu_s(two_inl_pid, children=True)
                 i2.append(load_wrk(two_inl + path, body, ROUND_S / 2, connections=16))
                 inl_cpu += cpu_s(two_inl_pid, children=True) - before_inl
+                k1.append(load_wrk(one_core + path, body, ROUND_S / 2, connections=16))
             lat, under = probes_under_load(one, one + path, body, 2 * ROUND_S)
             lat2, under2 = probes_under_load(two, two + path, body, 2 * ROUND_S)
             beside = {k: beside_p2n2(base + path, base + p2n2, body)
                       for k, base in (("workers1", one), ("workers1_other_choice", one_other))}
-            auto_runs = c16 + w2 + o1 + o2 + i2 + [under, under2, *(v[0] for v in beside.values())]
+            auto_runs = [*c16, *w2, *o1, *o2, *i2, *k1, under, under2,
+                         *(v[0] for v in beside.values())]
         rps1 = statistics.median(r.rps for r in c1)
         rps16 = statistics.median(r.rps for r in c16)
         rps_w2 = statistics.median(r.rps for r in w2)
-        p2n2_1, p2n2_2, other_1, other_2, inl_2 = (statistics.median(r.rps for r in runs)
-                                                   for runs in (p1, p2, o1, o2, i2))
+        p2n2_1, p2n2_2, other_1, other_2, inl_2, core_1 = (
+            statistics.median(r.rps for r in runs) for runs in (p1, p2, o1, o2, i2, k1))
         total_cpu = sum(cpu.values()) or 1.0
         out.update({
             "load_auto_reason": reason,
@@ -241,6 +250,8 @@ def bench_load(model_dir: Path) -> dict[str, Any]:
             "load_estimate_inline": inline,
             "load_auto_rps_c16_workers2_other_inline": round(inl_2, 1),
             "load_workers2_vs_other_inline": round(rps_w2 / inl_2, 3),
+            "load_auto_rps_c16_one_core": round(core_1, 1),
+            "load_workers2_vs_one_core": round(rps_w2 / core_1, 3),
             "load_workers2_cpu_share": [round(c / total_cpu, 3) for c in cpu.values()],
             # a request's CPU (server, estimation processes) in each set-up: the rate
             # follows the cores a set-up uses where these agree
