@@ -63,8 +63,9 @@ import numpy as np
 from dsse.bench import bench
 
 CONNECTIONS = 8
-ROUNDS = 3  # P2N2 and echo alternate, so both see the same share of a noisy machine
-ROUND_S = 5.0
+ROUNDS = 5  # P2N2 and the echoes alternate, so all see the same share of a noisy machine;
+# one round the host favours one app in moves a median of five less than one of three
+ROUND_S = 4.0
 WARMUP_S = 2.0
 SOAK_REQUESTS = 100_000
 BATCH = 1000
