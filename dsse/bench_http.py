@@ -129,8 +129,8 @@ def serve(models: Path, log: Path, workers: int = 1, cpus: Collection[int] | Non
         models: the models folder.
         log: file for the server's output.
         workers: worker processes (``--workers``).
-        cpus: the CPUs the server (every thread and process it starts) may run on, as a
-            container's CPU limit would hold it; None: any.
+        cpus: the CPUs the server (every thread and process it starts) may run on, as
+            a container given those CPUs exclusively is held; None: any.
         settings: ``DSSE_*`` variables, by lower-case name without the prefix.
     """
     port = _free_port()

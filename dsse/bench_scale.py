@@ -48,11 +48,12 @@ Figures::
     load_workers2_vs_other_inline              and two workers at 16 connections with
                                                the other choice (rounds of half the
                                                time): what the event-loop seam saves
-    load_auto_rps_c16_one_core,                one worker held to one CPU (its threads
-    load_workers2_vs_one_core                  too, as a pod's CPU limit of 1 would hold
-                                               it) at 16 connections (rounds of half the
-                                               time), and two workers on the machine's
-                                               cores against it: what each core adds
+    load_auto_rps_c16_one_core,                one worker held to one CPU, its threads
+    load_workers2_vs_one_core                  too (sched_setaffinity: a pod given one
+                                               exclusive CPU by Kubernetes' static CPU
+                                               manager), at 16 connections (rounds of
+                                               half the time), and two workers on the
+                                               machine's cores against it
     load_auto_rps_c16_beside_p2n2,             auto at 16 connections while a second
     load_p2n2_rps_beside_auto                  client posts P2N2 requests (4 connections)
                                                to the same worker, with each choice of
