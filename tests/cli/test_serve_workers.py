@@ -69,3 +69,21 @@ def test_two_workers_listen_and_both_get_connections(tmp_path: Path) -> None:
         proc.terminate()
         proc.wait(30)
     assert listeners(port) == 0
+
+
+@pytest.mark.slow
+def test_a_server_held_to_one_cpu_runs_every_thread_there(tmp_path: Path) -> None:
+    from dsse.bench_http import serve
+
+    models = tmp_path / "models" / "ieee123"
+    models.mkdir(parents=True)
+    (models / "feeder.json").write_bytes((MODEL_DIR / "feeder.json").read_bytes())
+    ours = os.sched_getaffinity(0)
+    cpu = max(ours)
+    with serve(tmp_path / "models", tmp_path / "server.log", cpus={cpu}) as (base, pid):
+        assert httpx.get(f"{base}/readyz", timeout=10).status_code == 200
+        tasks = list(Path(f"/proc/{pid}/task").iterdir())
+        assert len(tasks) > 1  # threads the server started (loading, its pools)
+        for task in tasks:
+            assert os.sched_getaffinity(int(task.name)) == {cpu}, task.name
+    assert os.sched_getaffinity(0) == ours  # only the server was held
