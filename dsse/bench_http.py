@@ -64,7 +64,7 @@ from dsse.bench import bench
 
 CONNECTIONS = 8
 ROUNDS = 5  # P2N2 and the echoes alternate, so all see the same share of a noisy machine;
-# one round the host favours one app in moves a median of five less than one of three
+# a round in which the host favours one app moves a median of five less than one of three
 ROUND_S = 4.0
 WARMUP_S = 2.0
 SOAK_REQUESTS = 100_000
